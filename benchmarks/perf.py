@@ -4,9 +4,10 @@
     python benchmarks/perf.py DATA_DIR --cpu-smoke      # tiny images on the CPU: the script end to end
 
 Sections, printed as they finish (the JSON is rewritten after each one). Kernel variants:
-"generic" (hbao_warp.ao), "specialised" (compiled per configuration, the same image bit for bit
-on the CPU) and, for "horizon", "fast" (specialised with restructured arithmetic, equal to float32
-rounding). Every module is compiled first, in parallel.
+"generic" (hbao_warp.ao), "specialised" (compiled per configuration with the step loop unrolled,
+the same image bit for bit on the CPU) and, for "horizon", "fast" (HBAOParams.fast_math: the lean
+fast-math kernel of hbao_warp.lean, equal to float32 rounding). Every module is compiled first,
+in parallel.
 1. the device's measured FP32 FMA rate;
 2. per resolution (800x600, 1920x1080, 3840x2160): raster, blur and composite, then for 8x8 and
    16x16, "horizon" and "split" (1 normal ray), each variant: the AO pass, its gather floor (the
@@ -210,12 +211,13 @@ def precompile(dev, cfg) -> dict:
     # importlib: the package exports functions named like some of its modules (composite, ...)
     ao, raster, fast, upsample, deinterleave = (importlib.import_module(f"hbao_warp.{m}")
                                                 for m in ("ao", "raster", "fast", "upsample", "deinterleave"))
+    lean = importlib.import_module("hbao_warp.lean")
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
-               raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, deinterleave.deinterleave_kernel]
+               raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
+               *upsample.fast_math_kernels(), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
+               *lean.lean_kernels(True), *lean.lean_kernels(False)]
     for d, s in cfg["configs"]:
-        kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1),
-                    specialised_kernel("horizon", d, s, fast=True),
-                    deinterleave.deinterleaved_kernel(d, s), deinterleave.deinterleaved_kernel(d, s, fast=True)]
+        kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1)]
     modules = list({id(k.module): k.module for k in kernels}.values())
     workers = max(1, min(16, os.cpu_count() or 1))
     t0 = time.perf_counter()
@@ -379,7 +381,7 @@ def section_deinterleaved(scene, width, height, cfg, clock, dev) -> dict:
                 rows.append(row)
         by = {r["variant"]: r for r in rows if r["config"] == f"{d}x{s}"}
         # Each deinterleaved kernel against the interleaved one with the same arithmetic.
-        for de_name, same in (("deinterleaved", "interleaved specialised"), ("deinterleaved fast", "interleaved fast")):
+        for de_name, same in (("deinterleaved", "interleaved generic"), ("deinterleaved fast", "interleaved fast")):
             if de_name in by and same in by:
                 de = by[de_name]
                 de["speedup_same_math"] = by[same]["ao_ms"] / de["ao_ms"]
@@ -388,7 +390,7 @@ def section_deinterleaved(scene, width, height, cfg, clock, dev) -> dict:
                 if "interleaved generic" in by:
                     de["speedup_vs_generic"] = by["interleaved generic"]["ao_ms"] / de["ao_ms"]
     print_table(f"deinterleaved vs interleaved at {width}x{height}, radius {radius:.4g} (2x default), blurred images; "
-                "'same math' = the interleaved kernel with the same arithmetic", rows,
+                "'same math' = against the interleaved kernel of the same precision (fast vs fast, IEEE vs generic)", rows,
                 ["config", "variant", "ao_ms", "deinterleave_ms", "floor_ms", "ao/floor", "speedup_same_math", "speedup_vs_generic",
                  "rmse_same_math", "mean_A", "mean_A_diff"])
     return {"width": width, "height": height, "radius": radius, "rows": rows}

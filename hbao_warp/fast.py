@@ -687,7 +687,8 @@ def _estimator_args(params: HBAOParams) -> tuple[list, list]:
 
 
 class FullResAO:
-    """The interleaved AO pass over given (H, W) buffers, generic or specialised kernel.
+    """The interleaved AO pass over given (H, W) buffers: the exact kernel, the specialised one, or
+    (``fast_math``) the lean fast-math kernel of :mod:`hbao_warp.lean`.
 
     ``depth_is_packed`` says ``depth`` already holds the covered depth (0 = no surface; the
     half-resolution buffers are made that way), so no pack pass is needed. ``max_radius_px`` is
@@ -705,24 +706,29 @@ class FullResAO:
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))
         self.out = wp.empty(self.shape, dtype=float, device=self.device) if out is None else out
+        # Both read the packed depth: the lean fast-math kernel (fast_math) and the unrolled one.
+        self.lean = bool(params.fast_math)
         self.specialised = bool(params.specialised or params.fast_math)
         self.packed = None
         if self.specialised:
-            normal_rays = params.normal_rays if params.formulation == "split" else 0
-            self.kernel = specialised_kernel(params.formulation, params.directions, params.steps, normal_rays,
-                                             fast=params.fast_math)
-            if depth_is_packed:
-                self.packed = depth
-            else:
-                self.packed = wp.empty(self.shape, dtype=float, device=self.device)
-        else:
-            self.kernel = horizon_kernel if params.formulation == "horizon" else split_kernel
-        self._needs_pack = self.specialised and not depth_is_packed
+            self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
         head, tail = _estimator_args(params)
-        if params.formulation == "split":
-            head = head + [params.normal_rays]
-        depth_in = self.packed if self.specialised else depth
-        self.inputs = [depth_in, normal, mask, self.intr, self.radius, self.max_radius_px, *head, *tail]
+        if self.lean:
+            from .lean import lean_kernels
+
+            self.kernel = lean_kernels(fast_math=True)[0]
+            self.inputs = [self.packed, normal, self.intr, self.radius, self.max_radius_px, *head, *tail]
+        else:
+            if self.specialised:
+                normal_rays = params.normal_rays if params.formulation == "split" else 0
+                self.kernel = specialised_kernel(params.formulation, params.directions, params.steps, normal_rays)
+            else:
+                self.kernel = horizon_kernel if params.formulation == "horizon" else split_kernel
+            if params.formulation == "split":
+                head = head + [params.normal_rays]
+            depth_in = self.packed if self.specialised else depth
+            self.inputs = [depth_in, normal, mask, self.intr, self.radius, self.max_radius_px, *head, *tail]
+        self._needs_pack = self.specialised and not depth_is_packed
 
     def pack(self):
         wp.launch(pack_depth_kernel, dim=self.shape, inputs=[self.depth, self.mask], outputs=[self.packed],
@@ -793,10 +799,10 @@ class AOPlan:
             from .deinterleave import DeinterleavedAO
 
             self.inner = DeinterleavedAO(depth, normal, mask, self.intrinsics, params, self.radius, self.device,
-                                         max_radius_px=cap, out=self.out)
+                                         max_radius_px=cap, out=self.out, depth_is_packed=gbuffer.depth_is_packed)
         else:
             self.inner = FullResAO(depth, normal, mask, self.intrinsics, params, self.radius, self.device,
-                                   max_radius_px=cap, out=self.out)
+                                   max_radius_px=cap, out=self.out, depth_is_packed=gbuffer.depth_is_packed)
 
     def run(self) -> wp.array:
         if self._normals_from_depth is not None:

@@ -25,6 +25,11 @@ class GBuffer:
     intrinsics: (fx, fy, cx, cy) in pixels.
     camera: the camera that made it, if any.
     scene_width: the scene's width, used for the default radius; ``None`` if unknown.
+    invalid_pixels: covered input pixels :meth:`from_arrays` dropped for an unusable depth or normal.
+    depth_is_packed: True when ``depth`` is finite and > 0 exactly where ``mask`` is True and 0
+        elsewhere, as the rasteriser and :meth:`from_arrays` make it; the fast AO passes then
+        read depth alone and skip their packing pass. Leave it False for arrays built by hand, and
+        set it False after writing into the arrays.
     """
 
     depth: wp.array
@@ -35,6 +40,7 @@ class GBuffer:
     camera: Camera | None = None
     scene_width: float | None = None
     invalid_pixels: int = 0
+    depth_is_packed: bool = False
 
     @property
     def height(self) -> int:
@@ -116,6 +122,7 @@ class GBuffer:
             intrinsics=tuple(float(x) for x in intr),
             camera=camera,
             scene_width=scene_width,
+            depth_is_packed=True,  # the kernel below writes 0 wherever it clears the mask
         )
         invalid = wp.zeros(1, dtype=wp.int32, device=dev)
         wp.launch(
@@ -564,6 +571,7 @@ class Rasterizer:
             intrinsics=camera.intrinsics,
             camera=camera,
             scene_width=scene.width,
+            depth_is_packed=True,  # resolve writes depth 0 on background and a plane depth > 0 elsewhere
         )
 
     def transform(self):

@@ -169,6 +169,18 @@ def upsample_kernel(
         out[j, i] = wp.clamp(best_ao, 0.0, 1.0)
 
 
+_FAST: dict[str, wp.Kernel] = {}
+
+
+def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel]:
+    """``(downsample, upsample)`` compiled with fast math (approximate division, square root and
+    exp on CUDA), each in a module of its own; used when ``HBAOParams.fast_math`` is set."""
+    if not _FAST:
+        for name, kernel in (("downsample", downsample_kernel), ("upsample", upsample_kernel)):
+            _FAST[name] = wp.kernel(kernel.func, module="unique", module_options={"fast_math": True, "enable_backward": False})
+    return _FAST["downsample"], _FAST["upsample"]
+
+
 def _check_sharpness(sharpness) -> float:
     ok = isinstance(sharpness, (int, float, np.floating)) and not isinstance(sharpness, bool)
     if not (ok and math.isfinite(sharpness) and sharpness >= 0):
@@ -198,22 +210,23 @@ class HalfResAO:
         self.half_ao = wp.empty(hshape, dtype=float, device=dev)
         self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
         self.sharpness = _check_sharpness(sharpness)
+        self.kernels = fast_math_kernels() if params.fast_math else (downsample_kernel, upsample_kernel)
         inner_params = params.replace(ao_resolution="full")
         args = (self.half_depth, self.half_normal, self.half_mask, self.half_intrinsics, inner_params, radius, dev)
         if params.deinterleaved:
             from .deinterleave import DeinterleavedAO
 
-            self.inner = DeinterleavedAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao)
+            self.inner = DeinterleavedAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
         else:
             # The half-resolution depth is 0 wherever nothing is covered: it is already packed.
             self.inner = FullResAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
 
     def downsample(self):
-        wp.launch(downsample_kernel, dim=self.half_depth.shape, inputs=[self.depth, self.normal, self.mask, self.intr],
+        wp.launch(self.kernels[0], dim=self.half_depth.shape, inputs=[self.depth, self.normal, self.mask, self.intr],
                   outputs=[self.half_depth, self.half_normal, self.half_mask], device=self.device)
 
     def upsample(self):
-        wp.launch(upsample_kernel, dim=self.shape,
+        wp.launch(self.kernels[1], dim=self.shape,
                   inputs=[self.half_ao, self.half_depth, self.half_normal, self.half_intr, self.depth, self.mask,
                           self.intr, self.sharpness],
                   outputs=[self.out], device=self.device)

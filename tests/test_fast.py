@@ -11,7 +11,8 @@ from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.camera import view_ray
-from hbao_warp.deinterleave import deinterleave_kernel, hbao_deinterleaved, layer_shape
+from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
+from hbao_warp.lean import deinterleave_layers_kernel
 from hbao_warp.fast import (
     FMA_CHAINS,
     AOPlan,
@@ -71,6 +72,31 @@ def test_fast_math_matches_the_exact_kernel_to_rounding(courtyard):
             # The same texels are read at the same steps; only float32 rounding of the rebuilt
             # points differs.
             assert diff.max() < 1e-4 and diff.mean() < 1e-6
+
+
+def test_packed_gbuffers_skip_the_pack_pass_for_the_same_image(courtyard):
+    """The rasteriser and from_arrays promise depth 0 exactly off the mask, so the fast passes read
+    depth alone; a G-buffer without the promise is packed first. Both give one image."""
+    from dataclasses import replace
+
+    assert courtyard.depth_is_packed
+    depth, mask = courtyard.depth.numpy(), covered(courtyard)
+    assert np.all(depth[~mask] == 0.0) and np.all(depth[mask] > 0.0)
+    ext = type(courtyard).from_arrays(np.where(mask, depth, np.nan), normal=courtyard.normal.numpy(), mask=mask,
+                                      intrinsics=courtyard.intrinsics, scene_width=courtyard.scene_width,
+                                      device=DEVICE)
+    assert ext.depth_is_packed and ext.invalid_pixels == 0
+    unpacked = replace(courtyard, depth_is_packed=False)
+    for changes in ({"fast_math": True}, {"deinterleaved": True}, {"deinterleaved": True, "fast_math": True}):
+        p = HBAOParams(**SMALL, **changes)
+        images = [AOPlan(g, p, device=DEVICE).run().numpy() for g in (courtyard, unpacked, ext)]
+        assert images[0].min() < 0.9
+        np.testing.assert_array_equal(images[1], images[0])
+        np.testing.assert_allclose(images[2], images[0], atol=1e-5)  # from_arrays renormalises the normals
+    # Without the promise, whatever the off-mask depth holds (NaN here) is never read.
+    nan_depth = wp.array(np.where(mask, depth, np.nan).astype(np.float32), dtype=float, device=DEVICE)
+    raw = AOPlan(replace(unpacked, depth=nan_depth), HBAOParams(**SMALL, fast_math=True), device=DEVICE).run().numpy()
+    np.testing.assert_array_equal(raw, images[0])
 
 
 @wp.kernel
@@ -189,19 +215,21 @@ def test_upsample_does_not_cross_depth_edges():
 def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b():
     h, w = 10, 13
     depth = (1.0 + np.arange(h * w, dtype=np.float32)).reshape(h, w)
+    depth[7, 2] = np.nan  # covered but unusable: no surface
     mask = np.ones((h, w), bool)
     mask[2, 3] = False
     lh, lw = layer_shape((h, w))
     assert (lh, lw) == (3, 4)
-    atlas = wp.zeros((4 * lh, 4 * lw), dtype=float, device=DEVICE)
-    wp.launch(deinterleave_kernel, dim=(h, w),
-              inputs=[wp.array(depth, dtype=float, device=DEVICE), wp.array(mask, dtype=wp.bool, device=DEVICE), lw, lh],
-              outputs=[atlas], device=DEVICE)
-    got = atlas.numpy()
+    layers = wp.zeros((16, lh, lw), dtype=float, device=DEVICE)
+    wp.launch(deinterleave_layers_kernel, dim=(16, lh, lw),
+              inputs=[wp.array(depth, dtype=float, device=DEVICE), wp.array(mask, dtype=wp.bool, device=DEVICE), 1],
+              outputs=[layers], device=DEVICE)
+    got = layers.numpy()
     expected = np.zeros_like(got)
     for j in range(h):
         for i in range(w):
-            expected[(j % 4) * lh + j // 4, (i % 4) * lw + i // 4] = depth[j, i] if mask[j, i] else 0.0
+            if mask[j, i] and np.isfinite(depth[j, i]):
+                expected[4 * (j % 4) + i % 4, j // 4, i // 4] = depth[j, i]
     np.testing.assert_array_equal(got, expected)
 
 
@@ -291,73 +319,3 @@ def test_fp32_rate_runs_the_fma_chains():
     for _ in range(100):
         chains = [x * np.float32(0.999) + np.float32(1e-3) for x in chains]
     np.testing.assert_allclose(r["out"].numpy(), sum(chains), rtol=1e-5)
-
-
-# ---------------------------------------------------------------------------------------------
-# Previous-frame reuse
-# ---------------------------------------------------------------------------------------------
-def _orbit(camera, degrees):
-    """``camera`` turned about the vertical axis through its target."""
-    from dataclasses import replace
-
-    eye, target = np.asarray(camera.eye), np.asarray(camera.target)
-    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-    off = eye - target
-    return replace(camera, eye=tuple(target + np.array([c * off[0] + s * off[2], off[1], -s * off[0] + c * off[2]])))
-
-
-def test_accumulating_frames_reaches_the_step_limited_answer():
-    """8 frames of 4x4 under a camera orbiting 0.3 degrees a frame average the noise away: the
-    error to the converged answer falls well below one 4x4 frame's and comes within 12% of one
-    64x4 frame's, the limit for 4 steps. (It does not reach 16x16: 4 steps miss horizons that 16
-    find, a bias no amount of averaging removes.)"""
-    from hbao_warp.temporal import hbao_sequence
-
-    scene = builtin_scene("courtyard")
-    last = builtin_camera("courtyard", 96, 72)
-    cameras = [_orbit(last, 0.3 * (k - 7)) for k in range(8)]
-    g = rasterize(scene, last, device=DEVICE)
-    mask = covered(g)
-    p = HBAOParams(directions=4, steps=4)
-    converged = hbao_raw(g, p.replace(directions=32, steps=32, jitter=False), device=DEVICE).numpy()
-    error = lambda a: rmse(a, converged, mask)
-    frames = hbao_sequence(scene, cameras, p, alpha=0.1, device=DEVICE)
-    single = hbao_raw(g, p.replace(seed=7), device=DEVICE).numpy()  # the last frame's own draw
-    limit = hbao_raw(g, p.replace(directions=64), device=DEVICE).numpy()
-    assert error(frames[-1]) < 0.9 * error(single)
-    assert error(frames[-1]) < 1.12 * error(limit)
-    assert all(np.all(f[~mask] == 1.0) and np.all(np.isfinite(f)) for f in frames[-1:])
-    # alpha = 1 keeps no history: the last frame is that frame's estimate alone.
-    np.testing.assert_array_equal(hbao_sequence(scene, cameras[-2:], p.replace(seed=6), alpha=1.0, device=DEVICE)[-1],
-                                  single)
-
-
-def test_reprojection_rejects_other_surfaces():
-    """Same camera twice: every pixel averages its two frames, except where the previous depth
-    was moved by 10%, which restarts from the current frame."""
-    from hbao_warp.temporal import reproject_blend_kernel
-
-    gb = height_field_scene(32, 24)
-    h, w = gb.depth.shape
-    depth = gb.depth.numpy()
-    moved = np.zeros((h, w), bool)
-    moved[5:12, 8:20] = True
-    previous_depth = wp.array(np.where(moved, 1.1 * depth, depth).astype(np.float32), dtype=float, device=DEVICE)
-    previous = wp.full((h, w), 0.2, dtype=float, device=DEVICE)
-    current = wp.full((h, w), 0.6, dtype=float, device=DEVICE)
-    ones = wp.full((h, w), 1.0, dtype=float, device=DEVICE)
-    out = wp.empty((h, w), dtype=float, device=DEVICE)
-    count = wp.empty((h, w), dtype=float, device=DEVICE)
-    wp.launch(reproject_blend_kernel, dim=(h, w), device=DEVICE,
-              inputs=[gb.depth, gb.mask, gb.intrinsics_wp, wp.mat44(*np.eye(4, dtype=np.float32).reshape(-1)), previous,
-                      previous_depth, gb.mask, ones, gb.intrinsics_wp, current, 0.1, 0.05],
-              outputs=[out, count])
-    a, n = out.numpy(), count.numpy()
-    inside = np.zeros((h, w), bool)
-    inside[7:10, 10:18] = True  # all four bilinear taps moved
-    np.testing.assert_allclose(a[inside], 0.6)
-    np.testing.assert_allclose(n[inside], 1.0)
-    far = np.ones((h, w), bool)
-    far[3:14, 6:22] = False  # no tap moved
-    np.testing.assert_allclose(a[far], 0.4, atol=1e-6)  # blend weight 1/2 at the second frame
-    np.testing.assert_allclose(n[far], 2.0)

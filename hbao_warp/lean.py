@@ -1,0 +1,359 @@
+"""Lean "horizon" kernels: the estimator of :data:`hbao_warp.ao.horizon_kernel` with the per-sample
+arithmetic cut to what it needs, compiled with fast math (``HBAOParams(fast_math=True)``).
+
+Why these exist. The exact kernel rebuilds every sample from scratch: two view rays, two
+tangent-plane depths (each a division and a square root for the grazing test), an unprojection
+(two divisions), a length and a division for the sine, about ten IEEE divisions and three square
+roots per sample. Here a sample costs one approximate division and, only where the horizon
+rises, one reciprocal square root:
+
+* the view ray through a step's position ``q = P_px + o (dx, dy)`` is affine in the offset ``o``,
+  ``ray(q) = ray(P) + o dray``, and so is ``L(q) = n . ray(q)``, the denominator of the tangent
+  plane's depth ``n.p / L``; the texel centre is ``q`` plus a sub-texel offset ``(ex, ey)``, so
+  its ray and ``L`` follow by two more multiply-adds each;
+* the texel's height above the tangent plane moved onto q's ray, ``plane(q) - plane(c)``, is
+  ``n.p (L(c) - L(q)) / (L(q) L(c))``: one division instead of two;
+* the grazing tests compare squares, so no square root;
+* ``sin_s > sin_h`` is tested as ``h_z |h_z| > sin_h |sin_h| r^2`` (``x |x|`` is monotonic), so
+  ``r`` is needed only when the horizon rises, where ``1 / sqrt(r^2)`` gives the sine and the
+  linear falloff; the quadratic falloff uses ``r^2``;
+* every load is unconditional (clamped indices, then a validity flag), so the compiler can issue
+  the loads of a direction's steps ahead of their arithmetic.
+
+The texels read, the step positions and the per-pixel noise are those of the exact kernel, so
+the image agrees with it to float32 rounding of sample values (a sample on the edge of a test
+can fall the other way; tests/test_fast.py bounds the difference). Fast math
+(``module_options={"fast_math": True}``: approximate division, square root, sine and cosine on
+CUDA) applies to these kernels only; :func:`lean_kernels` builds them with or without it, each
+in a module of its own, so the option does not reach any other kernel.
+
+Two layouts. :data:`horizon_lean_kernel` reads the packed depth (the covered depth, 0 where there
+is no surface) with per-pixel noise. :data:`horizon_lean_layered_kernel` reads 16 deinterleaved
+quarter-resolution layers with one noise draw per layer (:mod:`hbao_warp.deinterleave`), so the
+threads of a warp step together through neighbouring texels.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .ao import REL_EPS, TWO_PI, facing_normal, projected_radius, slice_noise
+
+GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
+
+
+
+@wp.func
+def lean_point(
+    zt: float, ex: float, ey: float, o: float, ray_p: wp.vec3, d_ray: wp.vec3, l_p: float, l_d: float,
+    grad: wp.vec2, n_p: float, inv_f: wp.vec2,
+) -> wp.vec3:
+    """The height-field point of :func:`hbao_warp.ao.surface_at` for a texel of depth ``zt`` whose
+    centre lies ``(ex, ey)`` pixels from the step position ``q = P_px + o (dx, dy)``.
+
+    ``ray_p``, ``l_p``: P's view ray and ``n . ray_p``; ``d_ray``, ``l_d``: their change per
+    pixel of offset along the direction; ``grad = (n_x / fx, -n_y / fy)``, the change of
+    ``n . ray`` per pixel in x and y; ``n_p = n . p``.
+    """
+    ray_q = ray_p + o * d_ray
+    ray_c = wp.vec3(ray_q[0] + ex * inv_f[0], ray_q[1] - ey * inv_f[1], -1.0)
+    l_q = l_p + o * l_d
+    l_c = l_q + grad[0] * ex + grad[1] * ey
+    if n_p < 0.0 and l_q < 0.0 and l_c < 0.0:
+        if l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q) and l_c * l_c > GRAZING_SQ * wp.dot(ray_c, ray_c):
+            zq = zt + n_p * (l_c - l_q) / (l_q * l_c)
+            if zq > 0.0:
+                return zq * ray_q
+    return zt * ray_c
+
+
+@wp.func
+def lean_start(
+    px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, n_p: float, l_p: float, l_d: float,
+    ray_p: wp.vec3, d_ray: wp.vec3, cos_bias: float, sin_bias: float,
+) -> float:
+    """``sin(min(asin(sin t) + bias, pi/2))`` for the tangent elevation ``t`` in direction (dx, dy):
+    the tangent plane's point one pixel along the direction (or the orthographic tangent where the
+    plane is grazing there), then ``sin(t + b) = sin t cos b + cos t sin b``."""
+    ray = ray_p + d_ray
+    l = l_p + l_d
+    t = wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
+    if n_p < 0.0 and l < 0.0 and l * l > GRAZING_SQ * wp.dot(ray, ray):
+        t = (n_p / l) * ray - p
+    length_sq = wp.dot(t, t)
+    sin_t = float(0.0)
+    if length_sq > 0.0:
+        sin_t = wp.clamp(t[2] / wp.sqrt(length_sq), -1.0, 1.0)
+    if sin_t >= cos_bias:
+        return 1.0
+    return sin_t * cos_bias + wp.sqrt(wp.max(1.0 - sin_t * sin_t, 0.0)) * sin_bias
+
+
+@wp.func
+def lean_accumulate(
+    zt: float, ex: float, ey: float, o: float, ray_p: wp.vec3, d_ray: wp.vec3, l_p: float, l_d: float, grad: wp.vec2,
+    n_p: float, inv_f: wp.vec2, p: wp.vec3, radius_sq: float, inv_radius: float, near_sq: float, attenuation: int,
+    state: wp.vec3,
+) -> wp.vec3:
+    """One step of the horizon march. ``state = (occlusion, sin_h, sin_h |sin_h|)``; ``zt`` 0 means
+    no sample (outside, background, own texel)."""
+    if not (zt > 0.0):  # also refuses NaN
+        return state
+    h = lean_point(zt, ex, ey, o, ray_p, d_ray, l_p, l_d, grad, n_p, inv_f) - p
+    r_sq = wp.dot(h, h)
+    if r_sq >= radius_sq or r_sq <= near_sq:
+        return state
+    hz = h[2]
+    if hz * wp.abs(hz) <= state[2] * r_sq:
+        return state
+    inv_r = 1.0 / wp.sqrt(r_sq)
+    sin_s = hz * inv_r
+    weight = float(1.0)
+    if attenuation == 2:
+        weight = 1.0 - r_sq * inv_radius * inv_radius
+    elif attenuation == 1:
+        weight = 1.0 - r_sq * inv_r * inv_radius
+    return wp.vec3(state[0] + weight * (sin_s - state[1]), sin_s, sin_s * wp.abs(sin_s))
+
+
+_KERNELS: dict[tuple, tuple] = {}
+
+
+def lean_kernels(fast_math: bool = True, max_registers: int | None = None) -> tuple[wp.Kernel, wp.Kernel]:
+    """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
+
+    interleaved, launched over (H, W): ``(packed, normal, intr, radius, max_radius_px, directions,
+    steps, bias, attenuation, contrast, seed, jitter, out)``.
+    layered, launched 1-D over the layer texels (:func:`layered_launch_dim`):
+    ``(layers, normal, intr, width, height, radius, max_radius_px, directions, steps, bias,
+    attenuation, contrast, seed, jitter, out)`` with ``layers`` (16, Hq, Wq).
+
+    ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
+    spills); None leaves the choice to the compiler. benchmarks/kernel_profile.py measures it.
+    """
+    key = (bool(fast_math), None if max_registers is None else int(max_registers))
+    if key not in _KERNELS:
+        _KERNELS[key] = _build(*key)
+    return _KERNELS[key]
+
+
+def layered_launch_dim(layers) -> int:
+    """The 1-D launch of the layered kernel: one thread per layer texel (16 Hq Wq)."""
+    return int(layers.shape[0] * layers.shape[1] * layers.shape[2])
+
+
+def _build(fast_math: bool, max_registers: int | None):
+    options = {"fast_math": fast_math, "enable_backward": False}
+    extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
+
+    @wp.kernel(module_options=options, module="unique", **extra)
+    def horizon_lean(
+        packed: wp.array2d(dtype=float),
+        normal: wp.array2d(dtype=wp.vec3),
+        intr: wp.vec4,
+        radius: float,
+        max_radius_px: float,
+        directions: int,
+        steps: int,
+        bias: float,
+        attenuation: int,
+        contrast: float,
+        seed: int,
+        jitter: int,
+        out: wp.array2d(dtype=float),
+    ):
+        j, i = wp.tid()
+        z = packed[j, i]
+        if not (z > 0.0 and wp.isfinite(z)):  # a G-buffer written after it was made may hold anything
+            out[j, i] = 1.0
+            return
+        width = packed.shape[1]
+        height = packed.shape[0]
+        inv_f = wp.vec2(1.0 / intr[0], 1.0 / intr[1])
+        px = float(i) + 0.5
+        py = float(j) + 0.5
+        ray_p = wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
+        p = z * ray_p
+        n = facing_normal(normal[j, i], p)
+        radius_px = projected_radius(radius, z, intr, max_radius_px)
+        if radius_px < 1.0:
+            out[j, i] = 1.0
+            return
+        step_px = radius_px / float(steps + 1)
+        noise = slice_noise(seed, i, j, width, directions, jitter)
+        rotation = noise[0]
+        first = noise[1]
+
+        n_p = wp.dot(n, p)
+        l_p = wp.dot(n, ray_p)
+        grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
+        radius_sq = radius * radius
+        inv_radius = 1.0 / radius
+        near_sq = (REL_EPS * z) * (REL_EPS * z)
+        cos_bias = wp.cos(bias)
+        sin_bias = wp.sin(bias)
+        w = float(width)
+        hgt = float(height)
+
+        total = float(0.0)
+        for k in range(directions):
+            theta = rotation + float(k) * TWO_PI / float(directions)
+            dx = wp.cos(theta)
+            dy = wp.sin(theta)
+            d_ray = wp.vec3(dx * inv_f[0], -dy * inv_f[1], 0.0)
+            l_d = grad[0] * dx + grad[1] * dy
+            sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
+            state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
+            for s in range(steps):
+                o = (float(s) + first) * step_px
+                qx = px + o * dx
+                qy = py + o * dy
+                inside = qx >= 0.0 and qy >= 0.0 and qx < w and qy < hgt
+                ti = wp.clamp(int(qx), 0, width - 1)
+                tj = wp.clamp(int(qy), 0, height - 1)
+                zt = packed[tj, ti]  # unconditional: the loads do not wait on the tests
+                if not inside or (ti == i and tj == j):
+                    zt = 0.0
+                state = lean_accumulate(zt, float(ti) + 0.5 - qx, float(tj) + 0.5 - qy, o, ray_p, d_ray, l_p, l_d, grad,
+                                        n_p, inv_f, p, radius_sq, inv_radius, near_sq, attenuation, state)
+            total += state[0]
+
+        occlusion = total / (float(directions) * (1.0 - sin_bias))
+        out[j, i] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
+
+    @wp.kernel(module_options=options, module="unique", **extra)
+    def horizon_lean_layered(
+        layers: wp.array3d(dtype=float),
+        normal: wp.array2d(dtype=wp.vec3),
+        intr: wp.vec4,
+        width: int,
+        height: int,
+        radius: float,
+        max_radius_px: float,
+        directions: int,
+        steps: int,
+        bias: float,
+        attenuation: int,
+        contrast: float,
+        seed: int,
+        jitter: int,
+        out: wp.array2d(dtype=float),
+    ):
+        # One thread per layer texel, in layer-major order, so a warp is 32 neighbours of one layer
+        # row; the index arithmetic is 32-bit.
+        t = wp.tid()
+        layer_w = layers.shape[2]
+        layer_h = layers.shape[1]
+        x = t % layer_w
+        row = t / layer_w
+        y = row % layer_h
+        l = row / layer_h
+        a = l % 4
+        b = l / 4
+        i = 4 * x + a
+        j = 4 * y + b
+        if i >= width or j >= height:
+            return
+        z = layers[l, y, x]
+        if not (z > 0.0 and wp.isfinite(z)):
+            out[j, i] = 1.0
+            return
+        inv_f = wp.vec2(1.0 / intr[0], 1.0 / intr[1])
+        px = float(i) + 0.5
+        py = float(j) + 0.5
+        ray_p = wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
+        p = z * ray_p
+        n = facing_normal(normal[j, i], p)
+        radius_px = projected_radius(radius, z, intr, max_radius_px)
+        if radius_px < 1.0:
+            out[j, i] = 1.0
+            return
+        step_px = radius_px / float(steps + 1)
+        noise = layer_noise(seed, l, directions, jitter)
+        rotation = noise[0]
+        first = noise[1]
+
+        n_p = wp.dot(n, p)
+        l_p = wp.dot(n, ray_p)
+        grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
+        radius_sq = radius * radius
+        inv_radius = 1.0 / radius
+        near_sq = (REL_EPS * z) * (REL_EPS * z)
+        cos_bias = wp.cos(bias)
+        sin_bias = wp.sin(bias)
+        # Steps move in layer coordinates: the nearest layer texel to full-resolution position q is
+        # floor(q / 4 + shift) with shift = 3/8 - a/4, and its centre lies 4 (t - (q / 4 + shift)) + 2
+        # pixels from q. A step is on the image and on the layer where q / 4 + shift lies in [lo, hi).
+        shift_x = 0.375 - 0.25 * float(a)
+        shift_y = 0.375 - 0.25 * float(b)
+        lo_x = wp.max(0.0, shift_x)
+        lo_y = wp.max(0.0, shift_y)
+        hi_x = wp.min(float(layer_w), 0.25 * float(width) + shift_x)
+        hi_y = wp.min(float(layer_h), 0.25 * float(height) + shift_y)
+        lx0 = 0.25 * px + shift_x
+        ly0 = 0.25 * py + shift_y
+
+        total = float(0.0)
+        for k in range(directions):
+            theta = rotation + float(k) * TWO_PI / float(directions)
+            dx = wp.cos(theta)
+            dy = wp.sin(theta)
+            d_ray = wp.vec3(dx * inv_f[0], -dy * inv_f[1], 0.0)
+            l_d = grad[0] * dx + grad[1] * dy
+            sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
+            state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
+            ldx = 0.25 * dx
+            ldy = 0.25 * dy
+            for s in range(steps):
+                o = (float(s) + first) * step_px
+                lx = lx0 + o * ldx
+                ly = ly0 + o * ldy
+                inside = lx >= lo_x and ly >= lo_y and lx < hi_x and ly < hi_y
+                tx = wp.clamp(int(lx), 0, layer_w - 1)
+                ty = wp.clamp(int(ly), 0, layer_h - 1)
+                zt = layers[l, ty, tx]
+                if not inside or (tx == x and ty == y):
+                    zt = 0.0
+                ex = 4.0 * (float(tx) - lx) + 2.0
+                ey = 4.0 * (float(ty) - ly) + 2.0
+                state = lean_accumulate(zt, ex, ey, o, ray_p, d_ray, l_p, l_d, grad, n_p, inv_f, p, radius_sq, inv_radius,
+                                        near_sq, attenuation, state)
+            total += state[0]
+
+        occlusion = total / (float(directions) * (1.0 - sin_bias))
+        out[j, i] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
+
+    return horizon_lean, horizon_lean_layered
+
+
+# ---------------------------------------------------------------------------------------------
+# Deinterleaving: 16 layers
+# ---------------------------------------------------------------------------------------------
+@wp.func
+def layer_noise(seed: int, layer: int, directions: int, jitter: int) -> wp.vec2:
+    """(rotation in radians, first-step fraction) of one of the 16 layers, stratified over them:
+    rotation ``(l + u) / 16`` of ``2 pi / Nd``, fraction ``((5 l + 3) mod 16 + u') / 16`` (so
+    rotation and fraction are not paired alike), ``u, u'`` from ``wp.rand_init(seed, l)``."""
+    if jitter == 0:
+        return wp.vec2(0.0, 1.0)
+    state = wp.rand_init(seed, layer)
+    rotation = (float(layer) + wp.randf(state)) / 16.0 * TWO_PI / float(directions)
+    first = (float((5 * layer + 3) % 16) + wp.randf(state)) / 16.0
+    return wp.vec2(rotation, first)
+
+
+@wp.kernel(enable_backward=False)
+def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), use_mask: int,
+                               layers: wp.array3d(dtype=float)):
+    """Layer ``l = 4 b + a`` texel (x, y) = pixel (4x + a, 4y + b): its covered depth, 0 where
+    there is none (past the image included). ``use_mask`` 0 reads ``depth`` alone (already packed)."""
+    l, y, x = wp.tid()
+    i = 4 * x + l % 4
+    j = 4 * y + l // 4
+    z = float(0.0)
+    if i < depth.shape[1] and j < depth.shape[0]:
+        if use_mask == 0 or mask[j, i]:
+            z = depth[j, i]
+            if not (wp.isfinite(z) and z > 0.0):
+                z = 0.0
+    layers[l, y, x] = z
