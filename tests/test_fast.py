@@ -87,16 +87,18 @@ def test_packed_gbuffers_skip_the_pack_pass_for_the_same_image(courtyard):
                                       device=DEVICE)
     assert ext.depth_is_packed and ext.invalid_pixels == 0
     unpacked = replace(courtyard, depth_is_packed=False)
+    first = {}
     for changes in ({"fast_math": True}, {"deinterleaved": True}, {"deinterleaved": True, "fast_math": True}):
         p = HBAOParams(**SMALL, **changes)
         images = [AOPlan(g, p, device=DEVICE).run().numpy() for g in (courtyard, unpacked, ext)]
         assert images[0].min() < 0.9
         np.testing.assert_array_equal(images[1], images[0])
         np.testing.assert_allclose(images[2], images[0], atol=1e-4)  # from_arrays renormalises the normals
+        first.setdefault("fast", images[0])
     # Without the promise, whatever the off-mask depth holds (NaN here) is never read.
     nan_depth = wp.array(np.where(mask, depth, np.nan).astype(np.float32), dtype=float, device=DEVICE)
     raw = AOPlan(replace(unpacked, depth=nan_depth), HBAOParams(**SMALL, fast_math=True), device=DEVICE).run().numpy()
-    np.testing.assert_array_equal(raw, images[0])
+    np.testing.assert_array_equal(raw, first["fast"])
 
 
 @wp.kernel
