@@ -43,18 +43,21 @@ def main():
     dragon = load_scene(args.data_dir / "stanford" / "dragon_vrip.ply.gz")
     dragon_camera = Camera.frame(dragon, args.width, args.height)
     rows = []
+    # (tiled pass, tiles per side, capacity): off, the default, and larger tile counts.
+    settings = [(False, 32, 2048), (True, 32, 2048), (True, 64, 512), (True, 128, 256), (True, 128, 2048)]
     for name, scene, camera in [("floor, 2 triangles", floor, floor_camera), ("dragon, 871k triangles", dragon, dragon_camera)]:
-        for tiled in (False, True):
-            r = Rasterizer(scene, camera, device=dev, big_triangles=tiled)
+        for tiled, tiles, capacity in settings:
+            r = Rasterizer(scene, camera, device=dev, big_triangles=tiled, big_tiles=tiles, big_capacity=capacity)
             g = r.run()
             covered = int(g.mask.numpy().sum())
             t_cover = time_gpu(r.cover, dev, args.warmup, reps)["median_ms"]
             t_all = time_gpu(r.run, dev, args.warmup, reps)["median_ms"]
-            rows.append({"scene": name, "tiled_pass": tiled, "cover_ms": t_cover, "raster_ms": t_all,
+            rows.append({"scene": name, "tiled_pass": tiled, "tiles": tiles if tiled else None,
+                         "capacity": capacity if tiled else None, "cover_ms": t_cover, "raster_ms": t_all,
                          "covered_px": covered, "big_triangles": int(r.big_count.numpy()[0])})
     print(f"device: {describe_device(dev)}; {args.width}x{args.height}; {reps} runs per median")
     print_table("large triangles against a fine mesh", rows,
-                ["scene", "tiled_pass", "cover_ms", "raster_ms", "covered_px", "big_triangles"])
+                ["scene", "tiled_pass", "tiles", "capacity", "cover_ms", "raster_ms", "covered_px", "big_triangles"])
     write_json(args.json, {"device": describe_device(dev), "rows": rows})
 
 

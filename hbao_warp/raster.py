@@ -539,9 +539,19 @@ class Rasterizer:
 
     ``run()`` launches the three passes (to view space, raster, resolve) with no allocation, so it
     can be timed, repeated for benchmarks, or captured in a CUDA graph.
+
+    ``big_triangles`` (default: on CUDA) bins triangles larger than BIG_TRIANGLE_PIXELS of screen
+    box to a pass where ``big_tiles`` x ``big_tiles`` threads (in [1, 256]) share each one, up to
+    ``big_capacity`` (in [1, 65536]) per frame; benchmarks/raster_large_triangles.py measures the
+    trade (more tiles: less work per thread on a frame-filling triangle, more idle threads).
     """
 
-    def __init__(self, scene, camera: Camera, device=None, smooth_normals: bool = False, big_triangles=None):
+    def __init__(self, scene, camera: Camera, device=None, smooth_normals: bool = False, big_triangles=None,
+                 big_tiles: int = BIG_TILES, big_capacity: int = BIG_CAPACITY):
+        for name, value, hi in (("big_tiles", big_tiles, 256), ("big_capacity", big_capacity, 65536)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= hi:
+                raise ValueError(f"{name} must be an integer in [1, {hi}], got {value!r}")
+        self.big_tiles = int(big_tiles)
         self.device = resolve_device(device)
         self.scene = scene
         self.camera = camera
@@ -560,7 +570,7 @@ class Rasterizer:
         # Large triangles are binned to a tiled pass on CUDA only: CPU launches are serial anyway.
         if big_triangles is None:
             big_triangles = d.is_cuda
-        self.big_capacity = min(BIG_CAPACITY, scene.num_triangles) if big_triangles else 0
+        self.big_capacity = min(int(big_capacity), scene.num_triangles) if big_triangles else 0
         self.big_list = wp.zeros(max(self.big_capacity, 1), dtype=wp.int32, device=d)
         self.big_count = wp.zeros(1, dtype=wp.int32, device=d)
         self.gbuffer = GBuffer(
@@ -598,8 +608,8 @@ class Rasterizer:
         )
         if self.big_capacity > 0:
             wp.launch(
-                _raster_big_kernel, dim=(self.big_capacity, BIG_TILES * BIG_TILES), device=self.device,
-                inputs=[self.view_vertices, self.faces, self.big_list, self.big_count, BIG_TILES, cam.intrinsics_wp,
+                _raster_big_kernel, dim=(self.big_capacity, self.big_tiles * self.big_tiles), device=self.device,
+                inputs=[self.view_vertices, self.faces, self.big_list, self.big_count, self.big_tiles, cam.intrinsics_wp,
                         cam.width, cam.height, cam.near, cam.far, log_near, inv_log_range, self.keys],
             )
 

@@ -1,0 +1,222 @@
+"""Previous-frame reuse against its target: over 8 frames of a moving camera, does temporal 4x4
+("horizon", 4 directions x 4 steps) reach the single-frame error of 16x16?
+
+    python benchmarks/temporal.py DATA_DIR [--device cuda:0] [--json F] [--size 800x600] [--frames 8] [--rays 512]
+    python benchmarks/temporal.py DATA_DIR --device cpu --size 160x120 --rays 128      # a few minutes on a CPU
+    python benchmarks/temporal.py DATA_DIR --scene courtyard --size 160x120 --rays 128  # a builtin scene
+
+The full Stanford Dragon (``--mesh``, or a builtin ``--scene``) seen by a camera that orbits
+``--degrees`` a frame about the vertical axis through its target and dollies in by ``--dolly``
+(relative) a frame, ending at the seed's view of the Dragon (the view of dragon.toml for the
+Dragon, the builtin camera for a builtin scene). Radius a quarter of the scene's width, the
+default estimator settings otherwise. For the last frame, and averaged over the last four, every
+configuration is scored over the covered pixels against
+
+* ``ref``: the ray-traced reference of that frame (same radius, falloff and uniform weighting;
+  ``--rays`` stratified rays per pixel, its standard error reported), the product's ground truth;
+* ``conv``: the converged screen-space answer of that frame (32 x 32, no jitter, no blur), what
+  more samples of this estimator tend to;
+
+each raw and blurred (the default cross-bilateral blur, radius 4, sharpness 40). Configurations:
+temporal 4x4 with stratified (frame-shifted) noise, the default; temporal 4x4 with an independent
+seed per frame; temporal 2x8 (the same 16 samples per pixel and frame as 4x4); and single frames
+of 4x4, 8x8 and 16x16 (seed = frame index, the draw of the independent-noise frame). Two rows
+bound what any estimate can score: ``converged 32x32`` (the screen-space answer against the
+reference) and ``reference, blurred`` (the blur applied to the reference itself: what the blur
+alone costs at this resolution). Times: the AO pass and the reprojection of one frame (median of
+``--repeats`` after ``--warmup``, CUDA events on a GPU, wall clock on the CPU), and on CUDA the
+temporal step replayed from a CUDA graph. Prints the target check and the table last.
+"""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
+
+import warp as wp  # noqa: E402
+
+from hbao_warp import Camera, HBAOParams  # noqa: E402
+from hbao_warp._device import time_gpu  # noqa: E402
+from hbao_warp.ao import hbao_raw  # noqa: E402
+from hbao_warp.blur import bilateral_blur  # noqa: E402
+from hbao_warp.fast import AOPlan  # noqa: E402
+from hbao_warp.raster import Rasterizer  # noqa: E402
+from hbao_warp.reference import reference_ao  # noqa: E402
+from hbao_warp.scene import builtin_camera, builtin_scene, camera_looking_at, load_scene  # noqa: E402
+from hbao_warp.temporal import TemporalAO  # noqa: E402
+
+TEMPORAL = [  # name, directions, steps, noise
+    ("temporal 4x4", 4, 4, "stratified"),
+    ("temporal 4x4 independent", 4, 4, "independent"),
+    ("temporal 2x8", 2, 8, "stratified"),
+]
+SINGLE = [("single 4x4", 4, 4), ("single 8x8", 8, 8), ("single 16x16", 16, 16)]
+CONVERGED = (32, 32)
+SCORED_FRAMES = 4  # the mean is over the last four frames (5..8 of 8)
+
+
+def parse_size(text):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"--size must be WIDTHxHEIGHT, e.g. 160x120, got {text!r}")
+    if w < 8 or h < 8:
+        raise SystemExit(f"--size must be at least 8x8, got {text!r}")
+    return w, h
+
+
+def camera_path(scene, last: Camera, frames: int, degrees: float, dolly: float) -> list[Camera]:
+    """``frames`` cameras ending at ``last``: frame k is turned ``degrees * (k - frames + 1)`` about
+    the vertical axis through the target and pulled back by ``1 + dolly * (frames - 1 - k)``, so the
+    camera orbits and moves in; near and far bracket the scene from every eye."""
+    target = np.asarray(last.target, dtype=np.float64)
+    offset = np.asarray(last.eye, dtype=np.float64) - target
+    cameras = []
+    for k in range(frames):
+        a = math.radians(degrees * (k - frames + 1))
+        c, s = math.cos(a), math.sin(a)
+        turned = np.array([c * offset[0] + s * offset[2], offset[1], -s * offset[0] + c * offset[2]])
+        eye = target + turned * (1.0 + dolly * (frames - 1 - k))
+        cameras.append(camera_looking_at(scene, tuple(eye), tuple(target), last.width, last.height, last.fov_y, last.up))
+    return cameras
+
+
+def rmse(a, b, mask):
+    return float(np.sqrt(np.mean((np.asarray(a, np.float64)[mask] - np.asarray(b, np.float64)[mask]) ** 2)))
+
+
+def main():
+    p = base_parser(__doc__)
+    p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="mesh under DATA_DIR (or an absolute path)")
+    p.add_argument("--scene", default=None, help="a builtin scene instead of --mesh (e.g. courtyard)")
+    p.add_argument("--size", default="800x600", help="WIDTHxHEIGHT (default 800x600)")
+    p.add_argument("--frames", type=int, default=8, help="frames of the camera path, >= 1 (default 8)")
+    p.add_argument("--rays", type=int, default=512, help="reference rays per pixel (default 512)")
+    p.add_argument("--degrees", type=float, default=2.0, help="orbit per frame in degrees (default 2)")
+    p.add_argument("--dolly", type=float, default=0.015, help="relative dolly per frame (default 0.015)")
+    p.add_argument("--alpha", type=float, default=0.1, help="moving average weight of the current frame")
+    args = p.parse_args()
+    width, height = parse_size(args.size)
+    if args.frames < 1 or args.rays < 1:
+        raise SystemExit("--frames and --rays must be >= 1")
+    dev = pick_device(args.device)
+    reps = args.repeats if dev.is_cuda else 3
+    warm = args.warmup if dev.is_cuda else 1
+
+    if args.scene is not None:
+        scene = builtin_scene(args.scene)
+        last = builtin_camera(args.scene, width, height)
+        scene_name = args.scene
+    else:
+        mesh = Path(args.mesh)
+        scene = load_scene(mesh if mesh.is_absolute() else args.data_dir / mesh)
+        last = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))  # the view of dragon.toml
+        scene_name = mesh.name
+    cameras = camera_path(scene, last, args.frames, args.degrees, args.dolly)
+    base = HBAOParams()
+    radius = base.resolve_radius(scene.width)
+    temporal = {name: TemporalAO(width, height, base.replace(directions=d, steps=s), radius=radius, alpha=args.alpha,
+                                 noise=noise, device=dev)
+                for name, d, s, noise in TEMPORAL}
+
+    def blurred(a, g):
+        arr = a if isinstance(a, wp.array) else wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=float, device=dev)
+        return bilateral_blur(arr, g, base.blur_radius, base.blur_sharpness, device=dev).numpy()
+
+    scores = {}  # name -> metric -> list over scored frames
+    ref_stderr, restarted = [], {}
+    first_scored = max(0, args.frames - SCORED_FRAMES)
+    for k, camera in enumerate(cameras):
+        g = Rasterizer(scene, camera, device=dev).run()
+        images = {name: t.step(g, camera).numpy().copy() for name, t in temporal.items()}
+        if k < first_scored:
+            continue
+        mask = g.mask.numpy().astype(bool)
+        ref = reference_ao(scene, camera, radius, samples=args.rays, gbuffer=g, device=dev, sampler="stratified")
+        ref_stderr.append(float(np.sqrt(np.mean(ref.stderr[mask] ** 2))))
+        conv = hbao_raw(g, base.replace(directions=CONVERGED[0], steps=CONVERGED[1], jitter=False), radius=radius,
+                        device=dev).numpy()
+        for name, t in temporal.items():
+            restarted[name] = float(np.mean(t.count.numpy()[mask] < 1.5))  # pixels whose history restarted
+        for name, d, s in SINGLE:
+            images[name] = hbao_raw(g, base.replace(directions=d, steps=s, seed=(base.seed + k) % 2**31), radius=radius,
+                                    device=dev).numpy()
+        images[f"converged {CONVERGED[0]}x{CONVERGED[1]}"] = conv
+        images["reference, blurred"] = ref.visibility
+        for name, a in images.items():
+            b = blurred(a, g)
+            metrics = {"ref_raw": rmse(a, ref.visibility, mask), "ref_blur": rmse(b, ref.visibility, mask),
+                       "conv_raw": rmse(a, conv, mask), "conv_blur": rmse(b, conv, mask),
+                       "bias_ref": float(np.mean((a - ref.visibility)[mask]))}
+            if name == "reference, blurred":
+                metrics = {"ref_blur": metrics["ref_blur"]}  # the row scores the blur alone
+            for metric, value in metrics.items():
+                scores.setdefault(name, {}).setdefault(metric, []).append(value)
+        covered = int(mask.sum())
+
+    # Times on the last frame's G-buffer: the AO pass, and for the temporal rows the reprojection.
+    times = {}
+    for name, t in temporal.items():
+        t_ao = time_gpu(lambda: t.estimate(g), dev, warm, reps)["median_ms"]
+        t_reproject = time_gpu(lambda: t.blend(g, camera, t.current), dev, warm, reps)["median_ms"]
+        t_step = time_gpu(lambda: t.step(g, camera), dev, warm, reps)["median_ms"]
+        times[name] = {"ms_ao": t_ao, "ms_reproject": t_reproject, "ms_frame": t_step}
+        if dev.is_cuda:
+            t.step(g, camera)
+            with wp.ScopedCapture(device=dev) as capture:
+                t.step(g, camera)
+            graph = capture.graph
+            times[name]["ms_graph"] = time_gpu(lambda: wp.capture_launch(graph), dev, warm, reps)["median_ms"]
+    for name, d, s in SINGLE:
+        plan = AOPlan(g, base.replace(directions=d, steps=s), radius=radius, device=dev)
+        t_ao = time_gpu(plan.run, dev, warm, reps)["median_ms"]
+        times[name] = {"ms_ao": t_ao, "ms_frame": t_ao}
+
+    rows = []
+    for name, s in scores.items():
+        row = {"config": name, **times.get(name, {})}
+        for metric, values in s.items():
+            row[f"last_{metric}"] = values[-1]
+            row[f"mean_{metric}"] = float(np.mean(values))
+        if name in restarted:
+            row["restarted"] = restarted[name]
+        rows.append(row)
+    by = {r["config"]: r for r in rows}
+
+    checks = []
+    for temporal_name in ("temporal 4x4", "temporal 2x8"):
+        for metric in ("last_ref_raw", "last_ref_blur", "mean_ref_raw", "mean_ref_blur", "last_conv_raw",
+                       "last_conv_blur"):
+            a, b = by[temporal_name][metric], by["single 16x16"][metric]
+            checks.append({"temporal": temporal_name, "metric": metric, "temporal_rmse": a, "single_16x16_rmse": b,
+                           "reached": "yes" if a <= b else "no"})
+
+    scored = f"frames {first_scored + 1}..{args.frames}"
+    print(f"\ndevice: {describe_device(dev)}")
+    print(f"{scene_name}: {scene.num_triangles} triangles, {width}x{height}, {covered} covered pixels in the last "
+          f"frame, radius {radius:.4g} (a quarter of the width); {args.frames} frames, orbit {args.degrees} deg and "
+          f"dolly {args.dolly} a frame, alpha {args.alpha}")
+    print(f"reference: {args.rays} stratified rays/pixel, RMS standard error {ref_stderr[-1]:.4f} (last frame), "
+          f"{np.mean(ref_stderr):.4f} (mean over {scored})")
+    print(f"last_* = the last frame, mean_* = mean over {scored}; ref = against the ray-traced reference, conv = against "
+          f"the converged {CONVERGED[0]}x{CONVERGED[1]} screen-space answer; raw / blur = before / after the default "
+          f"blur; bias_ref = mean(estimate - reference), raw; restarted = share of covered pixels whose history "
+          f"restarted in the last frame (disoccluded); ms_* median of {reps} runs")
+    write_json(args.json, {"device": describe_device(dev), "scene": scene_name, "size": [width, height],
+                           "frames": args.frames, "degrees": args.degrees, "dolly": args.dolly, "alpha": args.alpha,
+                           "rays": args.rays, "ref_stderr": ref_stderr, "radius": radius, "rows": rows,
+                           "target": checks})
+    print_table("target: temporal (8 frames) <= single-frame 16x16", checks,
+                ["temporal", "metric", "temporal_rmse", "single_16x16_rmse", "reached"])
+    print_table(f"temporal reuse against single frames ({describe_device(dev)})", rows,
+                ["config", "ms_ao", "ms_reproject", "ms_frame", "ms_graph", "last_ref_raw", "last_ref_blur",
+                 "mean_ref_raw", "mean_ref_blur", "last_conv_raw", "last_conv_blur", "mean_conv_raw", "mean_conv_blur",
+                 "last_bias_ref", "restarted"])
+
+
+if __name__ == "__main__":
+    main()
