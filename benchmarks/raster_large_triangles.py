@@ -50,8 +50,10 @@ def main():
             r = Rasterizer(scene, camera, device=dev, big_triangles=tiled, big_tiles=tiles, big_capacity=capacity)
             g = r.run()
             covered = int(g.mask.numpy().sum())
-            t_cover = time_gpu(r.cover, dev, args.warmup, reps)["median_ms"]
-            t_all = time_gpu(r.run, dev, args.warmup, reps)["median_ms"]
+            # Untiled, the floor costs seconds a frame: one warm-up and one timed run suffice there.
+            warmup, n = (args.warmup, reps) if tiled else (min(args.warmup, 1), 1)
+            t_cover = time_gpu(r.cover, dev, warmup, n)["median_ms"]
+            t_all = time_gpu(r.run, dev, warmup, n)["median_ms"]
             rows.append({"scene": name, "tiled_pass": tiled, "tiles": tiles if tiled else None,
                          "capacity": capacity if tiled else None, "cover_ms": t_cover, "raster_ms": t_all,
                          "covered_px": covered, "big_triangles": int(r.big_count.numpy()[0])})
