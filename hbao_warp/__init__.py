@@ -12,7 +12,7 @@ from .baselines import ESTIMATORS, bent_normals, estimate, gtao, reference_setti
 from .blur import bilateral_blur
 from .deinterleave import hbao_deinterleaved
 from .fast import AOPlan, fp32_rate, specialised_kernel
-from .temporal import hbao_sequence
+from .temporal import TemporalAO, hbao_sequence
 from .upsample import hbao_half
 from .camera import Camera
 from .composite import composite, to_numpy_rgb

@@ -118,14 +118,15 @@ class HBAOParams:
         slices follow each pixel's normal, so a layer's samples are not coherent anyway.
     specialised:
         ``True`` uses kernels compiled for this ``directions``, ``steps`` and ``normal_rays``
-        (:func:`hbao_warp.fast.specialised_kernel`). Same image; faster launches for a fixed
-        configuration, but each new configuration costs a compile (seconds), so the default is
-        ``False`` for sweeps and tests.
+        (:func:`hbao_warp.fast.specialised_kernel`, the step loop unrolled). Same image, but
+        measured slower than the generic kernel on an H100 (1.2x to 3x, register pressure), and
+        each new configuration costs a compile; kept for that comparison, default ``False``.
     fast_math:
-        ``True`` (``"horizon"`` only) uses a specialised kernel whose per-sample arithmetic is
-        restructured (reciprocal focal lengths, squared distances, approximate divisions on
-        CUDA): the same texels read at the same steps, values equal to float32 rounding but not
-        bit for bit. Also applies to ``deinterleaved`` and half-resolution passes.
+        ``True`` (``"horizon"`` only) uses the lean kernel of :mod:`hbao_warp.lean`: per-sample
+        arithmetic cut to one division (affine view rays along a slice, squared tests), compiled
+        with fast math on CUDA. The same texels at the same steps; values equal to float32
+        rounding, not bit for bit. About 2x faster than the exact kernel on an H100. Also applies
+        to ``deinterleaved`` and half-resolution passes (their down/upsample included).
     """
 
     directions: int = 8

@@ -170,8 +170,8 @@ EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 # BIG_TILES x BIG_TILES threads share each one; up to BIG_CAPACITY of them per frame (the rest
 # stay in the per-triangle pass, which is slower for them but still correct).
 BIG_TRIANGLE_PIXELS = 2048
-BIG_TILES = 32
-BIG_CAPACITY = 2048
+BIG_TILES = 128  # measured at 4K: a frame-filling floor 0.67 ms (32 tiles: 5.7 ms), the Dragon 0.62 ms
+BIG_CAPACITY = 256
 # Smallest normal float32: external depths and normal lengths below it are invalid input.
 FLT_MIN = wp.constant(1.17549435e-38)
 
