@@ -706,11 +706,11 @@ class FullResAO:
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))
         self.out = wp.empty(self.shape, dtype=float, device=self.device) if out is None else out
-        # Both read the packed depth: the lean fast-math kernel (fast_math) and the unrolled one.
+        # The lean fast-math kernel (fast_math) and the unrolled one read the packed depth.
         self.lean = bool(params.fast_math)
-        self.specialised = bool(params.specialised or params.fast_math)
+        self.reads_packed = bool(params.specialised or params.fast_math)
         self.packed = None
-        if self.specialised:
+        if self.reads_packed:
             self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
         head, tail = _estimator_args(params)
         if self.lean:
@@ -719,16 +719,16 @@ class FullResAO:
             self.kernel = lean_kernels(fast_math=True)[0]
             self.inputs = [self.packed, normal, self.intr, self.radius, self.max_radius_px, *head, *tail]
         else:
-            if self.specialised:
+            if self.reads_packed:  # specialised
                 normal_rays = params.normal_rays if params.formulation == "split" else 0
                 self.kernel = specialised_kernel(params.formulation, params.directions, params.steps, normal_rays)
             else:
                 self.kernel = horizon_kernel if params.formulation == "horizon" else split_kernel
             if params.formulation == "split":
                 head = head + [params.normal_rays]
-            depth_in = self.packed if self.specialised else depth
+            depth_in = self.packed if self.reads_packed else depth
             self.inputs = [depth_in, normal, mask, self.intr, self.radius, self.max_radius_px, *head, *tail]
-        self._needs_pack = self.specialised and not depth_is_packed
+        self._needs_pack = self.reads_packed and not depth_is_packed
 
     def pack(self):
         wp.launch(pack_depth_kernel, dim=self.shape, inputs=[self.depth, self.mask], outputs=[self.packed],
@@ -752,7 +752,7 @@ class FullResAO:
         common = [self.intr, self.radius, self.max_radius_px, p.directions, steps, p.seed, int(p.jitter)]
         if self._needs_pack:
             self.pack()
-        if self.specialised:
+        if self.reads_packed:
             wp.launch(packed_gather_floor_kernel, dim=self.shape, inputs=[self.packed, self.normal, *common],
                       outputs=[out], device=self.device)
         else:

@@ -581,7 +581,8 @@ class Rasterizer:
             intrinsics=camera.intrinsics,
             camera=camera,
             scene_width=scene.width,
-            depth_is_packed=True,  # resolve writes depth 0 on background and a plane depth > 0 elsewhere
+            depth_is_packed=True,  # resolve writes 0 on background (and where it finds no plane depth,
+            # which every AO pass also reads as no surface), a finite plane depth elsewhere
         )
 
     def transform(self):
