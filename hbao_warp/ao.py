@@ -253,8 +253,15 @@ def depth_normals_kernel(
 # ---------------------------------------------------------------------------------------------
 # "horizon": slices around the view axis
 # ---------------------------------------------------------------------------------------------
-@wp.kernel
-def horizon_kernel(
+@wp.func
+def wrap_unit(x: float) -> float:
+    """``x - floor(x)``, in [0, 1): a draw in [0, 1) plus a shift in [0, 1), wrapped (exact for the
+    draw alone, so a shift of 0 changes nothing)."""
+    return x - wp.floor(x)
+
+
+@wp.func
+def horizon_visibility(
     depth: wp.array2d(dtype=float),
     normal: wp.array2d(dtype=wp.vec3),
     mask: wp.array2d(dtype=wp.bool),
@@ -268,13 +275,19 @@ def horizon_kernel(
     contrast: float,
     seed: int,
     jitter: int,
-    out: wp.array2d(dtype=float),
-):
-    j, i = wp.tid()
-    out[j, i] = 1.0
+    rotation_shift: float,
+    first_shift: float,
+    i: int,
+    j: int,
+) -> float:
+    """Unclamped ``1 - contrast * occlusion`` of pixel (i, j) for :data:`horizon_kernel`; 1 where
+    nothing is estimated (background, ``R_px < 1``). The pixel's two draws (see :func:`slice_noise`)
+    are shifted by ``rotation_shift`` and ``first_shift`` (fractions, wrapped into [0, 1)); the
+    single-frame kernel passes 0 for both, previous-frame reuse (:mod:`hbao_warp.temporal`) turns
+    them from frame to frame."""
     z = covered_depth(depth, mask, i, j)
     if z == 0.0:
-        return
+        return 1.0
     px = float(i) + 0.5
     py = float(j) + 0.5
     p = unproject(px, py, z, intr)
@@ -282,12 +295,15 @@ def horizon_kernel(
 
     radius_px = projected_radius(radius, z, intr, max_radius_px)
     if radius_px < 1.0:
-        return
+        return 1.0
     step_px = radius_px / float(steps + 1)
 
-    noise = slice_noise(seed, i, j, depth.shape[1], directions, jitter)
-    rotation = noise[0]
-    first = noise[1]
+    rotation = float(0.0)
+    first = float(1.0)
+    if jitter != 0:
+        state = wp.rand_init(seed, j * depth.shape[1] + i)
+        rotation = wrap_unit(wp.randf(state) + rotation_shift) * TWO_PI / float(directions)
+        first = wrap_unit(wp.randf(state) + first_shift)
 
     total = float(0.0)
     for k in range(directions):
@@ -313,7 +329,30 @@ def horizon_kernel(
         total += occlusion
 
     occlusion_total = total / (float(directions) * (1.0 - wp.sin(bias)))
-    out[j, i] = wp.clamp(1.0 - contrast * occlusion_total, 0.0, 1.0)
+    return 1.0 - contrast * occlusion_total
+
+
+@wp.kernel
+def horizon_kernel(
+    depth: wp.array2d(dtype=float),
+    normal: wp.array2d(dtype=wp.vec3),
+    mask: wp.array2d(dtype=wp.bool),
+    intr: wp.vec4,
+    radius: float,
+    max_radius_px: float,
+    directions: int,
+    steps: int,
+    bias: float,
+    attenuation: int,
+    contrast: float,
+    seed: int,
+    jitter: int,
+    out: wp.array2d(dtype=float),
+):
+    j, i = wp.tid()
+    visibility = horizon_visibility(depth, normal, mask, intr, radius, max_radius_px, directions, steps, bias,
+                                    attenuation, contrast, seed, jitter, 0.0, 0.0, i, j)
+    out[j, i] = wp.clamp(visibility, 0.0, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -45,21 +45,7 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import (
-    HALF_PI,
-    REL_EPS,
-    TWO_PI,
-    _check_gbuffer,
-    _check_params,
-    covered_depth,
-    facing_normal,
-    falloff,
-    hbao_raw,
-    projected_radius,
-    resolve_ao_radius,
-    surface_at,
-    tangent_sine,
-)
+from .ao import _check_gbuffer, _check_params, covered_depth, hbao_raw, horizon_visibility, resolve_ao_radius
 from .camera import Camera, project, unproject
 from .params import ATTENUATION_CODE, HBAOParams
 from .raster import GBuffer, Rasterizer
@@ -87,12 +73,6 @@ def frame_shifts(frame: int) -> tuple[float, float]:
     return radical_inverse2(frame), math.fmod(frame * GOLDEN_FRACTION, 1.0)
 
 
-@wp.func
-def fraction(x: float) -> float:
-    """``x - floor(x)``, in [0, 1); exact for x in [0, 2), as the shifted draws are."""
-    return x - wp.floor(x)
-
-
 @wp.kernel
 def horizon_shifted_kernel(
     depth: wp.array2d(dtype=float),
@@ -114,56 +94,12 @@ def horizon_shifted_kernel(
     out: wp.array2d(dtype=float),
 ):
     """:data:`hbao_warp.ao.horizon_kernel` with the pixel's two draws shifted by the frame's
-    ``rotation_shift`` and ``first_shift`` (fractions, wrapped into [0, 1)). Every other operation
-    is the single-frame kernel's, in the same order: with both shifts 0 the image is the same bit
-    for bit (tests/test_temporal.py checks it)."""
+    ``rotation_shift`` and ``first_shift`` (fractions, wrapped into [0, 1)), through the same
+    :func:`~hbao_warp.ao.horizon_visibility`: with both shifts 0 the image is the same bit for bit
+    (tests/test_temporal.py checks it). ``clamp_output`` 0 keeps the value before the clamp."""
     j, i = wp.tid()
-    out[j, i] = 1.0
-    z = covered_depth(depth, mask, i, j)
-    if z == 0.0:
-        return
-    px = float(i) + 0.5
-    py = float(j) + 0.5
-    p = unproject(px, py, z, intr)
-    n = facing_normal(normal[j, i], p)
-
-    radius_px = projected_radius(radius, z, intr, max_radius_px)
-    if radius_px < 1.0:
-        return
-    step_px = radius_px / float(steps + 1)
-
-    rotation = float(0.0)
-    first = float(1.0)
-    if jitter != 0:
-        state = wp.rand_init(seed, j * depth.shape[1] + i)
-        rotation = fraction(wp.randf(state) + rotation_shift) * TWO_PI / float(directions)
-        first = fraction(wp.randf(state) + first_shift)
-
-    total = float(0.0)
-    for k in range(directions):
-        theta = rotation + float(k) * TWO_PI / float(directions)
-        dx = wp.cos(theta)
-        dy = wp.sin(theta)
-        tangent = wp.asin(tangent_sine(px, py, dx, dy, p, n, intr))
-        sin_h = wp.sin(wp.min(tangent + bias, HALF_PI))
-        occlusion = float(0.0)
-        for s in range(steps):
-            offset = (float(s) + first) * step_px
-            sample = surface_at(depth, mask, px + offset * dx, py + offset * dy, i, j, p, n, intr)
-            if sample[2] == 0.0:
-                continue
-            h = sample - p
-            r = wp.length(h)
-            if r >= radius or r <= REL_EPS * z:
-                continue
-            sin_s = h[2] / r
-            if sin_s > sin_h:
-                occlusion += falloff(r, radius, attenuation) * (sin_s - sin_h)
-                sin_h = sin_s
-        total += occlusion
-
-    occlusion_total = total / (float(directions) * (1.0 - wp.sin(bias)))
-    visibility = 1.0 - contrast * occlusion_total
+    visibility = horizon_visibility(depth, normal, mask, intr, radius, max_radius_px, directions, steps, bias,
+                                    attenuation, contrast, seed, jitter, rotation_shift, first_shift, i, j)
     if clamp_output != 0:
         visibility = wp.clamp(visibility, 0.0, 1.0)
     out[j, i] = visibility
