@@ -12,16 +12,10 @@ lives in its own Warp module (``module="unique"``), so building one does not rec
 and is cached per configuration. Compiling one costs seconds, so the option suits a renderer with
 a fixed configuration, not a sweep over many.
 
-Fast math (``HBAOParams(fast_math=True)``, "horizon" only): the specialised kernel with the
-arithmetic of each sample restructured, because the exact kernel is bound by its ~10 IEEE
-divisions and 3 square roots per sample: view rays from the reciprocals of fx and fy, the grazing
-test squared, squared distances against R^2, ``wp.div_approx`` (an approximate division on CUDA,
-exact on the CPU) and no division until the horizon rises; per direction, ``sin(asin(t) + bias)``
-by its expansion. The step positions (the direction's cos and sin, the offsets) are computed as
-in the exact kernel, so the same texels are read and the image agrees to float32 rounding
-(tests/test_fast.py bounds it). Not done, because it would move steps across texel edges: the
-directions' cos/sin by a rotation recurrence or angle addition. Already in the generic kernels:
-the background early-out, float32 throughout (Warp's float constants are float32).
+Specialised kernels do not pay: on an H100 the unrolled loops raise registers to 95-167 and run
+1.2 to 3 times slower than the generic kernels (benchmarks/perf.py, benchmarks/kernel_profile.py);
+they stay as that measured comparison. The fast path (``HBAOParams(fast_math=True)``) is the
+lean kernel of :mod:`hbao_warp.lean`, which :class:`FullResAO` launches on the packed depth.
 
 Floors. :data:`gather_floor_kernel` reads the texels the generic "horizon" kernel reads for
 ``Nd x Ns`` (the same addressing, the same per-pixel rotation and jitter draws, the mask first and
@@ -115,109 +109,6 @@ def packed_surface_at(
 
 
 # ---------------------------------------------------------------------------------------------
-# Restructured arithmetic of the fast "horizon" kernels (HBAOParams.fast_math)
-# ---------------------------------------------------------------------------------------------
-GRAZING_SQ = wp.constant(1.0e-6)  # GRAZING squared: the grazing test without a square root
-
-
-@wp.func
-def view_ray_reciprocal(px: float, py: float, intr: wp.vec4, inv_f: wp.vec2) -> wp.vec3:
-    """:func:`~hbao_warp.camera.view_ray` with the divisions by fx and fy replaced by products
-    with ``inv_f = (1/fx, 1/fy)``: the same mapping to float32 rounding (tests/test_fast.py
-    compares them), two multiplies instead of two divisions."""
-    return wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
-
-
-@wp.func
-def plane_depth_on_ray(ray: wp.vec3, n: wp.vec3, n_p: float) -> float:
-    """:func:`~hbao_warp.ao.tangent_plane_depth` for a ray already built, with ``n_p = n . p``:
-    ``n_p / (n . ray)``, 0 where the ray misses the plane's front side or grazes it (the test
-    ``n.ray < -GRAZING |ray|`` squared, so no square root)."""
-    n_ray = wp.dot(n, ray)
-    if n_p < 0.0 and n_ray < 0.0 and n_ray * n_ray > GRAZING_SQ * wp.dot(ray, ray):
-        return wp.div_approx(n_p, n_ray)
-    return 0.0
-
-
-@wp.func
-def surface_point_fast(
-    zt: float, cx: float, cy: float, qx: float, qy: float, n: wp.vec3, n_p: float, intr: wp.vec4, inv_f: wp.vec2
-) -> wp.vec3:
-    """The sample :func:`~hbao_warp.ao.surface_at` reconstructs for a texel of depth ``zt`` and
-    centre (cx, cy), read by a step at (qx, qy): the texel's height above the tangent plane on
-    the ray through q, or the texel centre where the plane is grazing."""
-    ray_c = view_ray_reciprocal(cx, cy, intr, inv_f)
-    ray_q = view_ray_reciprocal(qx, qy, intr, inv_f)
-    plane_at_texel = plane_depth_on_ray(ray_c, n, n_p)
-    plane_at_q = plane_depth_on_ray(ray_q, n, n_p)
-    if plane_at_texel > 0.0 and plane_at_q > 0.0:
-        zq = zt + (plane_at_q - plane_at_texel)
-        if zq > 0.0:
-            return zq * ray_q
-    return zt * ray_c
-
-
-@wp.func
-def packed_surface_at_fast(
-    packed: wp.array2d(dtype=float),
-    qx: float,
-    qy: float,
-    own_i: int,
-    own_j: int,
-    n: wp.vec3,
-    n_p: float,
-    intr: wp.vec4,
-    inv_f: wp.vec2,
-) -> wp.vec3:
-    """:func:`packed_surface_at` with :func:`surface_point_fast`: the same texel, the same point
-    to float32 rounding."""
-    if not (qx >= 0.0 and qy >= 0.0 and qx < float(packed.shape[1]) and qy < float(packed.shape[0])):
-        return wp.vec3(0.0)
-    ti = int(qx)
-    tj = int(qy)
-    if ti == own_i and tj == own_j:
-        return wp.vec3(0.0)
-    zt = packed[tj, ti]
-    if zt == 0.0:
-        return wp.vec3(0.0)
-    return surface_point_fast(zt, float(ti) + 0.5, float(tj) + 0.5, qx, qy, n, n_p, intr, inv_f)
-
-
-@wp.func
-def horizon_start_fast(
-    px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, n_p: float, intr: wp.vec4, inv_f: wp.vec2,
-    cos_bias: float, sin_bias: float,
-) -> float:
-    """``sin(min(asin(tangent_sine(...)) + bias, pi/2))`` of the exact kernel without asin or sin:
-    the tangent from the reciprocal view ray, then ``sin(t + b) = sin t cos b + cos t sin b``,
-    which is 1 where ``sin t >= cos b`` (the biased tangent is past the zenith)."""
-    ray = view_ray_reciprocal(px + dx, py + dy, intr, inv_f)
-    plane = plane_depth_on_ray(ray, n, n_p)
-    t = wp.vec3(0.0)
-    if plane > 0.0:
-        t = plane * ray - p
-    else:
-        t = wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
-    length_sq = wp.dot(t, t)
-    sin_t = float(0.0)
-    if length_sq > 0.0:
-        sin_t = wp.clamp(wp.div_approx(t[2], wp.sqrt(length_sq)), -1.0, 1.0)
-    if sin_t >= cos_bias:
-        return 1.0
-    return sin_t * cos_bias + wp.sqrt(wp.max(1.0 - sin_t * sin_t, 0.0)) * sin_bias
-
-
-@wp.func
-def falloff_sq(r: float, r_sq: float, inv_radius: float, code: int) -> float:
-    """:func:`~hbao_warp.ao.falloff` from ``r``, ``r^2`` and ``1 / radius``: no division."""
-    if code == 2:
-        return 1.0 - r_sq * inv_radius * inv_radius
-    if code == 1:
-        return 1.0 - r * inv_radius
-    return 1.0
-
-
-# ---------------------------------------------------------------------------------------------
 # Specialised kernels
 # ---------------------------------------------------------------------------------------------
 _KERNELS: dict[tuple, wp.Kernel] = {}
@@ -231,8 +122,7 @@ def _check_config(formulation, directions, steps, normal_rays):
             raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
-def specialised_kernel(formulation: str, directions: int, steps: int, normal_rays: int = 0, packed: bool = True,
-                       fast: bool = False) -> wp.Kernel:
+def specialised_kernel(formulation: str, directions: int, steps: int, normal_rays: int = 0, packed: bool = True) -> wp.Kernel:
     """The "horizon" or "split" kernel with ``directions``, ``steps`` and ``normal_rays`` fixed at
     compile time, cached per configuration in a module of its own.
 
@@ -244,27 +134,18 @@ def specialised_kernel(formulation: str, directions: int, steps: int, normal_ray
     radius, max_radius_px, directions, steps)``: "split" takes ``normal_rays``, then both take
     ``(bias, attenuation, contrast, seed, jitter, out)``, as the generic kernels do.
 
-    ``fast`` ("horizon" only; packed): the same texels, read by the same step positions, but the
-    sample rebuilt with reciprocals of fx and fy (:func:`view_ray_reciprocal`), squared
-    distances, approximate divisions (``wp.div_approx``, exact on the CPU) and no division at
-    all unless the horizon rises: about 2 divisions and 1 square root per sample where the exact
-    kernel does 10 and 3; the biased tangent of each direction without asin and sin
-    (:func:`horizon_start_fast`). Values agree with the exact kernel to float32 rounding (see
-    the tests).
     """
     _check_config(formulation, directions, steps, normal_rays)
     if formulation == "horizon":
         normal_rays = 0
-    if fast and (formulation != "horizon" or not packed):
-        raise ValueError("fast=True needs formulation 'horizon' and packed=True")
-    key = (formulation, int(directions), int(steps), int(normal_rays), bool(packed), bool(fast))
+    key = (formulation, int(directions), int(steps), int(normal_rays), bool(packed))
     if key not in _KERNELS:
         build = _build_horizon if formulation == "horizon" else _build_split
         _KERNELS[key] = build(*key[1:])
     return _KERNELS[key]
 
 
-def _build_horizon(directions: int, steps: int, normal_rays: int, packed: bool, fast: bool) -> wp.Kernel:
+def _build_horizon(directions: int, steps: int, normal_rays: int, packed: bool) -> wp.Kernel:
     # Upper-case names: the kernel's own arguments shadow ``directions`` and ``steps``.
     STEPS = steps
     float_directions = float(directions)
@@ -313,13 +194,6 @@ def _build_horizon(directions: int, steps: int, normal_rays: int, packed: bool, 
             rotation = wp.randf(state) * TWO_PI / wp.static(float_directions)
             first = wp.randf(state)
 
-        # Invariants of the fast path (unused by the exact one, and then dropped by the compiler).
-        n_p = wp.dot(n, p)
-        inv_f = wp.vec2(1.0 / intr[0], 1.0 / intr[1])
-        radius_sq = radius * radius
-        inv_radius = 1.0 / radius
-        near_sq = (REL_EPS * z) * (REL_EPS * z)
-        cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
 
         total = float(0.0)
@@ -327,44 +201,26 @@ def _build_horizon(directions: int, steps: int, normal_rays: int, packed: bool, 
             theta = rotation + float(k) * TWO_PI / wp.static(float_directions)
             dx = wp.cos(theta)
             dy = wp.sin(theta)
-            sin_h = float(0.0)
-            if wp.static(fast):
-                sin_h = horizon_start_fast(px, py, dx, dy, p, n, n_p, intr, inv_f, cos_bias, sin_bias)
-            else:
-                tangent = wp.asin(tangent_sine(px, py, dx, dy, p, n, intr))
-                sin_h = wp.sin(wp.min(tangent + bias, HALF_PI))
+            tangent = wp.asin(tangent_sine(px, py, dx, dy, p, n, intr))
+            sin_h = wp.sin(wp.min(tangent + bias, HALF_PI))
             occlusion = float(0.0)
             for s in range(wp.static(STEPS)):
                 offset = (float(s) + first) * step_px
-                if wp.static(fast):
-                    sample = packed_surface_at_fast(depth, px + offset * dx, py + offset * dy, i, j, n, n_p, intr, inv_f)
-                    if sample[2] == 0.0:
-                        continue
-                    h = sample - p
-                    r_sq = wp.dot(h, h)
-                    if r_sq >= radius_sq or r_sq <= near_sq:
-                        continue
-                    r = wp.sqrt(r_sq)
-                    if h[2] > sin_h * r:  # sin_s > sin_h without dividing first
-                        sin_s = wp.div_approx(h[2], r)
-                        occlusion += falloff_sq(r, r_sq, inv_radius, attenuation) * (sin_s - sin_h)
-                        sin_h = sin_s
+                sample = wp.vec3(0.0)
+                if wp.static(packed):
+                    sample = packed_surface_at(depth, px + offset * dx, py + offset * dy, i, j, p, n, intr)
                 else:
-                    sample = wp.vec3(0.0)
-                    if wp.static(packed):
-                        sample = packed_surface_at(depth, px + offset * dx, py + offset * dy, i, j, p, n, intr)
-                    else:
-                        sample = surface_at(depth, mask, px + offset * dx, py + offset * dy, i, j, p, n, intr)
-                    if sample[2] == 0.0:
-                        continue
-                    h = sample - p
-                    r = wp.length(h)
-                    if r >= radius or r <= REL_EPS * z:
-                        continue
-                    sin_s = h[2] / r
-                    if sin_s > sin_h:
-                        occlusion += falloff(r, radius, attenuation) * (sin_s - sin_h)
-                        sin_h = sin_s
+                    sample = surface_at(depth, mask, px + offset * dx, py + offset * dy, i, j, p, n, intr)
+                if sample[2] == 0.0:
+                    continue
+                h = sample - p
+                r = wp.length(h)
+                if r >= radius or r <= REL_EPS * z:
+                    continue
+                sin_s = h[2] / r
+                if sin_s > sin_h:
+                    occlusion += falloff(r, radius, attenuation) * (sin_s - sin_h)
+                    sin_h = sin_s
             total += occlusion
 
         occlusion_total = total / (wp.static(float_directions) * (1.0 - sin_bias))
@@ -373,7 +229,7 @@ def _build_horizon(directions: int, steps: int, normal_rays: int, packed: bool, 
     return horizon_specialised
 
 
-def _build_split(directions: int, steps: int, normal_rays: int, packed: bool, fast: bool) -> wp.Kernel:
+def _build_split(directions: int, steps: int, normal_rays: int, packed: bool) -> wp.Kernel:
     # Upper-case names: the kernel's own arguments shadow ``steps`` and ``normal_rays``.
     STEPS = steps
     NORMAL_RAYS = normal_rays

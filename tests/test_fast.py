@@ -10,7 +10,6 @@ import warp as wp
 from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
-from hbao_warp.camera import view_ray
 from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
 from hbao_warp.lean import deinterleave_layers_kernel
 from hbao_warp.fast import (
@@ -22,7 +21,6 @@ from hbao_warp.fast import (
     pack_depth_kernel,
     packed_gather_floor_kernel,
     specialised_kernel,
-    view_ray_reciprocal,
 )
 from hbao_warp.pipeline import Frame
 from hbao_warp.upsample import depth_aware_upsample, downsample_gbuffer, hbao_half
@@ -101,36 +99,15 @@ def test_packed_gbuffers_skip_the_pack_pass_for_the_same_image(courtyard):
     np.testing.assert_array_equal(raw, first["fast"])
 
 
-@wp.kernel
-def _rays_kernel(px: wp.array(dtype=float), py: wp.array(dtype=float), intr: wp.vec4,
-                 exact: wp.array(dtype=wp.vec3), fast: wp.array(dtype=wp.vec3)):
-    t = wp.tid()
-    exact[t] = view_ray(px[t], py[t], intr)
-    fast[t] = view_ray_reciprocal(px[t], py[t], intr, wp.vec2(1.0 / intr[0], 1.0 / intr[1]))
-
-
-def test_reciprocal_view_ray_is_the_camera_mapping():
-    rng = np.random.default_rng(1)
-    px = wp.array(rng.uniform(-50, 4000, 512).astype(np.float32), dtype=float, device=DEVICE)
-    py = wp.array(rng.uniform(-50, 2200, 512).astype(np.float32), dtype=float, device=DEVICE)
-    exact = wp.empty(512, dtype=wp.vec3, device=DEVICE)
-    fast = wp.empty(512, dtype=wp.vec3, device=DEVICE)
-    wp.launch(_rays_kernel, dim=512, inputs=[px, py, wp.vec4(2900.0, 2900.0, 1920.0, 1080.0)], outputs=[exact, fast],
-              device=DEVICE)
-    np.testing.assert_allclose(fast.numpy(), exact.numpy(), rtol=1e-6, atol=1e-7)
-
-
 def test_kernel_cache_and_bad_input():
     a = specialised_kernel("horizon", 4, 3)
     assert specialised_kernel("horizon", 4, 3) is a
-    assert specialised_kernel("horizon", 4, 3, fast=True) is not a
+    assert specialised_kernel("horizon", 4, 3, packed=False) is not a
     assert specialised_kernel("horizon", 4, 3, normal_rays=5) is a  # normal_rays means nothing to "horizon"
     for args, name in ((("horizon", 0, 3), "directions"), (("split", 4, 300), "steps"), (("split", 4, 3, -1), "normal_rays"),
                        (("cone", 4, 3), "formulation")):
         with pytest.raises(ValueError, match=name):
             specialised_kernel(*args)
-    with pytest.raises(ValueError, match="fast"):
-        specialised_kernel("split", 4, 3, 1, fast=True)
     with pytest.raises(ValueError, match="ao_resolution"):
         HBAOParams(ao_resolution="quarter")
     with pytest.raises(ValueError, match="deinterleaved"):
