@@ -87,6 +87,13 @@ def main():
 
         pack()
         deinterleave()
+        if not args.once:
+            rasterizer = Rasterizer(scene, camera, device=dev)
+            rasterizer.run()
+            for name, fn in (("raster: transform", rasterizer.transform), ("raster: cover (clear + both passes)", rasterizer.cover),
+                             ("raster: resolve", rasterizer.resolve), ("raster: whole", rasterizer.run)):
+                rows.append({"case": f"{width}x{height}", "kernel": name, "ms": clock(fn)["ms"]})
+                print(rows[-1], flush=True)
         for d, s in ((8, 8), (16, 16)):
             params = HBAOParams(radius=radius, directions=d, steps=s)
             tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -102,13 +109,13 @@ def main():
             for name, plan in plans.items():
                 images[name] = plan.run().numpy()
 
-            def launcher(kernel, layered):
+            def launcher(kernel, layered, block_dim=256):
                 if layered:
                     return lambda: wp.launch(kernel, dim=lean.layered_launch_dim(layers),
                                              inputs=[layers, g.normal, intr, width, height, radius, max_r, d, s, *tail],
-                                             outputs=[out], device=dev)
+                                             outputs=[out], device=dev, block_dim=block_dim)
                 return lambda: wp.launch(kernel, dim=shape, inputs=[packed, g.normal, intr, radius, max_r, d, s, *tail],
-                                         outputs=[out], device=dev)
+                                         outputs=[out], device=dev, block_dim=block_dim)
 
             def packed_floor():
                 wp.launch(packed_gather_floor_kernel, dim=shape,
@@ -117,12 +124,12 @@ def main():
 
             cases = [(name, plan.run, None, "exact" if "deinterleaved" not in name else "deinterleaved plan (IEEE)")
                      for name, plan in plans.items()]
-            for regs in (None, 48, 40):
+            for regs, block_dim in ((None, 256), (48, 256), (None, 128), (None, 64)):
                 inter, layered = lean.lean_kernels(True, regs)
-                tag = "" if regs is None else f" regs<={regs}"
+                tag = ("" if regs is None else f" regs<={regs}") + ("" if block_dim == 256 else f" block {block_dim}")
                 for kern, is_layered, ref in ((inter, False, "exact"), (layered, True, "deinterleaved plan (IEEE)")):
                     name = ("lean layered" if is_layered else "lean interleaved") + tag + " (kernel only)"
-                    fn = launcher(kern, is_layered)
+                    fn = launcher(kern, is_layered, block_dim)
                     fn()
                     images[name] = out.numpy()
                     cases.append((name, fn, kern, ref))

@@ -172,6 +172,9 @@ EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 BIG_TRIANGLE_PIXELS = 2048
 BIG_TILES = 128  # measured at 4K: a frame-filling floor 0.67 ms (32 tiles: 5.7 ms), the Dragon 0.62 ms
 BIG_CAPACITY = 256
+# Threads of the big-triangle pass, which stride over its (triangle, tile) items: 2^18 fills an H100
+# (132 SMs x 2048) while costing little when there is nothing to do.
+BIG_THREADS = 1 << 18
 # Smallest normal float32: external depths and normal lengths below it are invalid input.
 FLT_MIN = wp.constant(1.17549435e-38)
 
@@ -452,6 +455,7 @@ def _raster_big_kernel(
     faces: wp.array(dtype=wp.vec3i),
     big_list: wp.array(dtype=wp.int32),
     big_count: wp.array(dtype=wp.int32),
+    big_capacity: int,
     tiles: int,
     intr: wp.vec4,
     width: int,
@@ -460,14 +464,21 @@ def _raster_big_kernel(
     far: float,
     log_near: float,
     inv_log_range: float,
+    threads: int,
     keys: wp.array2d(dtype=wp.uint64),
 ):
-    k, tile = wp.tid()
-    if k >= big_count[0]:
-        return
-    tri = big_list[k]
-    f = faces[tri]
-    _raster_clipped(verts[f[0]], verts[f[1]], verts[f[2]], tri, intr, width, height, near, far, log_near, inv_log_range, tile, tiles, keys)
+    # A fixed number of threads strides over the (triangle, tile) items of this frame, so a frame
+    # with no big triangle costs a few thousand idle threads, not capacity x tiles^2 of them.
+    per_triangle = tiles * tiles
+    items = wp.min(big_count[0], big_capacity) * per_triangle
+    item = wp.tid()
+    while item < items:
+        k = item / per_triangle
+        tri = big_list[k]
+        f = faces[tri]
+        _raster_clipped(verts[f[0]], verts[f[1]], verts[f[2]], tri, intr, width, height, near, far, log_near,
+                        inv_log_range, item - k * per_triangle, tiles, keys)
+        item += threads
 
 
 @wp.kernel
@@ -608,10 +619,12 @@ class Rasterizer:
                     self.big_list, self.big_count, self.keys],
         )
         if self.big_capacity > 0:
+            threads = min(self.big_capacity * self.big_tiles * self.big_tiles, BIG_THREADS)
             wp.launch(
-                _raster_big_kernel, dim=(self.big_capacity, self.big_tiles * self.big_tiles), device=self.device,
-                inputs=[self.view_vertices, self.faces, self.big_list, self.big_count, self.big_tiles, cam.intrinsics_wp,
-                        cam.width, cam.height, cam.near, cam.far, log_near, inv_log_range, self.keys],
+                _raster_big_kernel, dim=threads, device=self.device,
+                inputs=[self.view_vertices, self.faces, self.big_list, self.big_count, self.big_capacity, self.big_tiles,
+                        cam.intrinsics_wp, cam.width, cam.height, cam.near, cam.far, log_near, inv_log_range, threads,
+                        self.keys],
             )
 
     def resolve(self):
