@@ -109,13 +109,19 @@ def main():
             for name, plan in plans.items():
                 images[name] = plan.run().numpy()
 
+            inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
+            flat_normal, flat_out = g.normal.flatten(), out.flatten()
+
             def launcher(kernel, layered, block_dim=256):
                 if layered:
                     return lambda: wp.launch(kernel, dim=lean.layered_launch_dim(layers),
-                                             inputs=[layers, g.normal, intr, width, height, radius, max_r, d, s, *tail],
-                                             outputs=[out], device=dev, block_dim=block_dim)
-                return lambda: wp.launch(kernel, dim=shape, inputs=[packed, g.normal, intr, radius, max_r, d, s, *tail],
-                                         outputs=[out], device=dev, block_dim=block_dim)
+                                             inputs=[layers.flatten(), wq, hq, flat_normal, intr, inv_f, width, height,
+                                                     radius, inv_radius, max_r, d, s, *tail],
+                                             outputs=[flat_out], device=dev, block_dim=block_dim)
+                return lambda: wp.launch(kernel, dim=width * height,
+                                         inputs=[packed.flatten(), flat_normal, intr, inv_f, width, height, radius,
+                                                 inv_radius, max_r, d, s, *tail],
+                                         outputs=[flat_out], device=dev, block_dim=block_dim)
 
             def packed_floor():
                 wp.launch(packed_gather_floor_kernel, dim=shape,
@@ -124,7 +130,7 @@ def main():
 
             cases = [(name, plan.run, None, "exact" if "deinterleaved" not in name else "deinterleaved plan (IEEE)")
                      for name, plan in plans.items()]
-            for regs, block_dim in ((None, 256), (48, 256), (None, 128), (None, 64)):
+            for regs, block_dim in ((None, 256), (None, 128)):
                 inter, layered = lean.lean_kernels(True, regs)
                 tag = ("" if regs is None else f" regs<={regs}") + ("" if block_dim == 256 else f" block {block_dim}")
                 for kern, is_layered, ref in ((inter, False, "exact"), (layered, True, "deinterleaved plan (IEEE)")):

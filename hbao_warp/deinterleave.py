@@ -31,7 +31,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .ao import TWO_PI, projected_radius
-from .lean import deinterleave_layers_kernel, layer_noise, layered_launch_dim, lean_kernels
+from .lean import deinterleave_layers_kernel, layer_noise, layered_launch_dim, lean_args, lean_kernels
 from .params import ATTENUATION_CODE, HBAOParams
 
 wp.set_module_options({"enable_backward": False})
@@ -126,9 +126,13 @@ class DeinterleavedAO:
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))
         h, w = self.shape
-        self.inputs = [self.layers, normal, self.intr, w, h, self.radius, self.max_radius_px, params.directions,
-                       params.steps, math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation],
-                       float(params.contrast), params.seed, int(params.jitter)]
+        inv_f, inv_radius = lean_args(intrinsics, self.radius)
+        # Flat views: the kernel is launched 1-D over the layer texels.
+        self.inputs = [self.layers.flatten(), self.layer_w, self.layer_h, normal.flatten(), self.intr, inv_f, w, h,
+                       self.radius, inv_radius, self.max_radius_px, params.directions, params.steps,
+                       math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
+                       params.seed, int(params.jitter)]
+        self.out_flat = self.out.flatten()
 
     def deinterleave(self):
         wp.launch(deinterleave_layers_kernel, dim=self.layers.shape, inputs=[self.depth, self.mask, self.use_mask],
@@ -136,7 +140,7 @@ class DeinterleavedAO:
 
     def run(self) -> wp.array:
         self.deinterleave()
-        wp.launch(self.kernel, dim=layered_launch_dim(self.layers), inputs=self.inputs, outputs=[self.out],
+        wp.launch(self.kernel, dim=layered_launch_dim(self.layers), inputs=self.inputs, outputs=[self.out_flat],
                   device=self.device)
         return self.out
 

@@ -572,8 +572,14 @@ class FullResAO:
         if self.lean:
             from .lean import lean_kernels
 
+            from .lean import lean_args
+
             self.kernel = lean_kernels(fast_math=True)[0]
-            self.inputs = [self.packed, normal, self.intr, self.radius, self.max_radius_px, *head, *tail]
+            inv_f, inv_radius = lean_args(intrinsics, self.radius)
+            h, w = self.shape
+            # Flat views: the lean kernel is launched 1-D over the pixels.
+            self.inputs = [self.packed.flatten(), normal.flatten(), self.intr, inv_f, w, h, self.radius, inv_radius,
+                           self.max_radius_px, *head, *tail]
         else:
             if self.reads_packed:  # specialised
                 normal_rays = params.normal_rays if params.formulation == "split" else 0
@@ -585,6 +591,7 @@ class FullResAO:
             depth_in = self.packed if self.reads_packed else depth
             self.inputs = [depth_in, normal, mask, self.intr, self.radius, self.max_radius_px, *head, *tail]
         self._needs_pack = self.reads_packed and not depth_is_packed
+        self.out_flat = self.out.flatten() if self.lean else None
 
     def pack(self):
         wp.launch(pack_depth_kernel, dim=self.shape, inputs=[self.depth, self.mask], outputs=[self.packed],
@@ -593,7 +600,11 @@ class FullResAO:
     def run(self) -> wp.array:
         if self._needs_pack:
             self.pack()
-        wp.launch(self.kernel, dim=self.shape, inputs=self.inputs, outputs=[self.out], device=self.device)
+        if self.lean:
+            wp.launch(self.kernel, dim=self.shape[0] * self.shape[1], inputs=self.inputs, outputs=[self.out_flat],
+                      device=self.device)
+        else:
+            wp.launch(self.kernel, dim=self.shape, inputs=self.inputs, outputs=[self.out], device=self.device)
         return self.out
 
     def floor(self, out=None, steps: int | None = None) -> wp.array:

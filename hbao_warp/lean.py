@@ -122,11 +122,15 @@ _KERNELS: dict[tuple, tuple] = {}
 def lean_kernels(fast_math: bool = True, max_registers: int | None = None) -> tuple[wp.Kernel, wp.Kernel]:
     """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
 
-    interleaved, launched over (H, W): ``(packed, normal, intr, radius, max_radius_px, directions,
-    steps, bias, attenuation, contrast, seed, jitter, out)``.
-    layered, launched 1-D over the layer texels (:func:`layered_launch_dim`):
-    ``(layers, normal, intr, width, height, radius, max_radius_px, directions, steps, bias,
-    attenuation, contrast, seed, jitter, out)`` with ``layers`` (16, Hq, Wq).
+    Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
+    32-bit multiply-add (2-D Warp indexing costs some twenty integer instructions a sample).
+    interleaved, over the H W pixels: ``(packed, normal, intr, inv_f, width, height, radius,
+    inv_radius, max_radius_px, directions, steps, bias, attenuation, contrast, seed, jitter, out)``.
+    layered, over the 16 Hq Wq layer texels (:func:`layered_launch_dim`): ``(layers, layer_w,
+    layer_h, normal, intr, inv_f, width, height, radius, inv_radius, max_radius_px, directions,
+    steps, bias, attenuation, contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out``
+    are the (H, W) buffers flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``,
+    ``inv_radius = 1 / radius``, from the host (uniform: no reciprocal left in the loop).
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
     spills); None leaves the choice to the compiler. benchmarks/kernel_profile.py measures it.
@@ -142,16 +146,26 @@ def layered_launch_dim(layers) -> int:
     return int(layers.shape[0] * layers.shape[1] * layers.shape[2])
 
 
+def lean_args(intr, radius: float) -> tuple:
+    """``(inv_f, inv_radius)`` the lean kernels take: ``(1/fx, 1/fy)`` as a vec2 and ``1 / radius``."""
+    fx, fy = float(intr[0]), float(intr[1])
+    return wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / float(radius)
+
+
 def _build(fast_math: bool, max_registers: int | None):
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
 
     @wp.kernel(module_options=options, module="unique", **extra)
     def horizon_lean(
-        packed: wp.array2d(dtype=float),
-        normal: wp.array2d(dtype=wp.vec3),
+        packed: wp.array(dtype=float),
+        normal: wp.array(dtype=wp.vec3),
         intr: wp.vec4,
+        inv_f: wp.vec2,
+        width: int,
+        height: int,
         radius: float,
+        inv_radius: float,
         max_radius_px: float,
         directions: int,
         steps: int,
@@ -160,24 +174,23 @@ def _build(fast_math: bool, max_registers: int | None):
         contrast: float,
         seed: int,
         jitter: int,
-        out: wp.array2d(dtype=float),
+        out: wp.array(dtype=float),
     ):
-        j, i = wp.tid()
-        z = packed[j, i]
+        t = wp.tid()
+        z = packed[t]
         if not (z > 0.0 and wp.isfinite(z)):  # a G-buffer written after it was made may hold anything
-            out[j, i] = 1.0
+            out[t] = 1.0
             return
-        width = packed.shape[1]
-        height = packed.shape[0]
-        inv_f = wp.vec2(1.0 / intr[0], 1.0 / intr[1])
+        j = t / width
+        i = t - j * width
         px = float(i) + 0.5
         py = float(j) + 0.5
         ray_p = wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
         p = z * ray_p
-        n = facing_normal(normal[j, i], p)
+        n = facing_normal(normal[t], p)
         radius_px = projected_radius(radius, z, intr, max_radius_px)
         if radius_px < 1.0:
-            out[j, i] = 1.0
+            out[t] = 1.0
             return
         step_px = radius_px / float(steps + 1)
         noise = slice_noise(seed, i, j, width, directions, jitter)
@@ -188,7 +201,6 @@ def _build(fast_math: bool, max_registers: int | None):
         l_p = wp.dot(n, ray_p)
         grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
         radius_sq = radius * radius
-        inv_radius = 1.0 / radius
         near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
@@ -204,31 +216,41 @@ def _build(fast_math: bool, max_registers: int | None):
             l_d = grad[0] * dx + grad[1] * dy
             sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
             state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
-            for s in range(steps):
-                o = (float(s) + first) * step_px
+            s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
+            for _ in range(steps):
+                o = (s_f + first) * step_px
+                s_f += 1.0
                 qx = px + o * dx
                 qy = py + o * dy
-                inside = qx >= 0.0 and qy >= 0.0 and qx < w and qy < hgt
-                ti = wp.clamp(int(qx), 0, width - 1)
-                tj = wp.clamp(int(qy), 0, height - 1)
-                zt = packed[tj, ti]  # unconditional: the loads do not wait on the tests
-                if not inside or (ti == i and tj == j):
+                ti = int(qx)
+                tj = int(qy)
+                texel = tj * width + ti
+                # Off the image, read the pixel's own texel, which is then dropped like any own
+                # texel: one select instead of clamping both indices.
+                if not (qx >= 0.0 and qy >= 0.0 and qx < w and qy < hgt):
+                    texel = t
+                zt = packed[texel]  # unconditional: the loads do not wait on the tests
+                if texel == t:
                     zt = 0.0
                 state = lean_accumulate(zt, float(ti) + 0.5 - qx, float(tj) + 0.5 - qy, o, ray_p, d_ray, l_p, l_d, grad,
                                         n_p, inv_f, p, radius_sq, inv_radius, near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
-        out[j, i] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
+        out[t] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
 
     @wp.kernel(module_options=options, module="unique", **extra)
     def horizon_lean_layered(
-        layers: wp.array3d(dtype=float),
-        normal: wp.array2d(dtype=wp.vec3),
+        layers: wp.array(dtype=float),
+        layer_w: int,
+        layer_h: int,
+        normal: wp.array(dtype=wp.vec3),
         intr: wp.vec4,
+        inv_f: wp.vec2,
         width: int,
         height: int,
         radius: float,
+        inv_radius: float,
         max_radius_px: float,
         directions: int,
         steps: int,
@@ -237,13 +259,11 @@ def _build(fast_math: bool, max_registers: int | None):
         contrast: float,
         seed: int,
         jitter: int,
-        out: wp.array2d(dtype=float),
+        out: wp.array(dtype=float),
     ):
         # One thread per layer texel, in layer-major order, so a warp is 32 neighbours of one layer
-        # row; the index arithmetic is 32-bit.
+        # row and the thread index is the texel's own index.
         t = wp.tid()
-        layer_w = layers.shape[2]
-        layer_h = layers.shape[1]
         x = t % layer_w
         row = t / layer_w
         y = row % layer_h
@@ -254,19 +274,19 @@ def _build(fast_math: bool, max_registers: int | None):
         j = 4 * y + b
         if i >= width or j >= height:
             return
-        z = layers[l, y, x]
+        pixel = j * width + i
+        z = layers[t]
         if not (z > 0.0 and wp.isfinite(z)):
-            out[j, i] = 1.0
+            out[pixel] = 1.0
             return
-        inv_f = wp.vec2(1.0 / intr[0], 1.0 / intr[1])
         px = float(i) + 0.5
         py = float(j) + 0.5
         ray_p = wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
         p = z * ray_p
-        n = facing_normal(normal[j, i], p)
+        n = facing_normal(normal[pixel], p)
         radius_px = projected_radius(radius, z, intr, max_radius_px)
         if radius_px < 1.0:
-            out[j, i] = 1.0
+            out[pixel] = 1.0
             return
         step_px = radius_px / float(steps + 1)
         noise = layer_noise(seed, l, directions, jitter)
@@ -277,7 +297,6 @@ def _build(fast_math: bool, max_registers: int | None):
         l_p = wp.dot(n, ray_p)
         grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
         radius_sq = radius * radius
-        inv_radius = 1.0 / radius
         near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
@@ -292,6 +311,7 @@ def _build(fast_math: bool, max_registers: int | None):
         hi_y = wp.min(float(layer_h), 0.25 * float(height) + shift_y)
         lx0 = 0.25 * px + shift_x
         ly0 = 0.25 * py + shift_y
+        layer_base = t - (y * layer_w + x)
 
         total = float(0.0)
         for k in range(directions):
@@ -304,15 +324,19 @@ def _build(fast_math: bool, max_registers: int | None):
             state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
             ldx = 0.25 * dx
             ldy = 0.25 * dy
-            for s in range(steps):
-                o = (float(s) + first) * step_px
+            s_f = float(0.0)
+            for _ in range(steps):
+                o = (s_f + first) * step_px
+                s_f += 1.0
                 lx = lx0 + o * ldx
                 ly = ly0 + o * ldy
-                inside = lx >= lo_x and ly >= lo_y and lx < hi_x and ly < hi_y
-                tx = wp.clamp(int(lx), 0, layer_w - 1)
-                ty = wp.clamp(int(ly), 0, layer_h - 1)
-                zt = layers[l, ty, tx]
-                if not inside or (tx == x and ty == y):
+                tx = int(lx)
+                ty = int(ly)
+                texel = layer_base + ty * layer_w + tx
+                if not (lx >= lo_x and ly >= lo_y and lx < hi_x and ly < hi_y):
+                    texel = t  # off the image or the layer: the own texel, dropped below
+                zt = layers[texel]
+                if texel == t:
                     zt = 0.0
                 ex = 4.0 * (float(tx) - lx) + 2.0
                 ey = 4.0 * (float(ty) - ly) + 2.0
@@ -321,7 +345,7 @@ def _build(fast_math: bool, max_registers: int | None):
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
-        out[j, i] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
+        out[pixel] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
 
     return horizon_lean, horizon_lean_layered
 
