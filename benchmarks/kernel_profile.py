@@ -82,8 +82,7 @@ def main():
             wp.launch(pack_depth_kernel, dim=shape, inputs=[g.depth, g.mask], outputs=[packed], device=dev)
 
         def deinterleave():
-            wp.launch(lean.deinterleave_layers_kernel, dim=layers.shape, inputs=[g.depth, g.mask, 1], outputs=[layers],
-                      device=dev)
+            lean.deinterleave_depth(g.depth, g.mask, layers, use_mask=not g.depth_is_packed)
 
         pack()
         deinterleave()

@@ -86,7 +86,7 @@ from common import describe_device, pick_device, print_table, write_json  # noqa
 from hbao_warp import Camera, HBAOParams  # noqa: E402
 from hbao_warp._device import time_gpu  # noqa: E402
 from hbao_warp.ao import hbao_raw  # noqa: E402
-from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel  # noqa: E402
+from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
 from hbao_warp.composite import DEFAULT_LIGHT_DIR, SKY, composite, composite_kernel  # noqa: E402
 from hbao_warp.fast import AOPlan, fp32_rate, horizon_noise, specialised_kernel  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
@@ -173,10 +173,10 @@ class Post:
         light = light / np.linalg.norm(light)
         self.comp_args = [gbuffer.normal, gbuffer.mask, wp.vec3(*light), wp.vec3(0.8, 0.8, 0.8), 0.6, 0.6, wp.vec3(*SKY)]
 
-    def blur(self, src):
-        wp.launch(bilateral_pass_kernel, dim=self.shape, inputs=[src, *self.blur_args, 1], outputs=[self.tmp], device=self.dev)
-        wp.launch(bilateral_pass_kernel, dim=self.shape, inputs=[self.tmp, *self.blur_args, 0], outputs=[self.blurred],
-                  device=self.dev)
+    def blur(self, src, fast_math: bool = False):
+        kernel = blur_kernel(fast_math)
+        wp.launch(kernel, dim=self.shape, inputs=[src, *self.blur_args, 1], outputs=[self.tmp], device=self.dev)
+        wp.launch(kernel, dim=self.shape, inputs=[self.tmp, *self.blur_args, 0], outputs=[self.blurred], device=self.dev)
         return self.blurred
 
     def composite(self, ao):
@@ -214,7 +214,7 @@ def precompile(dev, cfg) -> dict:
     lean = importlib.import_module("hbao_warp.lean")
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
-               *upsample.fast_math_kernels(), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
+               *upsample.fast_math_kernels(), blur_kernel(True), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
                *lean.lean_kernels(True), *lean.lean_kernels(False)]
     for d, s in cfg["configs"]:
         kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1)]
@@ -254,6 +254,7 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
     if res["post_check_max_diff"] not in (None, 0.0):
         log(f"note: preallocated blur/composite differ from the library's by {res['post_check_max_diff']:.3g}")
     res["blur"] = attempt("blur", lambda: clock(lambda: post.blur(ref)))
+    res["blur_fast"] = attempt("blur (fast math)", lambda: clock(lambda: post.blur(ref, fast_math=True)))
     res["composite"] = attempt("composite", lambda: clock(lambda: post.composite(post.blurred)))
     stage_ms = {k: (res[k] or {}).get("ms") for k in ("raster", "blur", "composite")}
 
@@ -279,15 +280,19 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
                            "formulation": form, "variant": variant, "ao_ms": t_ao["ms"], "floor_ms": t_floor["ms"],
                            "ao/floor": t_ao["ms"] / t_floor["ms"], "k": t_ao["k"], "clock": t_ao["clock"],
                            "first_call_s": first_call_s, "mean_A": float(images[variant][mask].mean())}
-                    row["frame_sum_ms"] = None if None in stage_ms.values() else t_ao["ms"] + sum(stage_ms.values())
+                    blur_key = "blur_fast" if params.fast_math else "blur"
+                    stage = dict(stage_ms, blur=(res.get(blur_key) or {}).get("ms"))
+                    row["frame_sum_ms"] = None if None in stage.values() else t_ao["ms"] + sum(stage.values())
                     if variant != "generic" and "generic" in images:
                         diff = np.abs(images[variant] - images["generic"])
                         row["max_diff_vs_generic"] = float(diff.max())
                         row["frac_differing"] = float((diff > 1e-5).mean())  # of all pixels
                     if (d, s) == cfg["configs"][0] and form == "horizon":
+                        fast_blur = bool(params.fast_math)
+
                         def frame():
                             rasterizer.run()
-                            post.composite(post.blur(plan.run()))
+                            post.composite(post.blur(plan.run(), fast_math=fast_blur))
                         t_frame = clock(frame)
                         res["frames"].append({"case": name, "frame_ms": t_frame["ms"], "clock": t_frame["clock"],
                                               "eager_frame_ms": clock.eager(frame)})
@@ -298,7 +303,8 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
                     res["rows"].append(row)
                     log(f"{name}: AO {row['ao_ms']:.4g} ms, floor {row['floor_ms']:.4g} ms, "
                         f"AO/floor {row['ao/floor']:.3g}, first call {row['first_call_s']:.1f} s")
-    print_table(f"{width}x{height}: AO passes (median ms; raster {fmt(stage_ms['raster'])}, blur {fmt(stage_ms['blur'])}, "
+    print_table(f"{width}x{height}: AO passes (median ms; raster {fmt(stage_ms['raster'])}, blur {fmt(stage_ms['blur'])} "
+                f"(fast math {fmt((res.get('blur_fast') or {}).get('ms'))}), "
                 f"composite {fmt(stage_ms['composite'])})", res["rows"],
                 ["config", "formulation", "variant", "ao_ms", "floor_ms", "ao/floor", "frame_sum_ms", "max_diff_vs_generic",
                  "frac_differing", "mean_A", "k", "first_call_s"])

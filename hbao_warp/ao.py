@@ -638,5 +638,6 @@ def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device
         if params.blur_radius == 0:
             blurred = wp.clone(raw)
         else:
-            blurred = bilateral_blur(raw, gbuffer, params.blur_radius, params.blur_sharpness, device=raw.device)
+            blurred = bilateral_blur(raw, gbuffer, params.blur_radius, params.blur_sharpness, device=raw.device,
+                                     fast_math=params.fast_math)
     return AOResult(raw=raw, blurred=blurred, radius=world_radius)

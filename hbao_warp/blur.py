@@ -36,6 +36,7 @@ def bilateral_pass_kernel(
         return
     di = horizontal
     dj = 1 - horizontal
+    sharpness_over_zc = sharpness / zc  # one division per pixel, not per tap
     total = float(0.0)
     weight_sum = float(0.0)
     for o in range(-radius, radius + 1):
@@ -47,7 +48,7 @@ def bilateral_pass_kernel(
         a = src[jj, ii]
         if not wp.isfinite(a):
             continue
-        dz = sharpness * (z - zc) / zc
+        dz = (z - zc) * sharpness_over_zc
         r = float(o)
         w = wp.exp(-LN2 * (r * r * inv_two_sigma_sq + dz * dz))
         total += w * a
@@ -58,9 +59,23 @@ def bilateral_pass_kernel(
         out[j, i] = 1.0
 
 
+_FAST: list = []
+
+
+def blur_kernel(fast_math: bool = False) -> wp.Kernel:
+    """:data:`bilateral_pass_kernel`, or its copy compiled with fast math (approximate exp and
+    division on CUDA; its own module), which ``HBAOParams.fast_math`` selects."""
+    if not fast_math:
+        return bilateral_pass_kernel
+    if not _FAST:
+        _FAST.append(wp.kernel(bilateral_pass_kernel.func, module="unique",
+                               module_options={"fast_math": True, "enable_backward": False}))
+    return _FAST[0]
+
+
 def bilateral_blur(
     ao, gbuffer: GBuffer, radius_px: int, sharpness: float, device=None, out: wp.array | None = None,
-    scratch: wp.array | None = None,
+    scratch: wp.array | None = None, fast_math: bool = False,
 ) -> wp.array:
     """Cross-bilateral blur of ``ao`` ((H, W) float32 Warp or numpy array) guided by the G-buffer depth.
 
@@ -69,6 +84,7 @@ def bilateral_blur(
     (>= 0) scales the relative depth difference, so nothing bleeds across a depth edge. Only
     covered pixels contribute; background pixels come out exactly 1. ``radius_px`` 0 copies.
     ``out`` and ``scratch`` (the horizontal pass) may be preallocated (H, W) float32 arrays.
+    ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`).
     """
     shape = _check_gbuffer(gbuffer)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or not 0 <= radius_px <= MAX_BLUR_RADIUS:
@@ -90,6 +106,7 @@ def bilateral_blur(
     args = [depth, mask, int(radius_px), 1.0 / (2.0 * sigma * sigma), float(sharpness)]
     horizontal = output_array(scratch, shape, wp.float32, dev)
     out = output_array(out, shape, wp.float32, dev)
-    wp.launch(bilateral_pass_kernel, dim=shape, inputs=[ao, *args, 1], outputs=[horizontal], device=dev)
-    wp.launch(bilateral_pass_kernel, dim=shape, inputs=[horizontal, *args, 0], outputs=[out], device=dev)
+    kernel = blur_kernel(bool(fast_math))
+    wp.launch(kernel, dim=shape, inputs=[ao, *args, 1], outputs=[horizontal], device=dev)
+    wp.launch(kernel, dim=shape, inputs=[horizontal, *args, 0], outputs=[out], device=dev)
     return out

@@ -170,7 +170,7 @@ class Frame:
             wp.copy(self.blurred, self.raw)
             return self.blurred
         return bilateral_blur(self.raw, self.gbuffer, p.blur_radius, p.blur_sharpness, device=self.device,
-                              out=self.blurred, scratch=self._scratch)
+                              out=self.blurred, scratch=self._scratch, fast_math=p.fast_math)
 
     def stage_composite(self):
         return composite(self.blurred, self.gbuffer, device=self.device, out=self.image)

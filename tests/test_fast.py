@@ -11,7 +11,7 @@ from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
-from hbao_warp.lean import deinterleave_layers_kernel
+from hbao_warp.lean import deinterleave_depth
 from hbao_warp.fast import (
     FMA_CHAINS,
     AOPlan,
@@ -199,10 +199,8 @@ def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b():
     mask[2, 3] = False
     lh, lw = layer_shape((h, w))
     assert (lh, lw) == (3, 4)
-    layers = wp.zeros((16, lh, lw), dtype=float, device=DEVICE)
-    wp.launch(deinterleave_layers_kernel, dim=(16, lh, lw),
-              inputs=[wp.array(depth, dtype=float, device=DEVICE), wp.array(mask, dtype=wp.bool, device=DEVICE), 1],
-              outputs=[layers], device=DEVICE)
+    layers = wp.full((16, lh, lw), 7.0, dtype=float, device=DEVICE)  # the padding must be overwritten too
+    deinterleave_depth(wp.array(depth, dtype=float, device=DEVICE), wp.array(mask, dtype=wp.bool, device=DEVICE), layers)
     got = layers.numpy()
     expected = np.zeros_like(got)
     for j in range(h):
