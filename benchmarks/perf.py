@@ -195,11 +195,14 @@ class Post:
 # ---------------------------------------------------------------------------------------------
 # Variants and their compilation
 # ---------------------------------------------------------------------------------------------
-VARIANTS = {"generic": {}, "specialised": {"specialised": True}, "fast": {"fast_math": True}}
+VARIANTS = {"generic": {}, "specialised": {"specialised": True}, "fast": {"fast_math": True},
+            "deinterleaved fast": {"fast_math": True, "deinterleaved": True}}
 
 
-def variants_for(form: str) -> list[str]:
-    return ["generic", "specialised", "fast"] if form == "horizon" else ["generic", "specialised"]
+def variants_for(form: str, deinterleaved: bool = False) -> list[str]:
+    if form != "horizon":
+        return ["generic", "specialised"]
+    return ["generic", "specialised", "fast"] + (["deinterleaved fast"] if deinterleaved else [])
 
 
 def precompile(dev, cfg) -> dict:
@@ -262,7 +265,7 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
     for d, s in cfg["configs"]:
         for form in ("horizon", "split"):
             images = {}
-            for variant in variants_for(form):
+            for variant in variants_for(form, deinterleaved=True):
                 name = f"{width}x{height} {d}x{s}{'x1' if form == 'split' else ''} {form} {variant}"
 
                 def one_case():
