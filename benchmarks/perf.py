@@ -86,7 +86,7 @@ from common import describe_device, pick_device, print_table, write_json  # noqa
 from hbao_warp import Camera, HBAOParams  # noqa: E402
 from hbao_warp._device import time_gpu  # noqa: E402
 from hbao_warp.ao import hbao_raw  # noqa: E402
-from hbao_warp.blur import bilateral_blur, bilateral_pass, bilateral_pass_kernel, bilateral_pass_packed_kernel  # noqa: E402
+from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
 from hbao_warp.composite import DEFAULT_LIGHT_DIR, SKY, composite, composite_kernel  # noqa: E402
 from hbao_warp.fast import AOPlan, fp32_rate, horizon_noise, specialised_kernel  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
@@ -165,15 +165,18 @@ class Post:
         self.tmp = wp.empty(shape, dtype=float, device=dev)
         self.blurred = wp.empty(shape, dtype=float, device=dev)
         self.rgb = wp.empty(shape, dtype=wp.vec3, device=dev)
+        sigma = 0.5 * (params.blur_radius + 1)
+        self.blur_args = [gbuffer.depth, gbuffer.mask, int(params.blur_radius), 1.0 / (2.0 * sigma * sigma),
+                          float(params.blur_sharpness)]
         self.params = params
         light = np.asarray(DEFAULT_LIGHT_DIR, np.float64)
         light = light / np.linalg.norm(light)
         self.comp_args = [gbuffer.normal, gbuffer.mask, wp.vec3(*light), wp.vec3(0.8, 0.8, 0.8), 0.6, 0.6, wp.vec3(*SKY)]
 
     def blur(self, src, fast_math: bool = False):
-        p = self.params
-        bilateral_pass(src, self.g, p.blur_radius, p.blur_sharpness, True, self.tmp, fast_math=fast_math)
-        bilateral_pass(self.tmp, self.g, p.blur_radius, p.blur_sharpness, False, self.blurred, fast_math=fast_math)
+        kernel = blur_kernel(fast_math)
+        wp.launch(kernel, dim=self.shape, inputs=[src, *self.blur_args, 1], outputs=[self.tmp], device=self.dev)
+        wp.launch(kernel, dim=self.shape, inputs=[self.tmp, *self.blur_args, 0], outputs=[self.blurred], device=self.dev)
         return self.blurred
 
     def composite(self, ao):
@@ -214,7 +217,7 @@ def precompile(dev, cfg) -> dict:
     lean = importlib.import_module("hbao_warp.lean")
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
-               *upsample.fast_math_kernels(), bilateral_pass_packed_kernel, lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
+               *upsample.fast_math_kernels(), blur_kernel(True), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
                *lean.lean_kernels(True), *lean.lean_kernels(False)]
     for d, s in cfg["configs"]:
         kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1)]

@@ -4,7 +4,6 @@ leaking ambient occlusion across depth edges."""
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import warp as wp
@@ -60,75 +59,18 @@ def bilateral_pass_kernel(
         out[j, i] = 1.0
 
 
-@wp.kernel(enable_backward=False, module="unique", module_options={"fast_math": True})
-def bilateral_pass_packed_kernel(
-    src: wp.array(dtype=float),
-    depth: wp.array(dtype=float),
-    width: int,
-    height: int,
-    radius: int,
-    inv_two_sigma_sq: float,
-    sharpness: float,
-    horizontal: int,
-    out: wp.array(dtype=float),
-):
-    """:data:`bilateral_pass_kernel` for a G-buffer whose depth is packed (``depth_is_packed``: 0
-    exactly off the mask), on flat (H W) views, launched 1-D, with fast math: one load fewer a tap
-    (no mask) and 32-bit addressing. The same weights; values equal to float32 rounding."""
-    t = wp.tid()
-    zc = depth[t]
-    if zc == 0.0:
-        out[t] = 1.0
-        return
-    j = t / width
-    i = t - j * width
-    pos = j
-    limit = height
-    stride = width
-    if horizontal != 0:
-        pos = i
-        limit = width
-        stride = 1
-    sharpness_over_zc = sharpness / zc
-    total = float(0.0)
-    weight_sum = float(0.0)
-    for o in range(-radius, radius + 1):
-        if pos + o < 0 or pos + o >= limit:
-            continue
-        tap = t + o * stride
-        z = depth[tap]
-        if z == 0.0:
-            continue
-        a = src[tap]
-        if not wp.isfinite(a):
-            continue
-        dz = (z - zc) * sharpness_over_zc
-        r = float(o)
-        w = wp.exp(-LN2 * (r * r * inv_two_sigma_sq + dz * dz))
-        total += w * a
-        weight_sum += w
-    if weight_sum > 0.0:
-        out[t] = total / weight_sum
-    else:
-        out[t] = 1.0
+_FAST: list = []
 
 
-def bilateral_pass(src, gbuffer: GBuffer, radius_px: int, sharpness: float, horizontal: bool, out,
-                   fast_math: bool = False) -> None:
-    """Launch one pass of :func:`bilateral_blur` from ``src`` into ``out`` ((H, W) float32 arrays on
-    the G-buffer's device; no checks, no allocation, so it can be captured in a graph):
-    :data:`bilateral_pass_packed_kernel` where ``fast_math`` and the depth is packed, else
-    :data:`bilateral_pass_kernel`."""
-    sigma = 0.5 * (radius_px + 1)
-    common = [int(radius_px), 1.0 / (2.0 * sigma * sigma), float(sharpness), int(bool(horizontal))]
-    h, w = src.shape
-    if fast_math and gbuffer.depth_is_packed:
-        wp.launch(bilateral_pass_packed_kernel, dim=h * w,
-                  inputs=[src.flatten(), gbuffer.depth.flatten(), w, h, *common], outputs=[out.flatten()],
-                  device=src.device)
-    else:
-        wp.launch(bilateral_pass_kernel, dim=(h, w), inputs=[src, gbuffer.depth, gbuffer.mask, *common], outputs=[out],
-                  device=src.device)
+def blur_kernel(fast_math: bool = False) -> wp.Kernel:
+    """:data:`bilateral_pass_kernel`, or its copy compiled with fast math (approximate exp and
+    division on CUDA; its own module), which ``HBAOParams.fast_math`` selects."""
+    if not fast_math:
+        return bilateral_pass_kernel
+    if not _FAST:
+        _FAST.append(wp.kernel(bilateral_pass_kernel.func, module="unique",
+                               module_options={"fast_math": True, "enable_backward": False}))
+    return _FAST[0]
 
 
 def bilateral_blur(
@@ -142,7 +84,7 @@ def bilateral_blur(
     (>= 0) scales the relative depth difference, so nothing bleeds across a depth edge. Only
     covered pixels contribute; background pixels come out exactly 1. ``radius_px`` 0 copies.
     ``out`` and ``scratch`` (the horizontal pass) may be preallocated (H, W) float32 arrays.
-    ``fast_math`` uses :data:`bilateral_pass_packed_kernel` where the depth is packed.
+    ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`).
     """
     shape = _check_gbuffer(gbuffer)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or not 0 <= radius_px <= MAX_BLUR_RADIUS:
@@ -158,10 +100,13 @@ def bilateral_blur(
     ao = _on_device(ao, dev)
     if radius_px == 0:
         return wp.clone(ao)
-    if gbuffer.device != dev:
-        gbuffer = replace(gbuffer, depth=_on_device(gbuffer.depth, dev), mask=_on_device(gbuffer.mask, dev))
+    depth = _on_device(gbuffer.depth, dev)
+    mask = _on_device(gbuffer.mask, dev)
+    sigma = 0.5 * (radius_px + 1)
+    args = [depth, mask, int(radius_px), 1.0 / (2.0 * sigma * sigma), float(sharpness)]
     horizontal = output_array(scratch, shape, wp.float32, dev)
     out = output_array(out, shape, wp.float32, dev)
-    bilateral_pass(ao, gbuffer, radius_px, sharpness, True, horizontal, fast_math=fast_math)
-    bilateral_pass(horizontal, gbuffer, radius_px, sharpness, False, out, fast_math=fast_math)
+    kernel = blur_kernel(bool(fast_math))
+    wp.launch(kernel, dim=shape, inputs=[ao, *args, 1], outputs=[horizontal], device=dev)
+    wp.launch(kernel, dim=shape, inputs=[horizontal, *args, 0], outputs=[out], device=dev)
     return out

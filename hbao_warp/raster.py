@@ -172,9 +172,9 @@ EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 BIG_TRIANGLE_PIXELS = 2048
 BIG_TILES = 128  # measured at 4K: a frame-filling floor 0.67 ms (32 tiles: 5.7 ms), the Dragon 0.62 ms
 BIG_CAPACITY = 256
-# Threads of the big-triangle pass, which stride over its (triangle, tile) items: 2^16 is twice the
-# 32768 items of a frame-filling two-triangle floor at 128 x 128 tiles, and costs little when idle.
-BIG_THREADS = 1 << 16
+# Threads of the big-triangle pass, which stride over its (triangle, tile) items: 2^18 fills an H100
+# (132 SMs x 2048) while costing little when there is nothing to do.
+BIG_THREADS = 1 << 18
 # Smallest normal float32: external depths and normal lengths below it are invalid input.
 FLT_MIN = wp.constant(1.17549435e-38)
 

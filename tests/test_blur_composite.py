@@ -163,23 +163,3 @@ def test_composite_is_finite_on_nan_background_and_rejects_bad_input():
         composite(a, gb, ambient=float("nan"))
     with pytest.raises(ValueError, match="ao"):
         composite(a[:3], gb)
-
-
-def test_fast_blur_on_packed_depth_matches_the_exact_blur():
-    """fast_math reads the packed depth alone (no mask) on flat views: the same weights, so the same
-    image to float32 rounding, background exactly 1; without the packed promise it falls back."""
-    from dataclasses import replace
-
-    from hbao_warp import builtin_camera, builtin_scene, rasterize
-    from hbao_warp.ao import hbao_raw
-
-    g = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 96, 72), device="cpu")
-    raw = hbao_raw(g, HBAOParams(directions=4, steps=4), device="cpu")
-    exact = bilateral_blur(raw, g, 4, 40.0, device="cpu").numpy()
-    fast = bilateral_blur(raw, g, 4, 40.0, device="cpu", fast_math=True).numpy()
-    mask = g.mask.numpy().astype(bool)
-    assert np.abs(exact - raw.numpy())[mask].max() > 0.05  # the blur does something
-    np.testing.assert_allclose(fast, exact, atol=1e-5)
-    assert np.all(fast[~mask] == 1.0)
-    unpacked = bilateral_blur(raw, replace(g, depth_is_packed=False), 4, 40.0, device="cpu", fast_math=True).numpy()
-    np.testing.assert_array_equal(unpacked, exact)
