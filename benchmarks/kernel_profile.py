@@ -114,11 +114,11 @@ def main():
             def launcher(kernel, layered, block_dim=256):
                 if layered:
                     return lambda: wp.launch(kernel, dim=lean.layered_launch_dim(layers),
-                                             inputs=[layers.flatten(), wq, hq, flat_normal, intr, inv_f, width, height,
+                                             inputs=[*lean.depth_inputs(layers), wq, hq, flat_normal, intr, inv_f, width, height,
                                                      radius, inv_radius, max_r, d, s, *tail],
                                              outputs=[flat_out], device=dev, block_dim=block_dim)
                 return lambda: wp.launch(kernel, dim=width * height,
-                                         inputs=[packed.flatten(), flat_normal, intr, inv_f, width, height, radius,
+                                         inputs=[*lean.depth_inputs(packed), flat_normal, intr, inv_f, width, height, radius,
                                                  inv_radius, max_r, d, s, *tail],
                                          outputs=[flat_out], device=dev, block_dim=block_dim)
 
@@ -129,7 +129,7 @@ def main():
 
             cases = [(name, plan.run, None, "exact" if "deinterleaved" not in name else "deinterleaved plan (IEEE)")
                      for name, plan in plans.items()]
-            for regs, block_dim in ((None, 256), (None, 128)):
+            for regs, block_dim in ((None, 256), (None, 128), (64, 128)):
                 inter, layered = lean.lean_kernels(True, regs)
                 tag = ("" if regs is None else f" regs<={regs}") + ("" if block_dim == 256 else f" block {block_dim}")
                 for kern, is_layered, ref in ((inter, False, "exact"), (layered, True, "deinterleaved plan (IEEE)")):

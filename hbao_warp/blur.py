@@ -16,6 +16,20 @@ LN2 = wp.constant(math.log(2.0))
 MAX_BLUR_RADIUS = 32
 
 
+@wp.func
+def texel_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), use_mask: int, i: int, j: int) -> float:
+    """:func:`~hbao_warp.ao.covered_depth`, or for a packed depth (``use_mask`` 0) the depth alone:
+    one load a tap instead of two."""
+    if use_mask != 0:
+        return covered_depth(depth, mask, i, j)
+    if i < 0 or j < 0 or i >= depth.shape[1] or j >= depth.shape[0]:
+        return 0.0
+    z = depth[j, i]
+    if wp.isfinite(z) and z > 0.0:
+        return z
+    return 0.0
+
+
 @wp.kernel
 def bilateral_pass_kernel(
     src: wp.array2d(dtype=float),
@@ -25,12 +39,14 @@ def bilateral_pass_kernel(
     inv_two_sigma_sq: float,
     sharpness: float,
     horizontal: int,
+    use_mask: int,
     out: wp.array2d(dtype=float),
 ):
     """One 1-D pass. Weight ``exp2(-r^2 / (2 sigma^2) - (sharpness * (z - z_c) / z_c)^2)`` over
-    covered neighbours only; background pixels are 1."""
+    covered neighbours only; background pixels are 1. ``use_mask`` 0: ``depth`` is packed (0 where
+    there is no surface), so the mask is not read."""
     j, i = wp.tid()
-    zc = covered_depth(depth, mask, i, j)
+    zc = texel_depth(depth, mask, use_mask, i, j)
     if zc == 0.0:
         out[j, i] = 1.0
         return
@@ -42,7 +58,7 @@ def bilateral_pass_kernel(
     for o in range(-radius, radius + 1):
         ii = i + o * di
         jj = j + o * dj
-        z = covered_depth(depth, mask, ii, jj)
+        z = texel_depth(depth, mask, use_mask, ii, jj)
         if z == 0.0:
             continue
         a = src[jj, ii]
@@ -84,7 +100,8 @@ def bilateral_blur(
     (>= 0) scales the relative depth difference, so nothing bleeds across a depth edge. Only
     covered pixels contribute; background pixels come out exactly 1. ``radius_px`` 0 copies.
     ``out`` and ``scratch`` (the horizontal pass) may be preallocated (H, W) float32 arrays.
-    ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`).
+    ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`). A packed G-buffer
+    (``gbuffer.depth_is_packed``) is read without its mask.
     """
     shape = _check_gbuffer(gbuffer)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or not 0 <= radius_px <= MAX_BLUR_RADIUS:
@@ -107,6 +124,7 @@ def bilateral_blur(
     horizontal = output_array(scratch, shape, wp.float32, dev)
     out = output_array(out, shape, wp.float32, dev)
     kernel = blur_kernel(bool(fast_math))
-    wp.launch(kernel, dim=shape, inputs=[ao, *args, 1], outputs=[horizontal], device=dev)
-    wp.launch(kernel, dim=shape, inputs=[horizontal, *args, 0], outputs=[out], device=dev)
+    use_mask = 0 if gbuffer.depth_is_packed else 1
+    wp.launch(kernel, dim=shape, inputs=[ao, *args, 1, use_mask], outputs=[horizontal], device=dev)
+    wp.launch(kernel, dim=shape, inputs=[horizontal, *args, 0, use_mask], outputs=[out], device=dev)
     return out

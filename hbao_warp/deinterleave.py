@@ -31,7 +31,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .ao import TWO_PI, projected_radius
-from .lean import deinterleave_depth, layer_noise, layered_launch_dim, lean_args, lean_kernels
+from .lean import deinterleave_depth, depth_inputs, layer_noise, layered_launch_dim, lean_args, lean_kernels
 from .params import ATTENUATION_CODE, HBAOParams
 
 wp.set_module_options({"enable_backward": False})
@@ -128,7 +128,7 @@ class DeinterleavedAO:
         h, w = self.shape
         inv_f, inv_radius = lean_args(intrinsics, self.radius)
         # Flat views: the kernel is launched 1-D over the layer texels.
-        self.inputs = [self.layers.flatten(), self.layer_w, self.layer_h, normal.flatten(), self.intr, inv_f, w, h,
+        self.inputs = [*depth_inputs(self.layers), self.layer_w, self.layer_h, normal.flatten(), self.intr, inv_f, w, h,
                        self.radius, inv_radius, self.max_radius_px, params.directions, params.steps,
                        math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
                        params.seed, int(params.jitter)]

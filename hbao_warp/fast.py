@@ -570,15 +570,13 @@ class FullResAO:
             self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
         head, tail = _estimator_args(params)
         if self.lean:
-            from .lean import lean_kernels
-
-            from .lean import lean_args
+            from .lean import depth_inputs, lean_args, lean_kernels
 
             self.kernel = lean_kernels(fast_math=True)[0]
             inv_f, inv_radius = lean_args(intrinsics, self.radius)
             h, w = self.shape
             # Flat views: the lean kernel is launched 1-D over the pixels.
-            self.inputs = [self.packed.flatten(), normal.flatten(), self.intr, inv_f, w, h, self.radius, inv_radius,
+            self.inputs = [*depth_inputs(self.packed), normal.flatten(), self.intr, inv_f, w, h, self.radius, inv_radius,
                            self.max_radius_px, *head, *tail]
         else:
             if self.reads_packed:  # specialised

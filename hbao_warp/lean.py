@@ -42,64 +42,91 @@ from .ao import REL_EPS, TWO_PI, facing_normal, projected_radius, slice_noise
 GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 
 
-
 @wp.func
-def lean_point(
-    zt: float, ex: float, ey: float, o: float, ray_p: wp.vec3, d_ray: wp.vec3, l_p: float, l_d: float,
-    grad: wp.vec2, n_p: float, inv_f: wp.vec2,
-) -> wp.vec3:
-    """The height-field point of :func:`hbao_warp.ao.surface_at` for a texel of depth ``zt`` whose
-    centre lies ``(ex, ey)`` pixels from the step position ``q = P_px + o (dx, dy)``.
+def lean_point(zt: float, ray_q: wp.vec3, l_q: float, ray_c: wp.vec3, l_c: float, n_p: float, planar: bool) -> wp.vec3:
+    """The height-field point of :func:`hbao_warp.ao.surface_at` for a texel of depth ``zt``: its
+    height above the tangent plane moved onto the ray ``ray_q`` through the step position, or the
+    texel's own point on its centre ray ``ray_c`` where the plane faces away, grazes either ray
+    or lies behind the camera there. ``l_q = n . ray_q``, ``l_c = n . ray_c``, ``n_p = n . p``.
 
-    ``ray_p``, ``l_p``: P's view ray and ``n . ray_p``; ``d_ray``, ``l_d``: their change per
-    pixel of offset along the direction; ``grad = (n_x / fx, -n_y / fy)``, the change of
-    ``n . ray`` per pixel in x and y; ``n_p = n . p``.
+    The plane's depths along the two rays are ``n_p / l_q`` and ``n_p / l_c``, so the height moved
+    over is ``n_p (l_c - l_q) / (l_q l_c)``: one division. ``planar`` (:func:`slice_is_planar`)
+    says the facing and grazing tests pass for every ray of the slice, so they are not made.
     """
-    ray_q = ray_p + o * d_ray
-    ray_c = wp.vec3(ray_q[0] + ex * inv_f[0], ray_q[1] - ey * inv_f[1], -1.0)
-    l_q = l_p + o * l_d
-    l_c = l_q + grad[0] * ex + grad[1] * ey
-    if n_p < 0.0 and l_q < 0.0 and l_c < 0.0:
-        if l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q) and l_c * l_c > GRAZING_SQ * wp.dot(ray_c, ray_c):
-            zq = zt + n_p * (l_c - l_q) / (l_q * l_c)
-            if zq > 0.0:
-                return zq * ray_q
+    if planar or (n_p < 0.0 and l_q < 0.0 and l_c < 0.0 and l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q)
+                  and l_c * l_c > GRAZING_SQ * wp.dot(ray_c, ray_c)):
+        zq = zt + n_p * (l_c - l_q) / (l_q * l_c)
+        if zq > 0.0:
+            return zq * ray_q
     return zt * ray_c
 
 
 @wp.func
-def lean_start(
-    px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, n_p: float, l_p: float, l_d: float,
-    ray_p: wp.vec3, d_ray: wp.vec3, cos_bias: float, sin_bias: float,
-) -> float:
-    """``sin(min(asin(sin t) + bias, pi/2))`` for the tangent elevation ``t`` in direction (dx, dy):
-    the tangent plane's point one pixel along the direction (or the orthographic tangent where the
-    plane is grazing there), then ``sin(t + b) = sin t cos b + cos t sin b``."""
-    ray = ray_p + d_ray
-    l = l_p + l_d
-    t = wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
-    if n_p < 0.0 and l < 0.0 and l * l > GRAZING_SQ * wp.dot(ray, ray):
-        t = (n_p / l) * ray - p
-    length_sq = wp.dot(t, t)
-    sin_t = float(0.0)
-    if length_sq > 0.0:
-        sin_t = wp.clamp(t[2] / wp.sqrt(length_sq), -1.0, 1.0)
-    if sin_t >= cos_bias:
-        return 1.0
-    return sin_t * cos_bias + wp.sqrt(wp.max(1.0 - sin_t * sin_t, 0.0)) * sin_bias
+def slice_is_planar(n_p: float, l_p: float, l_d: float, radius_px: float, reach: float, grad: wp.vec2,
+                    ray_max_sq: float) -> bool:
+    """Whether the tangent plane faces, and does not graze, every ray of a slice: those through
+    the step positions ``o`` in [0, radius_px] pixels along it and through the texel centres up to
+    ``reach`` pixels from them on each axis. ``n . ray`` is affine along the slice (``l_p + o l_d``)
+    and changes by ``grad`` per pixel, so its largest value there is bounded at an end;
+    ``ray_max_sq`` bounds ``|ray|^2`` over the image. Twice the grazing threshold leaves room for
+    rounding, so that every per-sample test of :func:`lean_point` would pass too. Most slices are
+    planar, and their samples skip the tests."""
+    l_far = l_p + wp.max(radius_px * l_d, 0.0) + reach * (wp.abs(grad[0]) + wp.abs(grad[1]))
+    return n_p < 0.0 and l_far < 0.0 and l_far * l_far > 2.0 * GRAZING_SQ * ray_max_sq
 
 
 @wp.func
-def lean_accumulate(
-    zt: float, ex: float, ey: float, o: float, ray_p: wp.vec3, d_ray: wp.vec3, l_p: float, l_d: float, grad: wp.vec2,
-    n_p: float, inv_f: wp.vec2, p: wp.vec3, radius_sq: float, inv_radius: float, near_sq: float, attenuation: int,
-    state: wp.vec3,
+def ray_bound_sq(intr: wp.vec4, inv_f: wp.vec2, width: int, height: int) -> float:
+    """A bound on ``|ray|^2`` over the view rays through the image and 4 pixels around it."""
+    rx = wp.max(wp.abs(intr[2] + 4.0), wp.abs(float(width) + 4.0 - intr[2])) * inv_f[0]
+    ry = wp.max(wp.abs(intr[3] + 4.0), wp.abs(float(height) + 4.0 - intr[3])) * inv_f[1]
+    return 1.0 + rx * rx + ry * ry
+
+
+@wp.func
+def steps_inside(x0: float, y0: float, ddx: float, ddy: float, lo_x: float, lo_y: float, hi_x: float, hi_y: float,
+                 step_px: float, first: float, steps: int) -> int:
+    """How many of the steps ``o = (s + first) step_px`` (s = 0 .. steps - 1) have ``(x0, y0) +
+    o (ddx, ddy)`` in the box ``[lo, hi)``, given that ``(x0, y0)`` is in it: the slice leaves a box
+    once, so these are the first ones. Counting them once per slice replaces four tests a sample.
+    A step within rounding of the edge may be counted either way; its texel is then the edge one
+    or the one past it, which the caller clamps into the buffer."""
+    o_exit = float(1.0e30)
+    if ddx > 0.0:
+        o_exit = (hi_x - x0) / ddx
+    elif ddx < 0.0:
+        o_exit = (lo_x - x0) / ddx
+    if ddy > 0.0:
+        o_exit = wp.min(o_exit, (hi_y - y0) / ddy)
+    elif ddy < 0.0:
+        o_exit = wp.min(o_exit, (lo_y - y0) / ddy)
+    # s < o_exit / step_px - first; clamped before the conversion so that it cannot overflow
+    return int(wp.ceil(wp.clamp(o_exit / step_px - first, 0.0, float(steps))))
+
+
+@wp.func
+def lean_step(
+    zt: float, tx: float, ty: float, o: float, ray_p: wp.vec3, d_ray: wp.vec2, l_p: float, l_d: float,
+    texel_ray: wp.vec4, texel_l: wp.vec3, n_p: float, planar: bool, p: wp.vec3, radius_sq: float,
+    inv_radius: float, near_sq: float, attenuation: int, state: wp.vec3,
 ) -> wp.vec3:
-    """One step of the horizon march. ``state = (occlusion, sin_h, sin_h |sin_h|)``; ``zt`` 0 means
-    no sample (outside, background, own texel)."""
+    """One step of the horizon march at offset ``o`` along the slice, reading a texel of depth
+    ``zt`` (0: no sample, as outside, background or the own texel) at integer coordinates
+    ``(tx, ty)`` (as floats) of its buffer. ``state = (occlusion, sin_h, sin_h |sin_h|)``.
+
+    Everything is affine: the step's ray ``ray_p + o d_ray`` and ``n . ray = l_p + o l_d``; the
+    texel centre's ray ``(sx tx + ox, sy ty + oy, -1)`` for ``texel_ray = (sx, ox, sy, oy)`` and
+    its ``n . ray = Gx tx + Gy ty + K`` for ``texel_l = (Gx, Gy, K)``.
+
+    The horizon test compares ``h_z |h_z|`` with ``sin_h |sin_h| r^2`` (``x |x|`` is monotonic),
+    so ``r`` is needed only where the horizon rises."""
     if not (zt > 0.0):  # also refuses NaN
         return state
-    h = lean_point(zt, ex, ey, o, ray_p, d_ray, l_p, l_d, grad, n_p, inv_f) - p
+    ray_q = wp.vec3(ray_p[0] + o * d_ray[0], ray_p[1] + o * d_ray[1], -1.0)
+    l_q = l_p + o * l_d
+    ray_c = wp.vec3(texel_ray[0] * tx + texel_ray[1], texel_ray[2] * ty + texel_ray[3], -1.0)
+    l_c = texel_l[0] * tx + texel_l[1] * ty + texel_l[2]
+    h = lean_point(zt, ray_q, l_q, ray_c, l_c, n_p, planar) - p
     r_sq = wp.dot(h, h)
     if r_sq >= radius_sq or r_sq <= near_sq:
         return state
@@ -116,6 +143,35 @@ def lean_accumulate(
     return wp.vec3(state[0] + weight * (sin_s - state[1]), sin_s, sin_s * wp.abs(sin_s))
 
 
+@wp.func
+def texel_planes(n: wp.vec3, scale_x: float, offset_x: float, scale_y: float, offset_y: float) -> wp.vec3:
+    """``(Gx, Gy, K)`` of :func:`lean_step` for the texel rays ``(scale_x tx + offset_x, scale_y ty
+    + offset_y, -1)``."""
+    return wp.vec3(n[0] * scale_x, n[1] * scale_y, n[0] * offset_x + n[1] * offset_y - n[2])
+
+
+@wp.func
+def lean_start(
+    px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, n_p: float, l_p: float, l_d: float,
+    ray_p: wp.vec3, d_ray: wp.vec2, cos_bias: float, sin_bias: float,
+) -> float:
+    """``sin(min(asin(sin t) + bias, pi/2))`` for the tangent elevation ``t`` in direction (dx, dy):
+    the tangent plane's point one pixel along the direction (or the orthographic tangent where the
+    plane is grazing there), then ``sin(t + b) = sin t cos b + cos t sin b``."""
+    ray = wp.vec3(ray_p[0] + d_ray[0], ray_p[1] + d_ray[1], -1.0)
+    l = l_p + l_d
+    t = wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
+    if n_p < 0.0 and l < 0.0 and l * l > GRAZING_SQ * wp.dot(ray, ray):
+        t = (n_p / l) * ray - p
+    length_sq = wp.dot(t, t)
+    sin_t = float(0.0)
+    if length_sq > 0.0:
+        sin_t = wp.clamp(t[2] / wp.sqrt(length_sq), -1.0, 1.0)
+    if sin_t >= cos_bias:
+        return 1.0
+    return sin_t * cos_bias + wp.sqrt(wp.max(1.0 - sin_t * sin_t, 0.0)) * sin_bias
+
+
 _KERNELS: dict[tuple, tuple] = {}
 
 
@@ -123,14 +179,17 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None = None) -> tu
     """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
 
     Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
-    32-bit multiply-add (2-D Warp indexing costs some twenty integer instructions a sample).
-    interleaved, over the H W pixels: ``(packed, normal, intr, inv_f, width, height, radius,
-    inv_radius, max_radius_px, directions, steps, bias, attenuation, contrast, seed, jitter, out)``.
-    layered, over the 16 Hq Wq layer texels (:func:`layered_launch_dim`): ``(layers, layer_w,
-    layer_h, normal, intr, inv_f, width, height, radius, inv_radius, max_radius_px, directions,
-    steps, bias, attenuation, contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out``
-    are the (H, W) buffers flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``,
-    ``inv_radius = 1 / radius``, from the host (uniform: no reciprocal left in the loop).
+    32-bit multiply-add (2-D Warp indexing costs some twenty integer instructions a sample). The
+    depth is read through an array built in the kernel from its address (``ptr``), whose element
+    stride the compiler then knows. interleaved, over the H W pixels: ``(packed, packed.ptr,
+    normal, intr, inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias,
+    attenuation, contrast, seed, jitter, out)``. layered, over the 16 Hq Wq layer texels
+    (:func:`layered_launch_dim`): ``(layers, layers.ptr, layer_w, layer_h, normal, intr, inv_f,
+    width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
+    contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
+    flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 /
+    radius``, from the host (uniform: no reciprocal left in the loop). :func:`lean_inputs` builds
+    the arguments.
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
     spills); None leaves the choice to the compiler. benchmarks/kernel_profile.py measures it.
@@ -152,6 +211,13 @@ def lean_args(intr, radius: float) -> tuple:
     return wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / float(radius)
 
 
+def depth_inputs(depth) -> list:
+    """The first two arguments of a lean kernel for the depth buffer ``depth`` (packed (H, W) or
+    layered (16, Hq, Wq)): its flat view and its address. The caller keeps ``depth`` alive."""
+    flat = depth.flatten()
+    return [flat, wp.uint64(flat.ptr)]
+
+
 def _build(fast_math: bool, max_registers: int | None):
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
@@ -159,6 +225,7 @@ def _build(fast_math: bool, max_registers: int | None):
     @wp.kernel(module_options=options, module="unique", **extra)
     def horizon_lean(
         packed: wp.array(dtype=float),
+        packed_ptr: wp.uint64,
         normal: wp.array(dtype=wp.vec3),
         intr: wp.vec4,
         inv_f: wp.vec2,
@@ -200,40 +267,43 @@ def _build(fast_math: bool, max_registers: int | None):
         n_p = wp.dot(n, p)
         l_p = wp.dot(n, ray_p)
         grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
+        # Texel (ti, tj)'s centre ray: ((ti + 0.5 - cx) / fx, (cy - tj - 0.5) / fy, -1).
+        texel_ray = wp.vec4(inv_f[0], (0.5 - intr[2]) * inv_f[0], -inv_f[1], (intr[3] - 0.5) * inv_f[1])
+        texel_l = texel_planes(n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
         near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
-        w = float(width)
-        hgt = float(height)
+        ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
+        depth = wp.array(ptr=packed_ptr, shape=(width * height,), dtype=float)
+        last = width * height - 1
 
         total = float(0.0)
         for k in range(directions):
             theta = rotation + float(k) * TWO_PI / float(directions)
             dx = wp.cos(theta)
             dy = wp.sin(theta)
-            d_ray = wp.vec3(dx * inv_f[0], -dy * inv_f[1], 0.0)
+            d_ray = wp.vec2(dx * inv_f[0], -dy * inv_f[1])  # the ray's change per pixel along the slice
             l_d = grad[0] * dx + grad[1] * dy
             sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
             state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
+            planar = slice_is_planar(n_p, l_p, l_d, radius_px, 1.0, grad, ray_max_sq)
+            count = steps_inside(px, py, dx, dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
             s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
-            for _ in range(steps):
+            for _ in range(count):
                 o = (s_f + first) * step_px
                 s_f += 1.0
-                qx = px + o * dx
-                qy = py + o * dy
-                ti = int(qx)
-                tj = int(qy)
-                texel = tj * width + ti
-                # Off the image, read the pixel's own texel, which is then dropped like any own
-                # texel: one select instead of clamping both indices.
-                if not (qx >= 0.0 and qy >= 0.0 and qx < w and qy < hgt):
-                    texel = t
-                zt = packed[texel]  # unconditional: the loads do not wait on the tests
+                ti = int(px + o * dx)
+                tj = int(py + o * dy)
+                # Clamped into the buffer: a step within rounding of the image's edge can land one
+                # texel past it. Never negative, which the compiler then knows (no wrap-around of
+                # negative indices, a 32-bit offset).
+                texel = wp.max(wp.min(tj * width + ti, last), 0)
+                zt = depth[texel]  # unconditional: the loads do not wait on the tests
                 if texel == t:
                     zt = 0.0
-                state = lean_accumulate(zt, float(ti) + 0.5 - qx, float(tj) + 0.5 - qy, o, ray_p, d_ray, l_p, l_d, grad,
-                                        n_p, inv_f, p, radius_sq, inv_radius, near_sq, attenuation, state)
+                state = lean_step(zt, float(ti), float(tj), o, ray_p, d_ray, l_p, l_d, texel_ray, texel_l, n_p, planar,
+                                  p, radius_sq, inv_radius, near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
@@ -242,6 +312,7 @@ def _build(fast_math: bool, max_registers: int | None):
     @wp.kernel(module_options=options, module="unique", **extra)
     def horizon_lean_layered(
         layers: wp.array(dtype=float),
+        layers_ptr: wp.uint64,
         layer_w: int,
         layer_h: int,
         normal: wp.array(dtype=wp.vec3),
@@ -296,13 +367,19 @@ def _build(fast_math: bool, max_registers: int | None):
         n_p = wp.dot(n, p)
         l_p = wp.dot(n, ray_p)
         grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
+        # Layer texel (tx, ty) is pixel (4 tx + a, 4 ty + b): its centre ray is
+        # ((4 tx + a + 0.5 - cx) / fx, (cy - 4 ty - b - 0.5) / fy, -1).
+        texel_ray = wp.vec4(4.0 * inv_f[0], (float(a) + 0.5 - intr[2]) * inv_f[0], -4.0 * inv_f[1],
+                            (intr[3] - float(b) - 0.5) * inv_f[1])
+        texel_l = texel_planes(n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
         near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
+        ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
         # Steps move in layer coordinates: the nearest layer texel to full-resolution position q is
-        # floor(q / 4 + shift) with shift = 3/8 - a/4, and its centre lies 4 (t - (q / 4 + shift)) + 2
-        # pixels from q. A step is on the image and on the layer where q / 4 + shift lies in [lo, hi).
+        # floor(q / 4 + shift) with shift = 3/8 - a/4. A step is on the image and on the layer
+        # where q / 4 + shift lies in [lo, hi).
         shift_x = 0.375 - 0.25 * float(a)
         shift_y = 0.375 - 0.25 * float(b)
         lo_x = wp.max(0.0, shift_x)
@@ -312,36 +389,35 @@ def _build(fast_math: bool, max_registers: int | None):
         lx0 = 0.25 * px + shift_x
         ly0 = 0.25 * py + shift_y
         layer_base = t - (y * layer_w + x)
+        depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
+        last = layer_w * layer_h * 16 - 1
 
         total = float(0.0)
         for k in range(directions):
             theta = rotation + float(k) * TWO_PI / float(directions)
             dx = wp.cos(theta)
             dy = wp.sin(theta)
-            d_ray = wp.vec3(dx * inv_f[0], -dy * inv_f[1], 0.0)
+            d_ray = wp.vec2(dx * inv_f[0], -dy * inv_f[1])  # the ray's change per pixel along the slice
             l_d = grad[0] * dx + grad[1] * dy
             sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
             state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
+            # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
+            planar = slice_is_planar(n_p, l_p, l_d, radius_px, 2.5, grad, ray_max_sq)
             ldx = 0.25 * dx
             ldy = 0.25 * dy
+            count = steps_inside(lx0, ly0, ldx, ldy, lo_x, lo_y, hi_x, hi_y, step_px, first, steps)
             s_f = float(0.0)
-            for _ in range(steps):
+            for _ in range(count):
                 o = (s_f + first) * step_px
                 s_f += 1.0
-                lx = lx0 + o * ldx
-                ly = ly0 + o * ldy
-                tx = int(lx)
-                ty = int(ly)
-                texel = layer_base + ty * layer_w + tx
-                if not (lx >= lo_x and ly >= lo_y and lx < hi_x and ly < hi_y):
-                    texel = t  # off the image or the layer: the own texel, dropped below
-                zt = layers[texel]
+                tx = int(lx0 + o * ldx)
+                ty = int(ly0 + o * ldy)
+                texel = wp.max(wp.min(layer_base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
+                zt = depth[texel]
                 if texel == t:
                     zt = 0.0
-                ex = 4.0 * (float(tx) - lx) + 2.0
-                ey = 4.0 * (float(ty) - ly) + 2.0
-                state = lean_accumulate(zt, ex, ey, o, ray_p, d_ray, l_p, l_d, grad, n_p, inv_f, p, radius_sq, inv_radius,
-                                        near_sq, attenuation, state)
+                state = lean_step(zt, float(tx), float(ty), o, ray_p, d_ray, l_p, l_d, texel_ray, texel_l, n_p, planar,
+                                  p, radius_sq, inv_radius, near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))

@@ -1,5 +1,6 @@
 """Cross-bilateral blur and compositing, on analytic G-buffers (builders shared with test_ao)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -47,11 +48,15 @@ def test_blur_matches_the_written_out_filter():
     gb = make_gbuffer(np.where(mask, g["depth"], 0.0), g["normal"], mask, gb.intrinsics)
     rng = np.random.default_rng(3)
     noisy = rng.uniform(0.2, 1.0, mask.shape).astype(np.float32)
+    # The depth is 0 off the mask, so the same buffers can be declared packed: the blur then reads
+    # no mask and must give the same image.
+    packed = dataclasses.replace(gb, depth_is_packed=True)
     for radius, sharpness in ((1, 0.0), (3, 16.0), (4, 40.0)):
         got = bilateral_blur(noisy, gb, radius, sharpness, device=DEVICE).numpy()
         expected = reference_blur(noisy, g["depth"], mask, radius, sharpness)
         np.testing.assert_allclose(got, expected, atol=2e-6)
         assert np.all(got[~mask] == 1.0)
+        np.testing.assert_array_equal(bilateral_blur(noisy, packed, radius, sharpness, device=DEVICE).numpy(), got)
 
 
 def test_blur_lowers_noise_on_the_occluded_floor():
