@@ -29,8 +29,8 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import _check_gbuffer, _check_params, _on_device, covered_depth, facing_normal, tangent_plane_depth
-from .camera import unproject
+from .ao import GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth, facing_normal, tangent_plane_depth
+from .camera import unproject, view_ray
 from .params import HBAOParams
 from .raster import GBuffer
 
@@ -123,6 +123,14 @@ def upsample_kernel(
         return
     px = float(i) + 0.5
     py = float(j) + 0.5
+    # What every tap shares, computed once: the pixel's view ray and its length (the grazing test
+    # of tangent_plane_depth), the depth error's scale, the half-resolution reciprocals. A tap then
+    # costs one division, where tangent_plane_depth and unproject would cost five.
+    ray = view_ray(px, py, intr)
+    grazing = GRAZING * wp.length(ray)
+    sharpness_over_z = sharpness / z
+    inv_fx_half = 1.0 / intr_half[0]
+    inv_fy_half = 1.0 / intr_half[1]
     # Position in half-resolution texel units, relative to texel centres.
     hx = 0.5 * px - 0.5
     hy = 0.5 * py - 0.5
@@ -146,11 +154,18 @@ def upsample_kernel(
             value = ao_half[y, x]
             if not wp.isfinite(value):
                 continue
-            ps = unproject(float(x) + 0.5, float(y) + 0.5, zs, intr_half)
-            predicted = tangent_plane_depth(px, py, ps, normal_half[y, x], intr)
-            if predicted <= 0.0:
-                predicted = zs
-            error = sharpness * (z - predicted) / z
+            # The texel's tangent plane (through its point zs * ray_s, normal n) along the pixel's
+            # ray: depth n.p / n.ray, or the texel's own depth where the plane faces away or grazes.
+            n = normal_half[y, x]
+            ray_s = wp.vec3((float(x) + 0.5 - intr_half[2]) * inv_fx_half, (intr_half[3] - float(y) - 0.5) * inv_fy_half, -1.0)
+            n_p = zs * wp.dot(n, ray_s)
+            n_ray = wp.dot(n, ray)
+            predicted = zs
+            if n_p < 0.0 and n_ray < -grazing:
+                predicted = n_p / n_ray
+                if not (predicted > 0.0):
+                    predicted = zs
+            error = (z - predicted) * sharpness_over_z
             wx = fx
             if a == 0:
                 wx = 1.0 - fx

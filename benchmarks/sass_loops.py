@@ -1,0 +1,87 @@
+"""SASS of the AO kernels without a GPU: registers per thread and the instruction mix of each loop.
+
+    python benchmarks/sass_loops.py [--arch 90] [--kernels lean] [--dump DIR]
+
+Warp compiles each kernel to a cubin for ``--arch`` ahead of time (NVRTC, no driver needed),
+``cuobjdump -sass`` disassembles it, and every backward branch's body (a loop) is listed,
+innermost first, with its instruction count and opcode histogram; a kernel's step loop is the
+first one. This is how the lean kernels' cost per sample was cut: count, change, count again,
+then time on the GPU (benchmarks/kernel_profile.py). Needs ``cuobjdump`` and ``nvdisasm`` on
+PATH (``pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm``, then add their ``bin`` folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import warp as wp
+
+wp.config.enable_backward = False
+wp.config.quiet = True
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+INSTRUCTION = re.compile(r"\s*/\*([0-9a-f]{4,})\*/\s+(.*?);")
+
+
+def kernels(which: str) -> dict:
+    from hbao_warp import ao, lean
+
+    inter_fast, layered_fast = lean.lean_kernels(True)
+    inter_ieee, layered_ieee = lean.lean_kernels(False)
+    found = {"lean interleaved (fast)": inter_fast, "lean layered (fast)": layered_fast,
+             "lean interleaved (IEEE)": inter_ieee, "lean layered (IEEE)": layered_ieee}
+    if which == "all":
+        found["exact horizon"] = ao.horizon_kernel
+    return found
+
+
+def loops(sass: str) -> list[tuple[int, int, collections.Counter]]:
+    """(start address, instruction count, opcode counts) of each backward branch's body, smallest first."""
+    ins = [(int(m.group(1), 16), m.group(2).strip()) for m in map(INSTRUCTION.match, sass.splitlines()) if m]
+    index = {addr: k for k, (addr, _) in enumerate(ins)}
+    found = []
+    for k, (addr, text) in enumerate(ins):
+        target = re.search(r"\bBRA\b.*?0x([0-9a-f]+)", text)
+        if target and int(target.group(1), 16) < addr and int(target.group(1), 16) in index:
+            body = ins[index[int(target.group(1), 16)]:k + 1]
+            ops = collections.Counter(re.sub(r"^@!?U?P\w+\s+", "", t).split()[0] for _, t in body)
+            found.append((body[0][0], len(body), ops))
+    return sorted(found, key=lambda item: item[1])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--arch", type=int, default=90, help="SM architecture (90: H100 / H200)")
+    p.add_argument("--kernels", choices=("lean", "all"), default="lean")
+    p.add_argument("--dump", type=Path, default=None, help="also write each kernel's SASS here")
+    p.add_argument("--loops", type=int, default=2, help="loops listed per kernel (innermost first)")
+    args = p.parse_args()
+    for tool in ("cuobjdump", "nvdisasm"):
+        if shutil.which(tool) is None:
+            sys.exit(f"{tool} is not on PATH: pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm, then add their bin folder")
+    build = Path(tempfile.mkdtemp(prefix="hbao-sass-"))
+    for name, kernel in kernels(args.kernels).items():
+        cubin = wp.compile_aot_module(kernel.module, arch=args.arch, module_dir=build, use_ptx=False)[0]
+        sass = subprocess.run(["cuobjdump", "-sass", str(cubin)], capture_output=True, text=True, check=True).stdout
+        usage = subprocess.run(["cuobjdump", "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
+                               check=True).stdout
+        regs = re.findall(r"REG:(\d+)", usage)
+        spill = re.findall(r"LOCAL:(\d+)", usage)
+        print(f"== {name}: {regs[0] if regs else '?'} registers, {spill[0] if spill else '?'} bytes local per thread")
+        if args.dump:
+            args.dump.mkdir(parents=True, exist_ok=True)
+            (args.dump / (re.sub(r"\W+", "_", name).strip("_") + ".sass")).write_text(sass)
+        for start, count, ops in loops(sass)[: args.loops]:
+            top = ", ".join(f"{op} {n}" for op, n in ops.most_common(12))
+            print(f"   loop at {start:#06x}: {count} instructions (all paths): {top}")
+
+
+if __name__ == "__main__":
+    main()
