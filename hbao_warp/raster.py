@@ -249,9 +249,31 @@ def _raster_part(
     keys: wp.array2d(dtype=wp.uint64),
 ):
     """Cover the pixels of the (near-clipped) sub-triangle p0 p1 p2 of original triangle abc."""
-    s0 = project(p0, intr)
-    s1 = project(p1, intr)
-    s2 = project(p2, intr)
+    _raster_screen(project(p0, intr), project(p1, intr), project(p2, intr), a, b, c, tri, intr, width, height, near,
+                   far, log_near, inv_log_range, tile, tiles, keys)
+
+
+@wp.func
+def _raster_screen(
+    s0: wp.vec2,
+    s1: wp.vec2,
+    s2: wp.vec2,
+    a: wp.vec3,
+    b: wp.vec3,
+    c: wp.vec3,
+    tri: int,
+    intr: wp.vec4,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    log_near: float,
+    inv_log_range: float,
+    tile: int,
+    tiles: int,
+    keys: wp.array2d(dtype=wp.uint64),
+):
+    """Cover the pixels of the screen triangle s0 s1 s2 (projected vertices) of triangle abc."""
     lo_x = wp.min(wp.min(s0[0], s1[0]), s2[0])
     hi_x = wp.max(wp.max(s0[0], s1[0]), s2[0])
     lo_y = wp.min(wp.min(s0[1], s1[1]), s2[1])
@@ -434,6 +456,9 @@ def _raster_kernel(
     if big_capacity > 0:
         # A triangle covering many pixels would serialise its thread: hand it to the tiled pass.
         big = wp.min(wp.min(-a[2], -b[2]), -c[2]) < near  # clipped ones are usually huge
+        sa = wp.vec2()
+        sb = wp.vec2()
+        sc = wp.vec2()
         if not big:
             sa = project(a, intr)
             sb = project(b, intr)
@@ -446,6 +471,11 @@ def _raster_kernel(
             if slot < big_capacity:
                 big_list[slot] = tri
                 return
+        else:
+            # In front of the near plane (nothing to clip), and already projected: six divisions
+            # fewer than projecting again in _raster_part, and the same bits.
+            _raster_screen(sa, sb, sc, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, 0, 1, keys)
+            return
     _raster_clipped(a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, 0, 1, keys)
 
 
