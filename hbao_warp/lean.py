@@ -43,22 +43,32 @@ GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 
 
 @wp.func
-def lean_point(zt: float, ray_q: wp.vec3, l_q: float, ray_c: wp.vec3, l_c: float, n_p: float, planar: bool) -> wp.vec3:
-    """The height-field point of :func:`hbao_warp.ao.surface_at` for a texel of depth ``zt``: its
-    height above the tangent plane moved onto the ray ``ray_q`` through the step position, or the
-    texel's own point on its centre ray ``ray_c`` where the plane faces away, grazes either ray
+def lean_offset(zt: float, ray_q: wp.vec3, l_q: float, tx: float, ty: float, texel_ray: wp.vec4, l_c: float, n_p: float,
+                planar: bool, p: wp.vec3) -> wp.vec3:
+    """``h``, the offset from P of the height-field point of :func:`hbao_warp.ao.surface_at` for a
+    texel of depth ``zt``: its height above the tangent plane moved onto the ray ``ray_q`` through
+    the step position, or the texel's own point on its centre ray (``texel_ray`` at the texel's
+    coordinates ``(tx, ty)``, see :func:`lean_step`) where the plane faces away, grazes either ray
     or lies behind the camera there. ``l_q = n . ray_q``, ``l_c = n . ray_c``, ``n_p = n . p``.
 
     The plane's depths along the two rays are ``n_p / l_q`` and ``n_p / l_c``, so the height moved
     over is ``n_p (l_c - l_q) / (l_q l_c)``: one division. ``planar`` (:func:`slice_is_planar`)
-    says the facing and grazing tests pass for every ray of the slice, so they are not made.
+    says the facing and grazing tests pass for every ray of the slice, so they are not made. The
+    centre ray is built only where it is used, and P is subtracted in each branch (fused
+    multiply-adds).
     """
     if planar or (n_p < 0.0 and l_q < 0.0 and l_c < 0.0 and l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q)
-                  and l_c * l_c > GRAZING_SQ * wp.dot(ray_c, ray_c)):
+                  and l_c * l_c > GRAZING_SQ * wp.dot(texel_centre_ray(tx, ty, texel_ray), texel_centre_ray(tx, ty, texel_ray))):
         zq = zt + n_p * (l_c - l_q) / (l_q * l_c)
         if zq > 0.0:
-            return zq * ray_q
-    return zt * ray_c
+            return zq * ray_q - p
+    return zt * texel_centre_ray(tx, ty, texel_ray) - p
+
+
+@wp.func
+def texel_centre_ray(tx: float, ty: float, texel_ray: wp.vec4) -> wp.vec3:
+    """The view ray through the centre of texel ``(tx, ty)``: ``(sx tx + ox, sy ty + oy, -1)``."""
+    return wp.vec3(texel_ray[0] * tx + texel_ray[1], texel_ray[2] * ty + texel_ray[3], -1.0)
 
 
 @wp.func
@@ -69,7 +79,7 @@ def slice_is_planar(n_p: float, l_p: float, l_d: float, radius_px: float, reach:
     ``reach`` pixels from them on each axis. ``n . ray`` is affine along the slice (``l_p + o l_d``)
     and changes by ``grad`` per pixel, so its largest value there is bounded at an end;
     ``ray_max_sq`` bounds ``|ray|^2`` over the image. Twice the grazing threshold leaves room for
-    rounding, so that every per-sample test of :func:`lean_point` would pass too. Most slices are
+    rounding, so that every per-sample test of :func:`lean_offset` would pass too. Most slices are
     planar, and their samples skip the tests."""
     l_far = l_p + wp.max(radius_px * l_d, 0.0) + reach * (wp.abs(grad[0]) + wp.abs(grad[1]))
     return n_p < 0.0 and l_far < 0.0 and l_far * l_far > 2.0 * GRAZING_SQ * ray_max_sq
@@ -124,9 +134,8 @@ def lean_step(
         return state
     ray_q = wp.vec3(ray_p[0] + o * d_ray[0], ray_p[1] + o * d_ray[1], -1.0)
     l_q = l_p + o * l_d
-    ray_c = wp.vec3(texel_ray[0] * tx + texel_ray[1], texel_ray[2] * ty + texel_ray[3], -1.0)
-    l_c = texel_l[0] * tx + texel_l[1] * ty + texel_l[2]
-    h = lean_point(zt, ray_q, l_q, ray_c, l_c, n_p, planar) - p
+    l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
+    h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p)
     r_sq = wp.dot(h, h)
     if r_sq >= radius_sq or r_sq <= near_sq:
         return state
