@@ -87,7 +87,7 @@ from hbao_warp import Camera, HBAOParams  # noqa: E402
 from hbao_warp._device import time_gpu  # noqa: E402
 from hbao_warp.ao import hbao_raw  # noqa: E402
 from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
-from hbao_warp.composite import DEFAULT_LIGHT_DIR, SKY, composite, composite_kernel  # noqa: E402
+from hbao_warp.composite import blur_composite, composite, composite_kernel, fused_kernel  # noqa: E402
 from hbao_warp.fast import AOPlan, fp32_rate, horizon_noise, specialised_kernel  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.scene import load_scene  # noqa: E402
@@ -155,41 +155,37 @@ def attempt(what: str, fn, default=None):
 # Blur and composite into preallocated buffers (the library calls allocate their outputs)
 # ---------------------------------------------------------------------------------------------
 class Post:
-    """Blur and composite of one G-buffer into buffers allocated once, checked against the
-    library functions (bilateral_blur, composite) on first use."""
+    """Blur and composite of one G-buffer into buffers allocated once, through the library's
+    functions: bilateral_blur then composite, or blur_composite (the vertical pass and the shading
+    in one launch, what Frame.run does)."""
 
     def __init__(self, gbuffer, params: HBAOParams, dev):
-        self.g, self.dev = gbuffer, dev
+        self.g, self.dev, self.params = gbuffer, dev, params
         shape = tuple(gbuffer.depth.shape)
         self.shape = shape
         self.tmp = wp.empty(shape, dtype=float, device=dev)
         self.blurred = wp.empty(shape, dtype=float, device=dev)
         self.rgb = wp.empty(shape, dtype=wp.vec3, device=dev)
-        sigma = 0.5 * (params.blur_radius + 1)
-        self.blur_args = [gbuffer.depth, gbuffer.mask, int(params.blur_radius), 1.0 / (2.0 * sigma * sigma),
-                          float(params.blur_sharpness)]
-        self.params = params
-        light = np.asarray(DEFAULT_LIGHT_DIR, np.float64)
-        light = light / np.linalg.norm(light)
-        self.comp_args = [gbuffer.normal, gbuffer.mask, wp.vec3(*light), wp.vec3(0.8, 0.8, 0.8), 0.6, 0.6, wp.vec3(*SKY)]
 
     def blur(self, src, fast_math: bool = False):
-        kernel = blur_kernel(fast_math)
-        wp.launch(kernel, dim=self.shape, inputs=[src, *self.blur_args, 1], outputs=[self.tmp], device=self.dev)
-        wp.launch(kernel, dim=self.shape, inputs=[self.tmp, *self.blur_args, 0], outputs=[self.blurred], device=self.dev)
-        return self.blurred
+        p = self.params
+        return bilateral_blur(src, self.g, p.blur_radius, p.blur_sharpness, device=self.dev, out=self.blurred,
+                              scratch=self.tmp, fast_math=fast_math)
 
     def composite(self, ao):
-        wp.launch(composite_kernel, dim=self.shape, inputs=[ao, *self.comp_args], outputs=[self.rgb], device=self.dev)
-        return self.rgb
+        return composite(ao, self.g, device=self.dev, out=self.rgb)
+
+    def blur_composite(self, src, fast_math: bool = False):
+        p = self.params
+        return blur_composite(src, self.g, p.blur_radius, p.blur_sharpness, self.blurred, self.tmp, self.rgb,
+                              device=self.dev, fast_math=fast_math)
 
     def check(self, raw) -> float:
-        """Largest difference of the preallocated blur + composite from the library's."""
-        mine_blur = self.blur(raw).numpy()
-        lib_blur = bilateral_blur(raw, self.g, self.params.blur_radius, self.params.blur_sharpness, device=self.dev).numpy()
-        mine_rgb = self.composite(self.blurred).numpy()
-        lib_rgb = composite(self.blurred, self.g, device=self.dev).numpy()
-        return float(max(np.abs(mine_blur - lib_blur).max(), np.abs(mine_rgb - lib_rgb).max()))
+        """Largest difference of the fused blur + composite from the two separate calls."""
+        rgb = self.composite(self.blur(raw)).numpy()
+        blurred = self.blurred.numpy()
+        self.blur_composite(raw)
+        return float(max(np.abs(self.rgb.numpy() - rgb).max(), np.abs(self.blurred.numpy() - blurred).max()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -217,7 +213,7 @@ def precompile(dev, cfg) -> dict:
     lean = importlib.import_module("hbao_warp.lean")
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
-               *upsample.fast_math_kernels(), blur_kernel(True), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
+               *upsample.fast_math_kernels(), blur_kernel(True), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
                *lean.lean_kernels(True), *lean.lean_kernels(False)]
     for d, s in cfg["configs"]:
         kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1)]
@@ -255,10 +251,12 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
     ref = AOPlan(g, base, device=dev).run()
     res["post_check_max_diff"] = attempt("post check", lambda: post.check(ref))
     if res["post_check_max_diff"] not in (None, 0.0):
-        log(f"note: preallocated blur/composite differ from the library's by {res['post_check_max_diff']:.3g}")
+        log(f"note: the fused blur + composite differs from the separate passes by {res['post_check_max_diff']:.3g}")
     res["blur"] = attempt("blur", lambda: clock(lambda: post.blur(ref)))
     res["blur_fast"] = attempt("blur (fast math)", lambda: clock(lambda: post.blur(ref, fast_math=True)))
     res["composite"] = attempt("composite", lambda: clock(lambda: post.composite(post.blurred)))
+    res["blur_composite_fast"] = attempt("blur + composite fused (fast math)",
+                                         lambda: clock(lambda: post.blur_composite(ref, fast_math=True)))
     stage_ms = {k: (res[k] or {}).get("ms") for k in ("raster", "blur", "composite")}
 
     floor_out = wp.empty(tuple(g.depth.shape), dtype=float, device=dev)
@@ -296,9 +294,14 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
                         def frame():
                             rasterizer.run()
                             post.composite(post.blur(plan.run(), fast_math=fast_blur))
-                        t_frame = clock(frame)
-                        res["frames"].append({"case": name, "frame_ms": t_frame["ms"], "clock": t_frame["clock"],
-                                              "eager_frame_ms": clock.eager(frame)})
+
+                        def fused_frame():  # as Frame.run: the blur's vertical pass and the composite fused
+                            rasterizer.run()
+                            post.blur_composite(plan.run(), fast_math=fast_blur)
+                        for tag, fn in (("", frame), (" fused", fused_frame)):
+                            t_frame = clock(fn)
+                            res["frames"].append({"case": name + tag, "frame_ms": t_frame["ms"], "clock": t_frame["clock"],
+                                                  "eager_frame_ms": clock.eager(fn)})
                     return row
 
                 row = attempt(name, one_case)

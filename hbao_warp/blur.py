@@ -30,26 +30,24 @@ def texel_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool),
     return 0.0
 
 
-@wp.kernel
-def bilateral_pass_kernel(
+@wp.func
+def bilateral_at(
     src: wp.array2d(dtype=float),
     depth: wp.array2d(dtype=float),
     mask: wp.array2d(dtype=wp.bool),
+    use_mask: int,
+    i: int,
+    j: int,
     radius: int,
     inv_two_sigma_sq: float,
     sharpness: float,
     horizontal: int,
-    use_mask: int,
-    out: wp.array2d(dtype=float),
-):
-    """One 1-D pass. Weight ``exp2(-r^2 / (2 sigma^2) - (sharpness * (z - z_c) / z_c)^2)`` over
-    covered neighbours only; background pixels are 1. ``use_mask`` 0: ``depth`` is packed (0 where
-    there is no surface), so the mask is not read."""
-    j, i = wp.tid()
+) -> float:
+    """One 1-D pass at pixel (i, j): the weighted mean of ``src`` over covered neighbours with
+    weights ``exp2(-r^2 / (2 sigma^2) - (sharpness * (z - z_c) / z_c)^2)``; 1 on background."""
     zc = texel_depth(depth, mask, use_mask, i, j)
     if zc == 0.0:
-        out[j, i] = 1.0
-        return
+        return 1.0
     di = horizontal
     dj = 1 - horizontal
     sharpness_over_zc = sharpness / zc  # one division per pixel, not per tap
@@ -70,9 +68,26 @@ def bilateral_pass_kernel(
         total += w * a
         weight_sum += w
     if weight_sum > 0.0:
-        out[j, i] = total / weight_sum
-    else:
-        out[j, i] = 1.0
+        return total / weight_sum
+    return 1.0
+
+
+@wp.kernel
+def bilateral_pass_kernel(
+    src: wp.array2d(dtype=float),
+    depth: wp.array2d(dtype=float),
+    mask: wp.array2d(dtype=wp.bool),
+    radius: int,
+    inv_two_sigma_sq: float,
+    sharpness: float,
+    horizontal: int,
+    use_mask: int,
+    out: wp.array2d(dtype=float),
+):
+    """One 1-D pass (:func:`bilateral_at`). ``use_mask`` 0: ``depth`` is packed (0 where there is
+    no surface), so the mask is not read."""
+    j, i = wp.tid()
+    out[j, i] = bilateral_at(src, depth, mask, use_mask, i, j, radius, inv_two_sigma_sq, sharpness, horizontal)
 
 
 _FAST: list = []
@@ -91,7 +106,7 @@ def blur_kernel(fast_math: bool = False) -> wp.Kernel:
 
 def bilateral_blur(
     ao, gbuffer: GBuffer, radius_px: int, sharpness: float, device=None, out: wp.array | None = None,
-    scratch: wp.array | None = None, fast_math: bool = False,
+    scratch: wp.array | None = None, fast_math: bool = False, passes: str = "both",
 ) -> wp.array:
     """Cross-bilateral blur of ``ao`` ((H, W) float32 Warp or numpy array) guided by the G-buffer depth.
 
@@ -101,7 +116,8 @@ def bilateral_blur(
     covered pixels contribute; background pixels come out exactly 1. ``radius_px`` 0 copies.
     ``out`` and ``scratch`` (the horizontal pass) may be preallocated (H, W) float32 arrays.
     ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`). A packed G-buffer
-    (``gbuffer.depth_is_packed``) is read without its mask.
+    (``gbuffer.depth_is_packed``) is read without its mask. ``passes="horizontal"`` runs the first
+    pass only, into ``out`` (:func:`~hbao_warp.composite.blur_composite` fuses the second).
     """
     shape = _check_gbuffer(gbuffer)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or not 0 <= radius_px <= MAX_BLUR_RADIUS:
@@ -110,21 +126,34 @@ def bilateral_blur(
     if not (ok and math.isfinite(sharpness) and sharpness >= 0):
         raise ValueError(f"sharpness must be a finite number >= 0, got {sharpness!r}")
     dev = gbuffer.device if device is None else resolve_device(device)
+    ao = _check_blur_input(ao, shape, dev)
+    if radius_px == 0:
+        return wp.clone(ao)
+    if passes not in ("both", "horizontal"):
+        raise ValueError(f"passes must be 'both' or 'horizontal', got {passes!r}")
+    args = blur_pass_args(gbuffer, radius_px, sharpness, dev)
+    out = output_array(out, shape, wp.float32, dev)
+    kernel = blur_kernel(bool(fast_math))
+    if passes == "horizontal":
+        wp.launch(kernel, dim=shape, inputs=[ao, *args[:5], 1, args[5]], outputs=[out], device=dev)
+        return out
+    horizontal = output_array(scratch, shape, wp.float32, dev)
+    wp.launch(kernel, dim=shape, inputs=[ao, *args[:5], 1, args[5]], outputs=[horizontal], device=dev)
+    wp.launch(kernel, dim=shape, inputs=[horizontal, *args[:5], 0, args[5]], outputs=[out], device=dev)
+    return out
+
+
+def blur_pass_args(gbuffer: GBuffer, radius_px: int, sharpness: float, device) -> list:
+    """``(depth, mask, radius, 1 / (2 sigma^2), sharpness, use_mask)``: what a pass takes besides
+    its source, its direction and its output (checked by :func:`bilateral_blur`)."""
+    sigma = 0.5 * (radius_px + 1)
+    return [_on_device(gbuffer.depth, device), _on_device(gbuffer.mask, device), int(radius_px),
+            1.0 / (2.0 * sigma * sigma), float(sharpness), 0 if gbuffer.depth_is_packed else 1]
+
+
+def _check_blur_input(ao, shape, dev) -> wp.array:
     if isinstance(ao, np.ndarray):
         ao = wp.array(np.ascontiguousarray(ao, dtype=np.float32), dtype=wp.float32, device=dev)
     if not isinstance(ao, wp.array) or tuple(ao.shape) != shape or ao.dtype != wp.float32:
         raise ValueError(f"ao must be a float32 array of shape {shape} (the gbuffer's), got {getattr(ao, 'dtype', type(ao))} {getattr(ao, 'shape', '')}")
-    ao = _on_device(ao, dev)
-    if radius_px == 0:
-        return wp.clone(ao)
-    depth = _on_device(gbuffer.depth, dev)
-    mask = _on_device(gbuffer.mask, dev)
-    sigma = 0.5 * (radius_px + 1)
-    args = [depth, mask, int(radius_px), 1.0 / (2.0 * sigma * sigma), float(sharpness)]
-    horizontal = output_array(scratch, shape, wp.float32, dev)
-    out = output_array(out, shape, wp.float32, dev)
-    kernel = blur_kernel(bool(fast_math))
-    use_mask = 0 if gbuffer.depth_is_packed else 1
-    wp.launch(kernel, dim=shape, inputs=[ao, *args, 1, use_mask], outputs=[horizontal], device=dev)
-    wp.launch(kernel, dim=shape, inputs=[horizontal, *args, 0, use_mask], outputs=[out], device=dev)
-    return out
+    return _on_device(ao, dev)

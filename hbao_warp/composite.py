@@ -9,10 +9,28 @@ import warp as wp
 
 from ._device import resolve_device
 from .ao import AOResult, _check_gbuffer, _on_device, output_array
+from .blur import bilateral_at
 from .raster import GBuffer
 
 DEFAULT_LIGHT_DIR = tuple(np.array([-0.4, 0.7, 0.6]) / np.linalg.norm([-0.4, 0.7, 0.6]))
 SKY = (0.62, 0.74, 0.88)
+
+
+@wp.func
+def shade(a: float, covered: bool, n: wp.vec3, light: wp.vec3, albedo: wp.vec3, ambient: float, diffuse: float,
+          background: wp.vec3) -> wp.vec3:
+    """``albedo * (ambient * A + diffuse * max(0, N.L))`` clipped to [0, 1] for a covered pixel of
+    visibility ``a`` (not finite counts as 1) and normal ``n`` (any length); ``background`` if not."""
+    if not covered:
+        return background
+    if not wp.isfinite(a):
+        a = 1.0
+    n_dot_l = float(0.0)
+    length = wp.length(n)
+    if wp.isfinite(length) and length > 1.0e-6:
+        n_dot_l = wp.max(wp.dot(n, light) / length, 0.0)
+    c = albedo * (ambient * wp.clamp(a, 0.0, 1.0) + diffuse * n_dot_l)
+    return wp.vec3(wp.clamp(c[0], 0.0, 1.0), wp.clamp(c[1], 0.0, 1.0), wp.clamp(c[2], 0.0, 1.0))
 
 
 @wp.kernel
@@ -28,19 +46,44 @@ def composite_kernel(
     out: wp.array2d(dtype=wp.vec3),
 ):
     j, i = wp.tid()
-    if not mask[j, i]:
-        out[j, i] = background
-        return
-    a = ao[j, i]
-    if not wp.isfinite(a):
-        a = 1.0
-    n = normal[j, i]
-    n_dot_l = float(0.0)
-    length = wp.length(n)
-    if wp.isfinite(length) and length > 1.0e-6:
-        n_dot_l = wp.max(wp.dot(n, light) / length, 0.0)
-    c = albedo * (ambient * wp.clamp(a, 0.0, 1.0) + diffuse * n_dot_l)
-    out[j, i] = wp.vec3(wp.clamp(c[0], 0.0, 1.0), wp.clamp(c[1], 0.0, 1.0), wp.clamp(c[2], 0.0, 1.0))
+    covered = mask[j, i]
+    a = float(1.0)
+    n = wp.vec3(0.0)
+    if covered:  # background pixels' AO and normal are never read
+        a = ao[j, i]
+        n = normal[j, i]
+    out[j, i] = shade(a, covered, n, light, albedo, ambient, diffuse, background)
+
+
+@wp.kernel
+def blur_composite_kernel(
+    horizontal: wp.array2d(dtype=float),
+    depth: wp.array2d(dtype=float),
+    mask: wp.array2d(dtype=wp.bool),
+    radius: int,
+    inv_two_sigma_sq: float,
+    sharpness: float,
+    use_mask: int,
+    normal: wp.array2d(dtype=wp.vec3),
+    light: wp.vec3,
+    albedo: wp.vec3,
+    ambient: float,
+    diffuse: float,
+    background: wp.vec3,
+    blurred: wp.array2d(dtype=float),
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """The blur's vertical pass and the composite in one launch: the blurred visibility is shaded
+    while it is in a register (and stored), instead of being written and read back by a second
+    pass. The same values as :func:`~hbao_warp.blur.bilateral_blur` then :func:`composite`."""
+    j, i = wp.tid()
+    a = bilateral_at(horizontal, depth, mask, use_mask, i, j, radius, inv_two_sigma_sq, sharpness, 0)
+    blurred[j, i] = a
+    covered = mask[j, i]
+    n = wp.vec3(0.0)
+    if covered:
+        n = normal[j, i]
+    out[j, i] = shade(a, covered, n, light, albedo, ambient, diffuse, background)
 
 
 def _colour(name: str, value, lo=0.0, hi=math.inf) -> np.ndarray:
@@ -86,29 +129,63 @@ def composite(
         ao = wp.array(np.ascontiguousarray(ao, dtype=np.float32), dtype=wp.float32, device=dev)
     if not isinstance(ao, wp.array) or tuple(ao.shape) != shape or ao.dtype != wp.float32:
         raise ValueError(f"ao must be a float32 array of shape {shape} (the gbuffer's), got {getattr(ao, 'dtype', type(ao))} {getattr(ao, 'shape', '')}")
+    shading = shading_args(light_dir_view, albedo, ambient, diffuse, background)
+    out = output_array(out, shape, wp.vec3, dev)
+    wp.launch(composite_kernel, dim=shape,
+              inputs=[_on_device(ao, dev), _on_device(gbuffer.normal, dev), _on_device(gbuffer.mask, dev), *shading],
+              outputs=[out], device=dev)
+    return out
+
+
+def shading_args(light_dir_view=DEFAULT_LIGHT_DIR, albedo=0.8, ambient: float = 0.6, diffuse: float = 0.6,
+                 background=SKY) -> list:
+    """The checked ``(light, albedo, ambient, diffuse, background)`` of :func:`composite` as kernel
+    arguments (the light normalised)."""
     light = np.asarray(light_dir_view, dtype=np.float64).reshape(-1)
     if light.shape != (3,) or not np.all(np.isfinite(light)) or np.linalg.norm(light) == 0.0:
         raise ValueError(f"light_dir_view must be 3 finite numbers, not all zero, got {light_dir_view!r}")
     light = light / np.linalg.norm(light)
-    albedo_rgb = _colour("albedo", albedo, 0.0, 1.0)
-    background_rgb = _colour("background", background, 0.0, 1.0)
-    out = output_array(out, shape, wp.vec3, dev)
-    wp.launch(
-        composite_kernel,
-        dim=shape,
-        inputs=[
-            _on_device(ao, dev),
-            _on_device(gbuffer.normal, dev),
-            _on_device(gbuffer.mask, dev),
-            wp.vec3(*light),
-            wp.vec3(*albedo_rgb),
-            _scalar("ambient", ambient),
-            _scalar("diffuse", diffuse),
-            wp.vec3(*background_rgb),
-        ],
-        outputs=[out],
-        device=dev,
-    )
+    return [wp.vec3(*light), wp.vec3(*_colour("albedo", albedo, 0.0, 1.0)), _scalar("ambient", ambient),
+            _scalar("diffuse", diffuse), wp.vec3(*_colour("background", background, 0.0, 1.0))]
+
+
+_FAST: list = []
+
+
+def fused_kernel(fast_math: bool = False) -> wp.Kernel:
+    """:data:`blur_composite_kernel`, or its copy compiled with fast math (its own module), as
+    :func:`~hbao_warp.blur.blur_kernel` does for the blur."""
+    if not fast_math:
+        return blur_composite_kernel
+    if not _FAST:
+        _FAST.append(wp.kernel(blur_composite_kernel.func, module="unique",
+                               module_options={"fast_math": True, "enable_backward": False}))
+    return _FAST[0]
+
+
+def blur_composite(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, blurred: wp.array, scratch: wp.array,
+                   out: wp.array, device=None, fast_math: bool = False, **shading) -> wp.array:
+    """:func:`~hbao_warp.blur.bilateral_blur` of ``ao`` into ``blurred`` (``scratch`` holding the
+    horizontal pass), then :func:`composite` into ``out``, with the vertical pass and the shading
+    in one launch (:data:`blur_composite_kernel`); the same values as the two calls. ``radius_px``
+    >= 1; ``shading`` takes :func:`composite`'s keywords. ``fast_math`` compiles both launches with
+    fast math, as the blur's does. Returns ``out``."""
+    from .blur import bilateral_blur, blur_pass_args
+
+    shape = _check_gbuffer(gbuffer)
+    dev = gbuffer.device if device is None else resolve_device(device)
+    if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or radius_px < 1:
+        raise ValueError(f"radius_px must be an integer >= 1 (0 is a copy: use bilateral_blur, then composite), got {radius_px!r}")
+    for name, arr, dtype in (("blurred", blurred, wp.float32), ("scratch", scratch, wp.float32), ("out", out, wp.vec3)):
+        if not isinstance(arr, wp.array) or tuple(arr.shape) != shape or arr.dtype != dtype:
+            raise ValueError(f"{name} must be a preallocated {shape} array of {dtype.__name__}")
+    args = shading_args(**shading)
+    # The horizontal pass (bilateral_blur checks ao, radius and sharpness), then the fused vertical pass.
+    bilateral_blur(ao, gbuffer, int(radius_px), sharpness, device=dev, out=scratch, fast_math=fast_math,
+                   passes="horizontal")
+    pass_args = blur_pass_args(gbuffer, int(radius_px), sharpness, dev)
+    wp.launch(fused_kernel(bool(fast_math)), dim=shape, inputs=[scratch, *pass_args, _on_device(gbuffer.normal, dev), *args],
+              outputs=[blurred, out], device=dev)
     return out
 
 

@@ -14,7 +14,7 @@ from ._device import StageTimer, resolve_device, time_gpu
 from .ao import hbao, hbao_raw
 from .blur import bilateral_blur
 from .camera import Camera
-from .composite import composite, to_numpy_rgb
+from .composite import blur_composite, composite, to_numpy_rgb
 from .fast import AOPlan, uses_ao_plan
 from .params import HBAOParams
 from .raster import GBuffer, Rasterizer, rasterize
@@ -175,6 +175,17 @@ class Frame:
     def stage_composite(self):
         return composite(self.blurred, self.gbuffer, device=self.device, out=self.image)
 
+    def stage_blur_composite(self):
+        """The blur and the composite with the blur's vertical pass and the shading in one launch
+        (:func:`~hbao_warp.composite.blur_composite`): the same images as :meth:`stage_blur` then
+        :meth:`stage_composite`, one pass fewer. :meth:`run` uses it."""
+        p = self.params
+        if p.blur_radius == 0:
+            self.stage_blur()
+            return self.stage_composite()
+        return blur_composite(self.raw, self.gbuffer, p.blur_radius, p.blur_sharpness, self.blurred, self._scratch,
+                              self.image, device=self.device, fast_math=p.fast_math)
+
     def run(self):
         """Every stage once, launched from Python (or replayed from the graph once captured)."""
         if self.graph is not None:
@@ -182,8 +193,7 @@ class Frame:
             return
         self.stage_raster()
         self.stage_ao()
-        self.stage_blur()
-        self.stage_composite()
+        self.stage_blur_composite()
 
     def capture(self) -> bool:
         """Capture the frame in a CUDA graph so that :meth:`run` replays it; False where it cannot:

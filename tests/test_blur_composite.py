@@ -119,6 +119,37 @@ def test_blur_radius_zero_and_bad_input():
         bilateral_blur(ao[:, :10], gb, 2, 40.0)
 
 
+def test_fused_blur_and_composite_equal_the_two_calls():
+    import warp as wp
+
+    from hbao_warp.composite import blur_composite
+
+    gb = height_field_scene(24, 20, amp=0.3, k=6.0)
+    g = gb.numpy()
+    mask = g["mask"].copy()
+    mask[3:8, 5:9] = False
+    gb = make_gbuffer(np.where(mask, g["depth"], 0.0), g["normal"], mask, gb.intrinsics)
+    noisy = np.random.default_rng(4).uniform(0.2, 1.0, mask.shape).astype(np.float32)
+    shape = mask.shape
+    blurred, scratch = (wp.empty(shape, dtype=float, device=DEVICE) for _ in range(2))
+    image = wp.empty(shape, dtype=wp.vec3, device=DEVICE)
+    shading = dict(albedo=(0.9, 0.5, 0.2), ambient=0.7, diffuse=0.4)
+    for radius, sharpness in ((1, 0.0), (4, 40.0)):
+        blur_composite(noisy, gb, radius, sharpness, blurred, scratch, image, device=DEVICE, **shading)
+        expected = bilateral_blur(noisy, gb, radius, sharpness, device=DEVICE)
+        np.testing.assert_array_equal(blurred.numpy(), expected.numpy())
+        np.testing.assert_array_equal(to_numpy_rgb(image), to_numpy_rgb(composite(expected, gb, device=DEVICE, **shading)))
+    assert to_numpy_rgb(image)[~mask].tolist() == [list(np.float32(SKY))] * int((~mask).sum())
+    with pytest.raises(ValueError, match="radius_px"):
+        blur_composite(noisy, gb, 0, 40.0, blurred, scratch, image, device=DEVICE)
+    with pytest.raises(ValueError, match="out"):
+        blur_composite(noisy, gb, 2, 40.0, blurred, scratch, blurred, device=DEVICE)
+    with pytest.raises(ValueError, match="sharpness"):
+        blur_composite(noisy, gb, 2, -1.0, blurred, scratch, image, device=DEVICE)
+    with pytest.raises(ValueError, match="ambient"):
+        blur_composite(noisy, gb, 2, 40.0, blurred, scratch, image, device=DEVICE, ambient=-1.0)
+
+
 # ---------------------------------------------------------------------------------------------
 # Compositing
 # ---------------------------------------------------------------------------------------------

@@ -81,6 +81,11 @@ def test_frame_reuses_its_buffers_and_matches_render():
     result = hw.render(scene, camera, params, device="cpu")
     np.testing.assert_array_equal(frame.raw.numpy(), result.ao_raw)
     np.testing.assert_array_equal(frame.blurred.numpy(), result.ao)
+    # The frame fuses the blur's vertical pass with the composite; render() runs them apart.
+    np.testing.assert_array_equal(hw.to_numpy_rgb(frame.image), result.composite)
+    frame.image.zero_()
+    frame.stage_composite()  # the stand-alone pass on the fused pass's blurred image
+    np.testing.assert_array_equal(hw.to_numpy_rgb(frame.image), result.composite)
     assert frame.capture() is False  # graphs are a CUDA feature; the CPU keeps launching
     t = time_frame(scene, camera, params, device="cpu", repeats=2, warmup=0)
     assert set(t["stages"]) == {"raster", "ao", "blur", "composite"} and t["clock"] == "cpu-wall"
