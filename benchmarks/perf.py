@@ -208,12 +208,11 @@ def precompile(dev, cfg) -> dict:
     import os
 
     # importlib: the package exports functions named like some of its modules (composite, ...)
-    ao, raster, fast, upsample, deinterleave = (importlib.import_module(f"hbao_warp.{m}")
-                                                for m in ("ao", "raster", "fast", "upsample", "deinterleave"))
+    ao, raster, fast, upsample = (importlib.import_module(f"hbao_warp.{m}") for m in ("ao", "raster", "fast", "upsample"))
     lean = importlib.import_module("hbao_warp.lean")
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
-               *upsample.fast_math_kernels(), blur_kernel(True), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, deinterleave.layered_gather_floor_kernel,
+               *upsample.fast_math_kernels(), blur_kernel(True), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, lean.lean_gather_floor_kernel, lean.lean_layered_gather_floor_kernel,
                *lean.lean_kernels(True), *lean.lean_kernels(False)]
     for d, s in cfg["configs"]:
         kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1)]

@@ -30,8 +30,8 @@ import math
 import warp as wp
 
 from ._device import resolve_device
-from .ao import TWO_PI, projected_radius
-from .lean import deinterleave_depth, depth_inputs, layer_noise, layered_launch_dim, lean_args, lean_kernels
+from .lean import (deinterleave_depth, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
+                   lean_layered_gather_floor_kernel)
 from .params import ATTENUATION_CODE, HBAOParams
 
 wp.set_module_options({"enable_backward": False})
@@ -42,63 +42,6 @@ LAYERS = 4  # per axis: 4 x 4 layers
 def layer_shape(shape) -> tuple[int, int]:
     """(Hq, Wq) = (ceil(H / 4), ceil(W / 4))."""
     return (int(shape[0]) + LAYERS - 1) // LAYERS, (int(shape[1]) + LAYERS - 1) // LAYERS
-
-
-@wp.kernel
-def layered_gather_floor_kernel(
-    layers: wp.array3d(dtype=float),
-    normal: wp.array2d(dtype=wp.vec3),
-    intr: wp.vec4,
-    width: int,
-    height: int,
-    radius: float,
-    max_radius_px: float,
-    directions: int,
-    steps: int,
-    seed: int,
-    jitter: int,
-    out: wp.array2d(dtype=float),
-):
-    """Reads what the deinterleaved kernel reads (same layer noise and addressing) and writes the
-    sum; no AO math. Launched over (16, Hq, Wq)."""
-    l, y, x = wp.tid()
-    a = l % 4
-    b = l // 4
-    i = 4 * x + a
-    j = 4 * y + b
-    if i >= width or j >= height:
-        return
-    z = layers[l, y, x]
-    if z == 0.0:
-        out[j, i] = 0.0
-        return
-    nrm = normal[j, i]
-    total = z + nrm[0] + nrm[1] + nrm[2]
-    radius_px = projected_radius(radius, z, intr, max_radius_px)
-    if radius_px >= 1.0:
-        step_px = radius_px / float(steps + 1)
-        noise = layer_noise(seed, l, directions, jitter)
-        px = float(i) + 0.5
-        py = float(j) + 0.5
-        layer_w = layers.shape[2]
-        layer_h = layers.shape[1]
-        for k in range(directions):
-            theta = noise[0] + float(k) * TWO_PI / float(directions)
-            dx = wp.cos(theta)
-            dy = wp.sin(theta)
-            for s in range(steps):
-                offset = (float(s) + noise[1]) * step_px
-                qx = px + offset * dx
-                qy = py + offset * dy
-                if qx >= 0.0 and qy >= 0.0 and qx < float(width) and qy < float(height):
-                    lx = (qx - float(a) - 0.5) * 0.25 + 0.5
-                    ly = (qy - float(b) - 0.5) * 0.25 + 0.5
-                    if lx >= 0.0 and ly >= 0.0 and lx < float(layer_w) and ly < float(layer_h):
-                        tx = int(lx)
-                        ty = int(ly)
-                        if tx != x or ty != y:
-                            total += layers[l, ty, tx]
-    out[j, i] = total
 
 
 class DeinterleavedAO:
@@ -145,16 +88,18 @@ class DeinterleavedAO:
         return self.out
 
     def floor(self, out=None, steps: int | None = None) -> wp.array:
-        """The layered gather floor into ``out`` (allocated if None), after the deinterleave pass
-        that :meth:`run` also does."""
+        """The layered gather floor (:data:`~hbao_warp.lean.lean_layered_gather_floor_kernel`: the
+        kernel's loop and loads, no AO math) into ``out`` (allocated if None), after the
+        deinterleave pass that :meth:`run` also does."""
         p = self.params
         out = wp.empty(self.shape, dtype=float, device=self.device) if out is None else out
         self.deinterleave()
         h, w = self.shape
-        wp.launch(layered_gather_floor_kernel, dim=self.layers.shape,
-                  inputs=[self.layers, self.normal, self.intr, w, h, self.radius, self.max_radius_px, p.directions,
-                          p.steps if steps is None else int(steps), p.seed, int(p.jitter)],
-                  outputs=[out], device=self.device)
+        wp.launch(lean_layered_gather_floor_kernel, dim=layered_launch_dim(self.layers),
+                  inputs=[*depth_inputs(self.layers), self.layer_w, self.layer_h, self.normal.flatten(), self.intr, w, h,
+                          self.radius, self.max_radius_px, p.directions, p.steps if steps is None else int(steps),
+                          p.seed, int(p.jitter)],
+                  outputs=[out.flatten()], device=self.device, block_dim=128)
         return out
 
 

@@ -608,7 +608,8 @@ class FullResAO:
     def floor(self, out=None, steps: int | None = None) -> wp.array:
         """Launch the gather floor of this pass into ``out`` (allocated if None) and return it:
         generic passes read mask + depth, specialised ones pack first (as :meth:`run` does) and
-        read the packed depth. ``steps`` overrides the samples per direction (for "split", whose
+        read the packed depth, the lean (fast-math) one has the lean kernel's own loop and loads
+        (:data:`~hbao_warp.lean.lean_gather_floor_kernel`). ``steps`` overrides the samples per direction (for "split", whose
         addresses depend on the horizon found, the benchmark reads ``steps * (1 + normal_rays)``
         texels per direction along the screen-space directions instead)."""
         p = self.params
@@ -617,7 +618,15 @@ class FullResAO:
         common = [self.intr, self.radius, self.max_radius_px, p.directions, steps, p.seed, int(p.jitter)]
         if self._needs_pack:
             self.pack()
-        if self.reads_packed:
+        if self.lean:
+            from .lean import depth_inputs, lean_gather_floor_kernel
+
+            h, w = self.shape
+            wp.launch(lean_gather_floor_kernel, dim=h * w,
+                      inputs=[*depth_inputs(self.packed), self.normal.flatten(), self.intr, w, h, self.radius,
+                              self.max_radius_px, p.directions, steps, p.seed, int(p.jitter)],
+                      outputs=[out.flatten()], device=self.device)
+        elif self.reads_packed:
             wp.launch(packed_gather_floor_kernel, dim=self.shape, inputs=[self.packed, self.normal, *common],
                       outputs=[out], device=self.device)
         else:

@@ -436,6 +436,130 @@ def _build(fast_math: bool, max_registers: int | None):
 
 
 # ---------------------------------------------------------------------------------------------
+# Gather floors: the lean kernels' loads and loop, no AO math
+# ---------------------------------------------------------------------------------------------
+@wp.kernel(enable_backward=False)
+def lean_gather_floor_kernel(
+    packed: wp.array(dtype=float),
+    packed_ptr: wp.uint64,
+    normal: wp.array(dtype=wp.vec3),
+    intr: wp.vec4,
+    width: int,
+    height: int,
+    radius: float,
+    max_radius_px: float,
+    directions: int,
+    steps: int,
+    seed: int,
+    jitter: int,
+    out: wp.array(dtype=float),
+):
+    """The floor of the interleaved lean kernel: its noise, its step count per slice and its
+    loads (the packed depth through the same typed pointer, the own texel skipped), summed; no AO
+    math. Written per pixel: the depth, the normal's components and every texel read."""
+    t = wp.tid()
+    z = packed[t]
+    if not (z > 0.0 and wp.isfinite(z)):
+        out[t] = 0.0
+        return
+    nrm = normal[t]
+    total = z + nrm[0] + nrm[1] + nrm[2]
+    radius_px = projected_radius(radius, z, intr, max_radius_px)
+    if radius_px >= 1.0:
+        j = t / width
+        i = t - j * width
+        px = float(i) + 0.5
+        py = float(j) + 0.5
+        step_px = radius_px / float(steps + 1)
+        noise = slice_noise(seed, i, j, width, directions, jitter)
+        depth = wp.array(ptr=packed_ptr, shape=(width * height,), dtype=float)
+        last = width * height - 1
+        for k in range(directions):
+            theta = noise[0] + float(k) * TWO_PI / float(directions)
+            dx = wp.cos(theta)
+            dy = wp.sin(theta)
+            count = steps_inside(px, py, dx, dy, 0.0, 0.0, float(width), float(height), step_px, noise[1], steps)
+            s_f = float(0.0)
+            for _ in range(count):
+                o = (s_f + noise[1]) * step_px
+                s_f += 1.0
+                texel = wp.max(wp.min(int(py + o * dy) * width + int(px + o * dx), last), 0)
+                zt = depth[texel]
+                if texel != t:
+                    total += zt
+    out[t] = total
+
+
+@wp.kernel(enable_backward=False)
+def lean_layered_gather_floor_kernel(
+    layers: wp.array(dtype=float),
+    layers_ptr: wp.uint64,
+    layer_w: int,
+    layer_h: int,
+    normal: wp.array(dtype=wp.vec3),
+    intr: wp.vec4,
+    width: int,
+    height: int,
+    radius: float,
+    max_radius_px: float,
+    directions: int,
+    steps: int,
+    seed: int,
+    jitter: int,
+    out: wp.array(dtype=float),
+):
+    """The floor of the layered lean kernel (its thread order, layer noise, step counts and
+    loads), as :data:`lean_gather_floor_kernel` is of the interleaved one."""
+    t = wp.tid()
+    x = t % layer_w
+    row = t / layer_w
+    y = row % layer_h
+    l = row / layer_h
+    a = l % 4
+    b = l / 4
+    i = 4 * x + a
+    j = 4 * y + b
+    if i >= width or j >= height:
+        return
+    pixel = j * width + i
+    z = layers[t]
+    if not (z > 0.0 and wp.isfinite(z)):
+        out[pixel] = 0.0
+        return
+    nrm = normal[pixel]
+    total = z + nrm[0] + nrm[1] + nrm[2]
+    radius_px = projected_radius(radius, z, intr, max_radius_px)
+    if radius_px >= 1.0:
+        step_px = radius_px / float(steps + 1)
+        noise = layer_noise(seed, l, directions, jitter)
+        shift_x = 0.375 - 0.25 * float(a)
+        shift_y = 0.375 - 0.25 * float(b)
+        lo_x = wp.max(0.0, shift_x)
+        lo_y = wp.max(0.0, shift_y)
+        hi_x = wp.min(float(layer_w), 0.25 * float(width) + shift_x)
+        hi_y = wp.min(float(layer_h), 0.25 * float(height) + shift_y)
+        lx0 = 0.25 * (float(i) + 0.5) + shift_x
+        ly0 = 0.25 * (float(j) + 0.5) + shift_y
+        layer_base = t - (y * layer_w + x)
+        depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
+        last = layer_w * layer_h * 16 - 1
+        for k in range(directions):
+            theta = noise[0] + float(k) * TWO_PI / float(directions)
+            ldx = 0.25 * wp.cos(theta)
+            ldy = 0.25 * wp.sin(theta)
+            count = steps_inside(lx0, ly0, ldx, ldy, lo_x, lo_y, hi_x, hi_y, step_px, noise[1], steps)
+            s_f = float(0.0)
+            for _ in range(count):
+                o = (s_f + noise[1]) * step_px
+                s_f += 1.0
+                texel = wp.max(wp.min(layer_base + int(ly0 + o * ldy) * layer_w + int(lx0 + o * ldx), last), 0)
+                zt = depth[texel]
+                if texel != t:
+                    total += zt
+    out[pixel] = total
+
+
+# ---------------------------------------------------------------------------------------------
 # Deinterleaving: 16 layers
 # ---------------------------------------------------------------------------------------------
 @wp.func

@@ -269,6 +269,51 @@ def test_gather_floor_reads_the_horizon_kernels_texels():
     np.testing.assert_allclose(out.numpy(), expected, rtol=1e-6)
 
 
+def test_lean_floors_read_the_lean_kernels_texels(courtyard):
+    """The lean floors count what the lean kernels read: the interleaved one the texels of the
+    packed floor (checked above against numpy), the layered one those of its layer addressing,
+    counted here in numpy (float32, as the kernel) on a plane with a hole."""
+    plan = AOPlan(courtyard, HBAOParams(seed=3, fast_math=True, **SMALL), device=DEVICE)
+    lean_floor = plan.inner.floor().numpy()
+    packed_floor = AOPlan(courtyard, HBAOParams(seed=3, specialised=True, **SMALL), device=DEVICE).inner.floor().numpy()
+    np.testing.assert_allclose(lean_floor, packed_floor, rtol=1e-6)
+
+    gb, _ = planes_gbuffer(26, 18, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), lambda q: np.hypot(q[..., 0] - 0.3, q[..., 1]) > 0.25)])
+    mask = covered(gb)
+    h, w = mask.shape
+    directions, steps, radius = 4, 3, 0.5
+    params = HBAOParams(directions=directions, steps=steps, radius=radius, jitter=False, deinterleaved=True, fast_math=True)
+    floor = AOPlan(gb, params, device=DEVICE).inner.floor().numpy()
+    hq, wq = layer_shape((h, w))
+    f32 = np.float32
+    step = f32(radius) * f32(gb.intrinsics[0]) / f32(3.0) / f32(steps + 1)
+    expected = np.zeros((h, w))
+    for j in range(h):
+        for i in range(w):
+            if not mask[j, i]:
+                continue
+            a, b, x, y = i % 4, j % 4, i // 4, j // 4
+            shift_x, shift_y = f32(0.375) - f32(0.25) * f32(a), f32(0.375) - f32(0.25) * f32(b)
+            lo_x, lo_y = max(f32(0), shift_x), max(f32(0), shift_y)
+            hi_x, hi_y = min(f32(wq), f32(0.25) * f32(w) + shift_x), min(f32(hq), f32(0.25) * f32(h) + shift_y)
+            lx0, ly0 = f32(0.25) * f32(i + 0.5) + shift_x, f32(0.25) * f32(j + 0.5) + shift_y
+            count = 0
+            for k in range(directions):
+                theta = f32(k) * f32(2 * math.pi) / f32(directions)
+                ldx, ldy = f32(0.25) * np.cos(theta, dtype=f32), f32(0.25) * np.sin(theta, dtype=f32)
+                for s_ in range(steps):
+                    lx, ly = lx0 + f32(s_ + 1) * step * ldx, ly0 + f32(s_ + 1) * step * ldy
+                    if not (lo_x <= lx < hi_x and lo_y <= ly < hi_y):
+                        break  # a slice leaves the image once
+                    tx, ty = int(lx), int(ly)
+                    ti, tj = 4 * tx + a, 4 * ty + b  # may be the layer's zero padding past the image
+                    if (tx, ty) != (x, y) and ti < w and tj < h and mask[tj, ti]:
+                        count += 1
+            expected[j, i] = 3.0 * (1 + count) + 1.0  # normal (0, 0, 1)
+    assert expected[mask].max() > 3.0 * 4 + 1.0  # most steps land on the plane
+    np.testing.assert_allclose(floor, expected, rtol=1e-6)
+
+
 def test_floor_follows_the_jittered_draws(courtyard):
     """With jitter, the floor's steps use the draws horizon_noise reports (and the kernel uses)."""
     h, w = courtyard.depth.shape
