@@ -141,6 +141,7 @@ def main():
             cases += [
                 ("floor: exact addressing", lambda: plans["exact"].inner.floor(floor_out), None, None),
                 ("floor: packed", packed_floor, packed_gather_floor_kernel, None),
+                ("floor: lean interleaved", lambda: plans["fast_math plan"].inner.floor(floor_out), None, None),
                 ("floor: layered", lambda: plans["deinterleaved plan (IEEE)"].inner.floor(floor_out), None, None),
                 ("pack pass", pack, pack_depth_kernel, None),
                 ("deinterleave pass", deinterleave, lean.deinterleave_layers_kernel, None),
