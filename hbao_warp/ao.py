@@ -66,6 +66,15 @@ def covered_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool
         return 0.0
     if not mask[j, i]:
         return 0.0
+    return finite_depth(depth, i, j)
+
+
+@wp.func
+def finite_depth(depth: wp.array2d(dtype=float), i: int, j: int) -> float:
+    """Depth of texel (column i, row j), or 0 outside the image or where it is not finite and
+    positive: :func:`covered_depth` of a packed depth (0 wherever there is no surface)."""
+    if i < 0 or j < 0 or i >= depth.shape[1] or j >= depth.shape[0]:
+        return 0.0
     z = depth[j, i]
     if wp.isfinite(z) and z > 0.0:
         return z

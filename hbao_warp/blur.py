@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import _check_gbuffer, _on_device, covered_depth, output_array
+from .ao import _check_gbuffer, _on_device, covered_depth, finite_depth, output_array
 from .raster import GBuffer
 
 LN2 = wp.constant(math.log(2.0))
@@ -18,16 +18,11 @@ MAX_BLUR_RADIUS = 32
 
 @wp.func
 def texel_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), use_mask: int, i: int, j: int) -> float:
-    """:func:`~hbao_warp.ao.covered_depth`, or for a packed depth (``use_mask`` 0) the depth alone:
-    one load a tap instead of two."""
+    """:func:`~hbao_warp.ao.covered_depth`, or for a packed depth (``use_mask`` 0) the same with
+    the mask taken as everywhere True (the packed depth is 0 off it): one load a tap, not two."""
     if use_mask != 0:
         return covered_depth(depth, mask, i, j)
-    if i < 0 or j < 0 or i >= depth.shape[1] or j >= depth.shape[0]:
-        return 0.0
-    z = depth[j, i]
-    if wp.isfinite(z) and z > 0.0:
-        return z
-    return 0.0
+    return finite_depth(depth, i, j)
 
 
 @wp.func

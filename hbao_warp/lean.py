@@ -181,6 +181,46 @@ def lean_start(
     return sin_t * cos_bias + wp.sqrt(wp.max(1.0 - sin_t * sin_t, 0.0)) * sin_bias
 
 
+@wp.struct
+class LayerWalk:
+    """Where a thread of the layered kernels sits and how its steps move (:func:`layer_walk`)."""
+
+    layer: int  # l = 4 b + a
+    a: int
+    b: int
+    i: int  # its full-resolution pixel (4 x + a, 4 y + b)
+    j: int
+    base: int  # the flat index of its layer's first texel
+    start: wp.vec2  # its own position in layer coordinates (x + 0.5, y + 0.5)
+    lo: wp.vec2  # the box of layer positions that are on the image and on the layer
+    hi: wp.vec2
+
+
+@wp.func
+def layer_walk(t: int, layer_w: int, layer_h: int, width: int, height: int) -> LayerWalk:
+    """Thread ``t`` of a layered launch: layer texel ``t`` in layer-major order, so a warp is 32
+    neighbours of one layer row and the thread index is the texel's own index.
+
+    Steps move in layer coordinates: the nearest layer texel to full-resolution position q is
+    floor(q / 4 + shift) with shift = 3/8 - a/4 (per axis), and a step is on the image and on the
+    layer where q / 4 + shift lies in [lo, hi)."""
+    w = LayerWalk()
+    x = t % layer_w
+    row = t / layer_w
+    y = row % layer_h
+    w.layer = row / layer_h
+    w.a = w.layer % 4
+    w.b = w.layer / 4
+    w.i = 4 * x + w.a
+    w.j = 4 * y + w.b
+    w.base = t - (y * layer_w + x)
+    shift = wp.vec2(0.375 - 0.25 * float(w.a), 0.375 - 0.25 * float(w.b))
+    w.start = wp.vec2(0.25 * (float(w.i) + 0.5) + shift[0], 0.25 * (float(w.j) + 0.5) + shift[1])
+    w.lo = wp.vec2(wp.max(0.0, shift[0]), wp.max(0.0, shift[1]))
+    w.hi = wp.vec2(wp.min(float(layer_w), 0.25 * float(width) + shift[0]), wp.min(float(layer_h), 0.25 * float(height) + shift[1]))
+    return w
+
+
 _KERNELS: dict[tuple, tuple] = {}
 
 
@@ -341,17 +381,10 @@ def _build(fast_math: bool, max_registers: int | None):
         jitter: int,
         out: wp.array(dtype=float),
     ):
-        # One thread per layer texel, in layer-major order, so a warp is 32 neighbours of one layer
-        # row and the thread index is the texel's own index.
         t = wp.tid()
-        x = t % layer_w
-        row = t / layer_w
-        y = row % layer_h
-        l = row / layer_h
-        a = l % 4
-        b = l / 4
-        i = 4 * x + a
-        j = 4 * y + b
+        walk = layer_walk(t, layer_w, layer_h, width, height)
+        i = walk.i
+        j = walk.j
         if i >= width or j >= height:
             return
         pixel = j * width + i
@@ -369,7 +402,7 @@ def _build(fast_math: bool, max_registers: int | None):
             out[pixel] = 1.0
             return
         step_px = radius_px / float(steps + 1)
-        noise = layer_noise(seed, l, directions, jitter)
+        noise = layer_noise(seed, walk.layer, directions, jitter)
         rotation = noise[0]
         first = noise[1]
 
@@ -378,26 +411,16 @@ def _build(fast_math: bool, max_registers: int | None):
         grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
         # Layer texel (tx, ty) is pixel (4 tx + a, 4 ty + b): its centre ray is
         # ((4 tx + a + 0.5 - cx) / fx, (cy - 4 ty - b - 0.5) / fy, -1).
-        texel_ray = wp.vec4(4.0 * inv_f[0], (float(a) + 0.5 - intr[2]) * inv_f[0], -4.0 * inv_f[1],
-                            (intr[3] - float(b) - 0.5) * inv_f[1])
+        texel_ray = wp.vec4(4.0 * inv_f[0], (float(walk.a) + 0.5 - intr[2]) * inv_f[0], -4.0 * inv_f[1],
+                            (intr[3] - float(walk.b) - 0.5) * inv_f[1])
         texel_l = texel_planes(n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
         near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
-        # Steps move in layer coordinates: the nearest layer texel to full-resolution position q is
-        # floor(q / 4 + shift) with shift = 3/8 - a/4. A step is on the image and on the layer
-        # where q / 4 + shift lies in [lo, hi).
-        shift_x = 0.375 - 0.25 * float(a)
-        shift_y = 0.375 - 0.25 * float(b)
-        lo_x = wp.max(0.0, shift_x)
-        lo_y = wp.max(0.0, shift_y)
-        hi_x = wp.min(float(layer_w), 0.25 * float(width) + shift_x)
-        hi_y = wp.min(float(layer_h), 0.25 * float(height) + shift_y)
-        lx0 = 0.25 * px + shift_x
-        ly0 = 0.25 * py + shift_y
-        layer_base = t - (y * layer_w + x)
+        lx0 = walk.start[0]
+        ly0 = walk.start[1]
         depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
         last = layer_w * layer_h * 16 - 1
 
@@ -414,14 +437,14 @@ def _build(fast_math: bool, max_registers: int | None):
             planar = slice_is_planar(n_p, l_p, l_d, radius_px, 2.5, grad, ray_max_sq)
             ldx = 0.25 * dx
             ldy = 0.25 * dy
-            count = steps_inside(lx0, ly0, ldx, ldy, lo_x, lo_y, hi_x, hi_y, step_px, first, steps)
+            count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
             s_f = float(0.0)
             for _ in range(count):
                 o = (s_f + first) * step_px
                 s_f += 1.0
                 tx = int(lx0 + o * ldx)
                 ty = int(ly0 + o * ldy)
-                texel = wp.max(wp.min(layer_base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
+                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
                 zt = depth[texel]
                 if texel == t:
                     zt = 0.0
@@ -511,17 +534,10 @@ def lean_layered_gather_floor_kernel(
     """The floor of the layered lean kernel (its thread order, layer noise, step counts and
     loads), as :data:`lean_gather_floor_kernel` is of the interleaved one."""
     t = wp.tid()
-    x = t % layer_w
-    row = t / layer_w
-    y = row % layer_h
-    l = row / layer_h
-    a = l % 4
-    b = l / 4
-    i = 4 * x + a
-    j = 4 * y + b
-    if i >= width or j >= height:
+    walk = layer_walk(t, layer_w, layer_h, width, height)
+    if walk.i >= width or walk.j >= height:
         return
-    pixel = j * width + i
+    pixel = walk.j * width + walk.i
     z = layers[t]
     if not (z > 0.0 and wp.isfinite(z)):
         out[pixel] = 0.0
@@ -531,28 +547,20 @@ def lean_layered_gather_floor_kernel(
     radius_px = projected_radius(radius, z, intr, max_radius_px)
     if radius_px >= 1.0:
         step_px = radius_px / float(steps + 1)
-        noise = layer_noise(seed, l, directions, jitter)
-        shift_x = 0.375 - 0.25 * float(a)
-        shift_y = 0.375 - 0.25 * float(b)
-        lo_x = wp.max(0.0, shift_x)
-        lo_y = wp.max(0.0, shift_y)
-        hi_x = wp.min(float(layer_w), 0.25 * float(width) + shift_x)
-        hi_y = wp.min(float(layer_h), 0.25 * float(height) + shift_y)
-        lx0 = 0.25 * (float(i) + 0.5) + shift_x
-        ly0 = 0.25 * (float(j) + 0.5) + shift_y
-        layer_base = t - (y * layer_w + x)
+        noise = layer_noise(seed, walk.layer, directions, jitter)
         depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
         last = layer_w * layer_h * 16 - 1
         for k in range(directions):
             theta = noise[0] + float(k) * TWO_PI / float(directions)
             ldx = 0.25 * wp.cos(theta)
             ldy = 0.25 * wp.sin(theta)
-            count = steps_inside(lx0, ly0, ldx, ldy, lo_x, lo_y, hi_x, hi_y, step_px, noise[1], steps)
+            count = steps_inside(walk.start[0], walk.start[1], ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1],
+                                 step_px, noise[1], steps)
             s_f = float(0.0)
             for _ in range(count):
                 o = (s_f + noise[1]) * step_px
                 s_f += 1.0
-                texel = wp.max(wp.min(layer_base + int(ly0 + o * ldy) * layer_w + int(lx0 + o * ldx), last), 0)
+                texel = wp.max(wp.min(walk.base + int(walk.start[1] + o * ldy) * layer_w + int(walk.start[0] + o * ldx), last), 0)
                 zt = depth[texel]
                 if texel != t:
                     total += zt

@@ -229,31 +229,6 @@ def _edge_inside(e: wp.int64, dx: wp.int64, dy: wp.int64) -> bool:
 
 
 @wp.func
-def _raster_part(
-    p0: wp.vec3,
-    p1: wp.vec3,
-    p2: wp.vec3,
-    a: wp.vec3,
-    b: wp.vec3,
-    c: wp.vec3,
-    tri: int,
-    intr: wp.vec4,
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-    log_near: float,
-    inv_log_range: float,
-    tile: int,
-    tiles: int,
-    keys: wp.array2d(dtype=wp.uint64),
-):
-    """Cover the pixels of the (near-clipped) sub-triangle p0 p1 p2 of original triangle abc."""
-    _raster_screen(project(p0, intr), project(p1, intr), project(p2, intr), a, b, c, tri, intr, width, height, near,
-                   far, log_near, inv_log_range, tile, tiles, keys)
-
-
-@wp.func
 def _raster_screen(
     s0: wp.vec2,
     s1: wp.vec2,
@@ -273,7 +248,8 @@ def _raster_screen(
     tiles: int,
     keys: wp.array2d(dtype=wp.uint64),
 ):
-    """Cover the pixels of the screen triangle s0 s1 s2 (projected vertices) of triangle abc."""
+    """Cover the pixels of the screen triangle s0 s1 s2 (the projected vertices of abc, or of a
+    part of it left by near clipping) of triangle abc."""
     lo_x = wp.min(wp.min(s0[0], s1[0]), s2[0])
     hi_x = wp.max(wp.max(s0[0], s1[0]), s2[0])
     lo_y = wp.min(wp.min(s0[1], s1[1]), s2[1])
@@ -395,7 +371,8 @@ def _raster_clipped(
     inc = -c[2] >= near
     n_in = int(ina) + int(inb) + int(inc)
     if n_in == 3:
-        _raster_part(a, b, c, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, tile, tiles, keys)
+        _raster_screen(project(a, intr), project(b, intr), project(c, intr), a, b, c, tri, intr, width, height, near, far,
+                       log_near, inv_log_range, tile, tiles, keys)
     elif n_in > 0:
         # Rotate (keeping the winding) so that p is the vertex alone on its side of the plane.
         p = a
@@ -411,9 +388,9 @@ def _raster_clipped(
                 q = a
                 r = b
             # p inside, q and r outside: one triangle.
-            _raster_part(
-                p, _clip_point(p, q, near), _clip_point(p, r, near), a, b, c, tri, intr, width, height,
-                near, far, log_near, inv_log_range, tile, tiles, keys,
+            _raster_screen(
+                project(p, intr), project(_clip_point(p, q, near), intr), project(_clip_point(p, r, near), intr), a, b,
+                c, tri, intr, width, height, near, far, log_near, inv_log_range, tile, tiles, keys,
             )
         else:
             if not inb:
@@ -427,8 +404,12 @@ def _raster_clipped(
             # p outside, q and r inside: a quad q r r' p', split in two.
             qp = _clip_point(q, p, near)
             rp = _clip_point(r, p, near)
-            _raster_part(q, r, rp, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, tile, tiles, keys)
-            _raster_part(q, rp, qp, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, tile, tiles, keys)
+            sq = project(q, intr)
+            srp = project(rp, intr)
+            _raster_screen(sq, project(r, intr), srp, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range,
+                           tile, tiles, keys)
+            _raster_screen(sq, srp, project(qp, intr), a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range,
+                           tile, tiles, keys)
 
 
 @wp.kernel
@@ -473,7 +454,7 @@ def _raster_kernel(
                 return
         else:
             # In front of the near plane (nothing to clip), and already projected: six divisions
-            # fewer than projecting again in _raster_part, and the same bits.
+            # fewer than projecting again in _raster_clipped, and the same bits.
             _raster_screen(sa, sb, sc, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, 0, 1, keys)
             return
     _raster_clipped(a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, 0, 1, keys)
