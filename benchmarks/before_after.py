@@ -1,0 +1,190 @@
+"""Kernels changed since commit 7f747e0 against their versions there, on the same inputs, in one run.
+
+    git show 7f747e0:hbao_warp/lean.py > hbao_warp/_lean_before.py
+    git show 7f747e0:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
+    python benchmarks/before_after.py DATA_DIR [--small] [--json out.json]
+
+(the two baseline files are git-ignored). On the full Dragon: the lean "horizon" kernels
+(interleaved and layered, fast math and IEEE, and the current ones capped at 64 registers, the
+count the previous ones needed), 8x8 and 16x16 at 800x600 and 3840x2160, with each image's largest
+difference from the previous kernel's; the blur reading the packed depth against reading the mask;
+the half-resolution upsample; the raster cover pass with register caps (it needs 124 registers,
+a quarter occupancy) and the keys it writes compared bit for bit. Medians of CUDA-graph replays
+(benchmarks/perf.py's clock). ``--small`` runs tiny images (a CPU check of the script). The
+table prints last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+wp.config.enable_backward = False
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
+
+from perf import StageClock  # noqa: E402  (also installs the matplotlib stand-in where needed)
+from common import describe_device, pick_device, print_table, write_json  # noqa: E402
+
+from hbao_warp import Camera, HBAOParams, lean  # noqa: E402
+from hbao_warp.blur import bilateral_blur, blur_kernel  # noqa: E402
+from hbao_warp.fast import AOPlan  # noqa: E402
+from hbao_warp.params import ATTENUATION_CODE  # noqa: E402
+from hbao_warp.raster import Rasterizer  # noqa: E402
+from hbao_warp.scene import load_scene  # noqa: E402
+
+raster_module = importlib.import_module("hbao_warp.raster")
+upsample_after = importlib.import_module("hbao_warp.upsample")
+
+
+def baselines():
+    try:
+        return importlib.import_module("hbao_warp._lean_before"), importlib.import_module("hbao_warp._upsample_before")
+    except ImportError:
+        sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
+
+
+def lean_cases(g, radius, before, clock, dev, add, rows):
+    """The lean kernels before and after (and after, capped at 64 registers), 8x8 and 16x16."""
+    height, width = g.depth.shape
+    mask = g.mask.numpy().astype(bool)
+    hq, wq = (height + 3) // 4, (width + 3) // 4
+    layers = wp.zeros((16, hq, wq), dtype=float, device=dev)
+    lean.deinterleave_depth(g.depth, g.mask, layers, use_mask=False)
+    out = wp.empty((height, width), dtype=float, device=dev)
+    max_r = math.hypot(height, width)
+    inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
+    normal, out_flat = g.normal.flatten(), out.flatten()
+    variants = [("before", before.lean_kernels(True), True), ("before", before.lean_kernels(False), False),
+                ("after", lean.lean_kernels(True), True), ("after", lean.lean_kernels(False), False),
+                ("after, regs<=64", lean.lean_kernels(True, 64), True)]
+    for d, s in ((8, 8), (16, 16)):
+        params = HBAOParams(radius=radius, directions=d, steps=s)
+        tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
+        case = f"{width}x{height} {d}x{s}"
+        images, times = {}, {}
+        for tag, (inter, layered), fast in variants:
+            # The previous kernels took the flat depth alone; the current ones its address too.
+            depth_in = [g.depth.flatten()] if tag == "before" else lean.depth_inputs(g.depth)
+            layers_in = [layers.flatten()] if tag == "before" else lean.depth_inputs(layers)
+            launches = {
+                "interleaved": lambda: wp.launch(inter, dim=width * height, inputs=[
+                    *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
+                    outputs=[out_flat], device=dev),
+                "layered": lambda: wp.launch(layered, dim=lean.layered_launch_dim(layers), inputs=[
+                    *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
+                    *tail], outputs=[out_flat], device=dev, block_dim=128),
+            }
+            for layout, launch in launches.items():
+                name = f"{layout} {'fast' if fast else 'IEEE'}"
+                launch()
+                image = out.numpy()
+                row = {"case": case, "kernel": f"{name} ({tag})", "ms": clock(launch)["ms"]}
+                if tag == "before":
+                    images[name], times[name] = image, row["ms"]
+                else:
+                    diff = np.abs(image - images[name])[mask]
+                    row.update(max_diff=float(diff.max()), mean_diff=float(diff.mean()), speedup=times[name] / row["ms"])
+                add(row)
+
+
+def raster_cases(scene, camera, capped, clock, dev, add):
+    """The cover pass with its kernel as compiled and capped at 64, 80 and 96 registers; the keys
+    it writes must not change."""
+    rasterizer = Rasterizer(scene, camera, device=dev)
+    original = raster_module._raster_kernel
+    reference = None
+    try:
+        for regs, kernel in {None: original, **capped}.items():
+            raster_module._raster_kernel = kernel  # Rasterizer.cover launches the module's kernel
+            rasterizer.cover()
+            keys = rasterizer.keys.numpy()
+            reference = keys if reference is None else reference
+            props = wp.get_cuda_kernel_properties(kernel, dev) if dev.is_cuda else {}
+            add({"case": f"{camera.width}x{camera.height}", "kernel": f"raster cover, regs<={regs}",
+                 "ms": clock(rasterizer.cover)["ms"], "register_count": props.get("register_count"),
+                 "local_memory_size": props.get("local_memory_size"), "max_diff": float(np.any(keys != reference))})
+    finally:
+        raster_module._raster_kernel = original
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("data_dir", type=Path)
+    p.add_argument("--device", default=None)
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--small", action="store_true", help="tiny images (a CPU check of the script)")
+    p.add_argument("--repeats", type=int, default=20)
+    args = p.parse_args()
+    before, upsample_before = baselines()
+    dev = pick_device(args.device)
+    clock = StageClock(dev, warmup=3, repeats=args.repeats)
+    scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
+    sizes = [(80, 60), (96, 54)] if args.small else [(800, 600), (3840, 2160)]
+    rows = []
+    capped_raster = {regs: wp.kernel(raster_module._raster_kernel.func, module="unique", cuda_max_registers=regs,
+                                     module_options={"enable_backward": False}) for regs in (64, 80, 96)}
+    # Every module compiled first, in parallel, as perf.py does.
+    kernels = [*before.lean_kernels(True), *before.lean_kernels(False), *lean.lean_kernels(True), *lean.lean_kernels(False),
+               *lean.lean_kernels(True, 64), upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(),
+               blur_kernel(True), lean.deinterleave_layers_kernel, raster_module._raster_kernel, *capped_raster.values()]
+    t0 = time.perf_counter()
+    if dev.is_cuda:
+        wp.force_load(device=dev, modules=list({id(k.module): k.module for k in kernels}.values()), max_workers=16)
+    print(f"compiled in {time.perf_counter() - t0:.1f} s", flush=True)
+
+    def add(row):
+        rows.append(row)
+        print(row, flush=True)
+
+    for width, height in sizes:
+        camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+        g = Rasterizer(scene, camera, device=dev).run()
+        case = f"{width}x{height}"
+        radius = 0.25 * scene.width
+
+        # The blur: the packed depth alone against the mask and depth.
+        noisy = wp.array(np.random.default_rng(0).uniform(0.3, 1, (height, width)).astype(np.float32), device=dev)
+        blurred, scratch = wp.empty_like(noisy), wp.empty_like(noisy)
+        for name, gb in (("blur, mask read (before)", dataclasses.replace(g, depth_is_packed=False)),
+                         ("blur, packed depth (after)", g)):
+            add({"case": case, "kernel": name, "ms": clock(lambda gb=gb: bilateral_blur(
+                noisy, gb, 4, 40.0, device=dev, out=blurred, scratch=scratch, fast_math=True))["ms"]})
+
+        # The half-resolution upsample, on the half-resolution plan's own buffers.
+        half = AOPlan(g, HBAOParams(radius=radius, ao_resolution="half", fast_math=True), device=dev).inner
+        half.run()
+        images = {}
+        for tag, kernel in (("before", upsample_before.fast_math_kernels()[1]), ("after", upsample_after.fast_math_kernels()[1])):
+            def upsample(kernel=kernel):
+                wp.launch(kernel, dim=half.shape, inputs=[half.half_ao, half.half_depth, half.half_normal, half.half_intr,
+                                                          half.depth, half.mask, half.intr, half.sharpness],
+                          outputs=[half.out], device=dev)
+            upsample()
+            images[tag] = half.out.numpy()
+            row = {"case": case, "kernel": f"upsample fast ({tag})", "ms": clock(upsample)["ms"]}
+            if tag == "after":
+                row["max_diff"] = float(np.abs(images["after"] - images["before"]).max())
+                row["speedup"] = rows[-1]["ms"] / row["ms"]
+            add(row)
+
+        lean_cases(g, radius, before, clock, dev, add, rows)
+        raster_cases(scene, camera, capped_raster, clock, dev, add)
+
+    wp.synchronize_device(dev)
+    write_json(args.json, {"device": describe_device(dev), "rows": rows})
+    print(f"\ndevice: {describe_device(dev)}")
+    print_table("changed kernels against their previous versions (ms: median GPU time of one launch)", rows,
+                ["case", "kernel", "ms", "speedup", "max_diff", "mean_diff", "register_count", "local_memory_size"])
+
+
+if __name__ == "__main__":
+    main()
