@@ -9,7 +9,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .ao import AOResult, _check_gbuffer, _on_device, output_array
-from .blur import bilateral_at
+from .blur import bilateral_at, bilateral_blur, blur_pass_args
 from .raster import GBuffer
 
 DEFAULT_LIGHT_DIR = tuple(np.array([-0.4, 0.7, 0.6]) / np.linalg.norm([-0.4, 0.7, 0.6]))
@@ -170,8 +170,6 @@ def blur_composite(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, blurr
     in one launch (:data:`blur_composite_kernel`); the same values as the two calls. ``radius_px``
     >= 1; ``shading`` takes :func:`composite`'s keywords. ``fast_math`` compiles both launches with
     fast math, as the blur's does. Returns ``out``."""
-    from .blur import bilateral_blur, blur_pass_args
-
     shape = _check_gbuffer(gbuffer)
     dev = gbuffer.device if device is None else resolve_device(device)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or radius_px < 1:
