@@ -221,6 +221,61 @@ def layer_walk(t: int, layer_w: int, layer_h: int, width: int, height: int) -> L
     return w
 
 
+@wp.struct
+class LeanPixel:
+    """What every step of a pixel's march shares (:func:`lean_pixel`)."""
+
+    px: float  # its centre in pixels
+    py: float
+    ray_p: wp.vec3  # its view ray (z = -1)
+    p: wp.vec3  # its point
+    n: wp.vec3  # its normal, facing the camera
+    n_p: float  # n . p
+    l_p: float  # n . ray_p
+    grad: wp.vec2  # the change of n . ray per pixel in x and y: (n_x / fx, -n_y / fy)
+    near_sq: float  # squared lengths below this count as zero
+
+
+@wp.func
+def lean_pixel(i: int, j: int, z: float, normal: wp.vec3, intr: wp.vec4, inv_f: wp.vec2) -> LeanPixel:
+    """The per-pixel set-up of both lean kernels for pixel (i, j) of depth ``z``."""
+    q = LeanPixel()
+    q.px = float(i) + 0.5
+    q.py = float(j) + 0.5
+    q.ray_p = wp.vec3((q.px - intr[2]) * inv_f[0], (intr[3] - q.py) * inv_f[1], -1.0)
+    q.p = z * q.ray_p
+    q.n = facing_normal(normal, q.p)
+    q.n_p = wp.dot(q.n, q.p)
+    q.l_p = wp.dot(q.n, q.ray_p)
+    q.grad = wp.vec2(q.n[0] * inv_f[0], -q.n[1] * inv_f[1])
+    q.near_sq = (REL_EPS * z) * (REL_EPS * z)
+    return q
+
+
+@wp.struct
+class LeanSlice:
+    """One direction of a pixel's march (:func:`lean_slice`)."""
+
+    dx: float  # the direction in pixels (y down)
+    dy: float
+    d_ray: wp.vec2  # the view ray's change per pixel along it
+    l_d: float  # the change of n . ray per pixel along it
+    state: wp.vec3  # the march's start: (occlusion 0, sin_h, sin_h |sin_h|), sin_h from the biased tangent
+
+
+@wp.func
+def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_bias: float) -> LeanSlice:
+    """The per-direction set-up of both lean kernels for direction angle ``theta``."""
+    d = LeanSlice()
+    d.dx = wp.cos(theta)
+    d.dy = wp.sin(theta)
+    d.d_ray = wp.vec2(d.dx * inv_f[0], -d.dy * inv_f[1])
+    d.l_d = q.grad[0] * d.dx + q.grad[1] * d.dy
+    sin_h = lean_start(q.px, q.py, d.dx, d.dy, q.p, q.n, q.n_p, q.l_p, d.l_d, q.ray_p, d.d_ray, cos_bias, sin_bias)
+    d.state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
+    return d
+
+
 _KERNELS: dict[tuple, tuple] = {}
 
 
@@ -299,28 +354,18 @@ def _build(fast_math: bool, max_registers: int | None):
             return
         j = t / width
         i = t - j * width
-        px = float(i) + 0.5
-        py = float(j) + 0.5
-        ray_p = wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
-        p = z * ray_p
-        n = facing_normal(normal[t], p)
         radius_px = projected_radius(radius, z, intr, max_radius_px)
         if radius_px < 1.0:
             out[t] = 1.0
             return
+        q = lean_pixel(i, j, z, normal[t], intr, inv_f)
         step_px = radius_px / float(steps + 1)
         noise = slice_noise(seed, i, j, width, directions, jitter)
-        rotation = noise[0]
         first = noise[1]
-
-        n_p = wp.dot(n, p)
-        l_p = wp.dot(n, ray_p)
-        grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
         # Texel (ti, tj)'s centre ray: ((ti + 0.5 - cx) / fx, (cy - tj - 0.5) / fy, -1).
         texel_ray = wp.vec4(inv_f[0], (0.5 - intr[2]) * inv_f[0], -inv_f[1], (intr[3] - 0.5) * inv_f[1])
-        texel_l = texel_planes(n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
+        texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
-        near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
@@ -329,21 +374,16 @@ def _build(fast_math: bool, max_registers: int | None):
 
         total = float(0.0)
         for k in range(directions):
-            theta = rotation + float(k) * TWO_PI / float(directions)
-            dx = wp.cos(theta)
-            dy = wp.sin(theta)
-            d_ray = wp.vec2(dx * inv_f[0], -dy * inv_f[1])  # the ray's change per pixel along the slice
-            l_d = grad[0] * dx + grad[1] * dy
-            sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
-            state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
-            planar = slice_is_planar(n_p, l_p, l_d, radius_px, 1.0, grad, ray_max_sq)
-            count = steps_inside(px, py, dx, dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
+            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+            state = d.state
+            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
+            count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
             s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
             for _ in range(count):
                 o = (s_f + first) * step_px
                 s_f += 1.0
-                ti = int(px + o * dx)
-                tj = int(py + o * dy)
+                ti = int(q.px + o * d.dx)
+                tj = int(q.py + o * d.dy)
                 # Clamped into the buffer: a step within rounding of the image's edge can land one
                 # texel past it. Never negative, which the compiler then knows (no wrap-around of
                 # negative indices, a 32-bit offset).
@@ -351,8 +391,8 @@ def _build(fast_math: bool, max_registers: int | None):
                 zt = depth[texel]  # unconditional: the loads do not wait on the tests
                 if texel == t:
                     zt = 0.0
-                state = lean_step(zt, float(ti), float(tj), o, ray_p, d_ray, l_p, l_d, texel_ray, texel_l, n_p, planar,
-                                  p, radius_sq, inv_radius, near_sq, attenuation, state)
+                state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l, q.n_p,
+                                  planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
@@ -392,30 +432,20 @@ def _build(fast_math: bool, max_registers: int | None):
         if not (z > 0.0 and wp.isfinite(z)):
             out[pixel] = 1.0
             return
-        px = float(i) + 0.5
-        py = float(j) + 0.5
-        ray_p = wp.vec3((px - intr[2]) * inv_f[0], (intr[3] - py) * inv_f[1], -1.0)
-        p = z * ray_p
-        n = facing_normal(normal[pixel], p)
         radius_px = projected_radius(radius, z, intr, max_radius_px)
         if radius_px < 1.0:
             out[pixel] = 1.0
             return
+        q = lean_pixel(i, j, z, normal[pixel], intr, inv_f)
         step_px = radius_px / float(steps + 1)
         noise = layer_noise(seed, walk.layer, directions, jitter)
-        rotation = noise[0]
         first = noise[1]
-
-        n_p = wp.dot(n, p)
-        l_p = wp.dot(n, ray_p)
-        grad = wp.vec2(n[0] * inv_f[0], -n[1] * inv_f[1])
         # Layer texel (tx, ty) is pixel (4 tx + a, 4 ty + b): its centre ray is
         # ((4 tx + a + 0.5 - cx) / fx, (cy - 4 ty - b - 0.5) / fy, -1).
         texel_ray = wp.vec4(4.0 * inv_f[0], (float(walk.a) + 0.5 - intr[2]) * inv_f[0], -4.0 * inv_f[1],
                             (intr[3] - float(walk.b) - 0.5) * inv_f[1])
-        texel_l = texel_planes(n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
+        texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
-        near_sq = (REL_EPS * z) * (REL_EPS * z)
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
@@ -426,17 +456,12 @@ def _build(fast_math: bool, max_registers: int | None):
 
         total = float(0.0)
         for k in range(directions):
-            theta = rotation + float(k) * TWO_PI / float(directions)
-            dx = wp.cos(theta)
-            dy = wp.sin(theta)
-            d_ray = wp.vec2(dx * inv_f[0], -dy * inv_f[1])  # the ray's change per pixel along the slice
-            l_d = grad[0] * dx + grad[1] * dy
-            sin_h = lean_start(px, py, dx, dy, p, n, n_p, l_p, l_d, ray_p, d_ray, cos_bias, sin_bias)
-            state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
+            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+            state = d.state
             # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
-            planar = slice_is_planar(n_p, l_p, l_d, radius_px, 2.5, grad, ray_max_sq)
-            ldx = 0.25 * dx
-            ldy = 0.25 * dy
+            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+            ldx = 0.25 * d.dx
+            ldy = 0.25 * d.dy
             count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
             s_f = float(0.0)
             for _ in range(count):
@@ -448,8 +473,8 @@ def _build(fast_math: bool, max_registers: int | None):
                 zt = depth[texel]
                 if texel == t:
                     zt = 0.0
-                state = lean_step(zt, float(tx), float(ty), o, ray_p, d_ray, l_p, l_d, texel_ray, texel_l, n_p, planar,
-                                  p, radius_sq, inv_radius, near_sq, attenuation, state)
+                state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l, q.n_p,
+                                  planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
