@@ -60,6 +60,7 @@ from .ao import (
     tangent_sine,
 )
 from .camera import project, unproject
+from .lean import depth_inputs, lean_args, lean_gather_floor_kernel, lean_kernels
 from .params import ATTENUATION_CODE, HBAOParams
 from .raster import GBuffer
 
@@ -570,8 +571,6 @@ class FullResAO:
             self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
         head, tail = _estimator_args(params)
         if self.lean:
-            from .lean import depth_inputs, lean_args, lean_kernels
-
             self.kernel = lean_kernels(fast_math=True)[0]
             inv_f, inv_radius = lean_args(intrinsics, self.radius)
             h, w = self.shape
@@ -619,8 +618,6 @@ class FullResAO:
         if self._needs_pack:
             self.pack()
         if self.lean:
-            from .lean import depth_inputs, lean_gather_floor_kernel
-
             h, w = self.shape
             wp.launch(lean_gather_floor_kernel, dim=h * w,
                       inputs=[*depth_inputs(self.packed), self.normal.flatten(), self.intr, w, h, self.radius,
