@@ -5,13 +5,13 @@
     python benchmarks/before_after.py DATA_DIR [--small] [--json out.json]
 
 (the two baseline files are git-ignored). On the full Dragon: the lean "horizon" kernels
-(interleaved and layered, fast math and IEEE, and the current ones capped at 64 registers, the
-count the previous ones needed), 8x8 and 16x16 at 800x600 and 3840x2160, with each image's largest
-difference from the previous kernel's; the blur reading the packed depth against reading the mask;
-the half-resolution upsample; the raster cover pass with register caps (it needs 124 registers,
-a quarter occupancy) and the keys it writes compared bit for bit. Medians of CUDA-graph replays
+(interleaved and layered, fast math and IEEE) as they were, and as they are with the register
+caps and the one-step-ahead prefetch of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160,
+with each image's largest difference from the previous kernel's; the blur reading the packed
+depth against reading the mask; the half-resolution upsample. Medians of CUDA-graph replays
 (benchmarks/perf.py's clock). ``--small`` runs tiny images (a CPU check of the script). The
-table prints last.
+table prints last. (The raster cover pass capped at 64, 80 or 96 registers was timed here too:
+no cap paid, 0.0734-0.0772 ms against 0.0738 uncapped at 800x600 on an H100, so it was dropped.)
 """
 
 from __future__ import annotations
@@ -41,7 +41,6 @@ from hbao_warp.params import ATTENUATION_CODE  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.scene import load_scene  # noqa: E402
 
-raster_module = importlib.import_module("hbao_warp.raster")
 upsample_after = importlib.import_module("hbao_warp.upsample")
 
 
@@ -50,6 +49,15 @@ def baselines():
         return importlib.import_module("hbao_warp._lean_before"), importlib.import_module("hbao_warp._upsample_before")
     except ImportError:
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
+
+
+# (fast_math, max_registers, prefetch) of the current lean kernels timed against the previous ones.
+LEAN_VARIANTS = [(True, None, False), (True, 64, False), (True, 64, True), (True, None, True), (True, 56, False),
+                 (False, None, False), (False, 72, False), (False, 64, False), (False, None, True), (False, 72, True)]
+
+
+def lean_tag(fast, regs, prefetch) -> str:
+    return f"regs<={regs}{', prefetch' if prefetch else ''}"
 
 
 def lean_cases(g, radius, before, clock, dev, add, rows):
@@ -63,9 +71,8 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
     max_r = math.hypot(height, width)
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
-    variants = [("before", before.lean_kernels(True), True), ("before", before.lean_kernels(False), False),
-                ("after", lean.lean_kernels(True), True), ("after", lean.lean_kernels(False), False),
-                ("after, regs<=64", lean.lean_kernels(True, 64), True)]
+    variants = [("before", before.lean_kernels(True), True), ("before", before.lean_kernels(False), False)]
+    variants += [(lean_tag(fast, regs, pre), lean.lean_kernels(fast, regs, pre), fast) for fast, regs, pre in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -96,26 +103,6 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
                 add(row)
 
 
-def raster_cases(scene, camera, capped, clock, dev, add):
-    """The cover pass with its kernel as compiled and capped at 64, 80 and 96 registers; the keys
-    it writes must not change."""
-    rasterizer = Rasterizer(scene, camera, device=dev)
-    original = raster_module._raster_kernel
-    reference = None
-    try:
-        for regs, kernel in {None: original, **capped}.items():
-            raster_module._raster_kernel = kernel  # Rasterizer.cover launches the module's kernel
-            rasterizer.cover()
-            keys = rasterizer.keys.numpy()
-            reference = keys if reference is None else reference
-            props = wp.get_cuda_kernel_properties(kernel, dev) if dev.is_cuda else {}
-            add({"case": f"{camera.width}x{camera.height}", "kernel": f"raster cover, regs<={regs}",
-                 "ms": clock(rasterizer.cover)["ms"], "register_count": props.get("register_count"),
-                 "local_memory_size": props.get("local_memory_size"), "max_diff": float(np.any(keys != reference))})
-    finally:
-        raster_module._raster_kernel = original
-
-
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data_dir", type=Path)
@@ -130,12 +117,11 @@ def main():
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
     sizes = [(80, 60), (96, 54)] if args.small else [(800, 600), (3840, 2160)]
     rows = []
-    capped_raster = {regs: wp.kernel(raster_module._raster_kernel.func, module="unique", cuda_max_registers=regs,
-                                     module_options={"enable_backward": False}) for regs in (64, 80, 96)}
     # Every module compiled first, in parallel, as perf.py does.
-    kernels = [*before.lean_kernels(True), *before.lean_kernels(False), *lean.lean_kernels(True), *lean.lean_kernels(False),
-               *lean.lean_kernels(True, 64), upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(),
-               blur_kernel(True), lean.deinterleave_layers_kernel, raster_module._raster_kernel, *capped_raster.values()]
+    kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
+               *[k for fast, regs, pre in LEAN_VARIANTS for k in lean.lean_kernels(fast, regs, pre)],
+               upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
+               lean.deinterleave_layers_kernel]
     t0 = time.perf_counter()
     if dev.is_cuda:
         wp.force_load(device=dev, modules=list({id(k.module): k.module for k in kernels}.values()), max_workers=16)
@@ -177,7 +163,6 @@ def main():
             add(row)
 
         lean_cases(g, radius, before, clock, dev, add, rows)
-        raster_cases(scene, camera, capped_raster, clock, dev, add)
 
     wp.synchronize_device(dev)
     write_json(args.json, {"device": describe_device(dev), "rows": rows})

@@ -33,10 +33,14 @@ INSTRUCTION = re.compile(r"\s*/\*([0-9a-f]{4,})\*/\s+(.*?);")
 def kernels(which: str) -> dict:
     from hbao_warp import ao, lean
 
-    inter_fast, layered_fast = lean.lean_kernels(True)
-    inter_ieee, layered_ieee = lean.lean_kernels(False)
-    found = {"lean interleaved (fast)": inter_fast, "lean layered (fast)": layered_fast,
-             "lean interleaved (IEEE)": inter_ieee, "lean layered (IEEE)": layered_ieee}
+    found = {}
+    for fast in (True, False):
+        for regs, prefetch in (("auto", False), ("auto", True), (None, False)):
+            precision = "fast" if fast else "IEEE"
+            cap = "" if regs == "auto" else ", uncapped"
+            inter, layered = lean.lean_kernels(fast, regs, prefetch)
+            for layout, kernel in (("interleaved", inter), ("layered", layered)):
+                found[f"lean {layout} ({precision}{cap}{', prefetch' if prefetch else ''})"] = kernel
     if which == "all":
         found["exact horizon"] = ao.horizon_kernel
     return found

@@ -104,6 +104,40 @@ def downsample_kernel(
     out_mask[y, x] = True
 
 
+@wp.func
+def upsample_tap(acc: wp.vec4, zs: float, value: float, n: wp.vec3, x: int, y: int, inside: bool, bilinear: float,
+                 z: float, ray: wp.vec3, grazing: float, sharpness_over_z: float, intr_half: wp.vec4,
+                 inv_fx_half: float, inv_fy_half: float) -> wp.vec4:
+    """One tap of the upsample: half-resolution texel (x, y) of depth ``zs``, AO ``value`` and
+    normal ``n``, with bilinear weight ``bilinear``, added to ``acc = (sum of w AO, sum of w,
+    smallest |error|, the AO at it)`` for the pixel of depth ``z`` on ``ray``. A texel outside
+    the half-resolution image, on background or with a non-finite AO adds nothing.
+
+    Written without branches (selects), so that the compiler keeps the tap's loads ahead of the
+    arithmetic instead of moving them into a branch, where they would wait on its test."""
+    valid = inside and zs != 0.0 and wp.isfinite(value)
+    # The texel's tangent plane (through its point zs * ray_s, normal n) along the pixel's ray:
+    # depth n.p / n.ray, or the texel's own depth where the plane faces away or grazes.
+    ray_s = wp.vec3((float(x) + 0.5 - intr_half[2]) * inv_fx_half, (intr_half[3] - float(y) - 0.5) * inv_fy_half, -1.0)
+    n_p = zs * wp.dot(n, ray_s)
+    n_ray = wp.dot(n, ray)
+    predicted = zs
+    if n_p < 0.0 and n_ray < -grazing:
+        predicted = n_p / n_ray
+        if not (predicted > 0.0):
+            predicted = zs
+    error = (z - predicted) * sharpness_over_z
+    if not valid:
+        return acc
+    w = bilinear * wp.exp(-error * error)
+    best_error = acc[2]
+    best_ao = acc[3]
+    if wp.abs(error) < best_error:
+        best_error = wp.abs(error)
+        best_ao = value
+    return wp.vec4(acc[0] + w * value, acc[1] + w, best_error, best_ao)
+
+
 @wp.kernel
 def upsample_kernel(
     ao_half: wp.array2d(dtype=float),
@@ -138,50 +172,35 @@ def upsample_kernel(
     y0 = int(wp.floor(hy))
     fx = hx - float(x0)
     fy = hy - float(y0)
-    total = float(0.0)
-    weight_sum = float(0.0)
-    best_error = float(1.0e30)
-    best_ao = float(1.0)
-    for b in range(2):
-        for a in range(2):
-            x = x0 + a
-            y = y0 + b
-            if x < 0 or y < 0 or x >= depth_half.shape[1] or y >= depth_half.shape[0]:
-                continue
-            zs = depth_half[y, x]
-            if zs == 0.0:
-                continue
-            value = ao_half[y, x]
-            if not wp.isfinite(value):
-                continue
-            # The texel's tangent plane (through its point zs * ray_s, normal n) along the pixel's
-            # ray: depth n.p / n.ray, or the texel's own depth where the plane faces away or grazes.
-            n = normal_half[y, x]
-            ray_s = wp.vec3((float(x) + 0.5 - intr_half[2]) * inv_fx_half, (intr_half[3] - float(y) - 0.5) * inv_fy_half, -1.0)
-            n_p = zs * wp.dot(n, ray_s)
-            n_ray = wp.dot(n, ray)
-            predicted = zs
-            if n_p < 0.0 and n_ray < -grazing:
-                predicted = n_p / n_ray
-                if not (predicted > 0.0):
-                    predicted = zs
-            error = (z - predicted) * sharpness_over_z
-            wx = fx
-            if a == 0:
-                wx = 1.0 - fx
-            wy = fy
-            if b == 0:
-                wy = 1.0 - fy
-            w = wx * wy * wp.exp(-error * error)
-            total += w * value
-            weight_sum += w
-            if wp.abs(error) < best_error:
-                best_error = wp.abs(error)
-                best_ao = value
-    if weight_sum > 1.0e-20:
-        out[j, i] = wp.clamp(total / weight_sum, 0.0, 1.0)
+    # The four taps' twelve loads come first, unconditional, from indices clamped into the buffer,
+    # and every test after them: the loads are then in flight together, where a test between
+    # them would make each tap's loads wait on the one before.
+    last_x = depth_half.shape[1] - 1
+    last_y = depth_half.shape[0] - 1
+    xa = wp.clamp(x0, 0, last_x)
+    xb = wp.clamp(x0 + 1, 0, last_x)
+    ya = wp.clamp(y0, 0, last_y)
+    yb = wp.clamp(y0 + 1, 0, last_y)
+    z_aa, z_ba, z_ab, z_bb = depth_half[ya, xa], depth_half[ya, xb], depth_half[yb, xa], depth_half[yb, xb]
+    v_aa, v_ba, v_ab, v_bb = ao_half[ya, xa], ao_half[ya, xb], ao_half[yb, xa], ao_half[yb, xb]
+    n_aa, n_ba, n_ab, n_bb = normal_half[ya, xa], normal_half[ya, xb], normal_half[yb, xa], normal_half[yb, xb]
+    in_a = xa == x0
+    in_b = xb == x0 + 1
+    # (sum of w AO, sum of w, smallest |error|, the AO at it), the taps in the order (x, y) =
+    # (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1).
+    acc = wp.vec4(0.0, 0.0, 1.0e30, 1.0)
+    acc = upsample_tap(acc, z_aa, v_aa, n_aa, x0, y0, in_a and ya == y0, (1.0 - fx) * (1.0 - fy), z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, z_ba, v_ba, n_ba, x0 + 1, y0, in_b and ya == y0, fx * (1.0 - fy), z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, z_ab, v_ab, n_ab, x0, y0 + 1, in_a and yb == y0 + 1, (1.0 - fx) * fy, z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and yb == y0 + 1, fx * fy, z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    if acc[1] > 1.0e-20:
+        out[j, i] = wp.clamp(acc[0] / acc[1], 0.0, 1.0)
     else:
-        out[j, i] = wp.clamp(best_ao, 0.0, 1.0)
+        out[j, i] = wp.clamp(acc[3], 0.0, 1.0)
 
 
 _FAST: dict[str, wp.Kernel] = {}
