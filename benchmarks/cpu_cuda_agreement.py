@@ -49,7 +49,6 @@ PARAMS = {
     "ssao_so": HBAOParams(directions=8, steps=8, estimator="ssao_so"),
     "half_resolution": HBAOParams(directions=8, steps=8, ao_resolution="half"),
     "deinterleaved": HBAOParams(directions=8, steps=8, deinterleaved=True),
-    "specialised_split": HBAOParams(directions=8, steps=8, normal_rays=1, formulation="split", specialised=True),
 }
 
 

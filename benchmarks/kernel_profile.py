@@ -4,10 +4,10 @@
 
 For 800x600 and 3840x2160 (default radius) and 3840x2160 with twice the radius, 8x8 and 16x16:
 the exact kernel (hbao_warp.ao), the lean fast-math kernels (hbao_warp.lean) interleaved and
-deinterleaved, the older specialised and deinterleaved kernels, and the gather floors. Each row
-gives the kernel's registers per thread and local memory (spills) from the CUDA driver, its median
-GPU time (CUDA graph of k launches, as benchmarks/perf.py times) and its largest difference from the
-reference image of its layout. ``--once`` launches every kernel once and times nothing (for a
+deinterleaved, the deinterleaved IEEE kernel, and the gather floors. Each row gives the kernel's
+registers per thread and local memory (spills) from the CUDA driver, its median GPU time (CUDA
+graph of k launches, as benchmarks/perf.py times) and its largest difference from the reference
+image of its layout. ``--once`` launches every kernel once and times nothing (for a
 profiler such as Nsight Compute, which then sees one launch per kernel). The table prints last.
 """
 
@@ -31,7 +31,7 @@ from common import describe_device, pick_device, print_table, write_json  # noqa
 
 from hbao_warp import Camera, HBAOParams  # noqa: E402
 from hbao_warp import lean  # noqa: E402
-from hbao_warp.fast import AOPlan, pack_depth_kernel, packed_gather_floor_kernel  # noqa: E402
+from hbao_warp.fast import AOPlan, pack_depth_kernel  # noqa: E402
 from hbao_warp.params import ATTENUATION_CODE  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.scene import load_scene  # noqa: E402
@@ -122,11 +122,6 @@ def main():
                                                  inv_radius, max_r, d, s, *tail],
                                          outputs=[flat_out], device=dev, block_dim=block_dim)
 
-            def packed_floor():
-                wp.launch(packed_gather_floor_kernel, dim=shape,
-                          inputs=[packed, g.normal, intr, radius, max_r, d, s, params.seed, 1], outputs=[floor_out],
-                          device=dev)
-
             cases = [(name, plan.run, None, "exact" if "deinterleaved" not in name else "deinterleaved plan (IEEE)")
                      for name, plan in plans.items()]
             for regs, block_dim in ((None, 256), (None, 128), (64, 128)):
@@ -140,7 +135,6 @@ def main():
                     cases.append((name, fn, kern, ref))
             cases += [
                 ("floor: exact addressing", lambda: plans["exact"].inner.floor(floor_out), None, None),
-                ("floor: packed", packed_floor, packed_gather_floor_kernel, None),
                 ("floor: lean interleaved", lambda: plans["fast_math plan"].inner.floor(floor_out), None, None),
                 ("floor: layered", lambda: plans["deinterleaved plan (IEEE)"].inner.floor(floor_out), None, None),
                 ("pack pass", pack, pack_depth_kernel, None),

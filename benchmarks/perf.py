@@ -4,10 +4,9 @@
     python benchmarks/perf.py DATA_DIR --cpu-smoke      # tiny images on the CPU: the script end to end
 
 Sections, printed as they finish (the JSON is rewritten after each one). Kernel variants:
-"generic" (hbao_warp.ao), "specialised" (compiled per configuration with the step loop unrolled,
-the same image bit for bit on the CPU) and, for "horizon", "fast" (HBAOParams.fast_math: the lean
-fast-math kernel of hbao_warp.lean, equal to float32 rounding). Every module is compiled first,
-in parallel.
+"generic" (hbao_warp.ao) and, for "horizon", "fast" (HBAOParams.fast_math: the lean fast-math
+kernel of hbao_warp.lean, equal to float32 rounding) and "deinterleaved fast" (the same on 4x4
+layers). Every module is compiled first, in parallel.
 1. the device's measured FP32 FMA rate;
 2. per resolution (800x600, 1920x1080, 3840x2160): raster, blur and composite, then for 8x8 and
    16x16, "horizon" and "split" (1 normal ray), each variant: the AO pass, its gather floor (the
@@ -88,7 +87,7 @@ from hbao_warp._device import time_gpu  # noqa: E402
 from hbao_warp.ao import hbao_raw  # noqa: E402
 from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
 from hbao_warp.composite import blur_composite, composite, composite_kernel, fused_kernel  # noqa: E402
-from hbao_warp.fast import AOPlan, fp32_rate, horizon_noise, specialised_kernel  # noqa: E402
+from hbao_warp.fast import AOPlan, fp32_rate, horizon_noise  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.scene import load_scene  # noqa: E402
 
@@ -191,17 +190,16 @@ class Post:
 # ---------------------------------------------------------------------------------------------
 # Variants and their compilation
 # ---------------------------------------------------------------------------------------------
-VARIANTS = {"generic": {}, "specialised": {"specialised": True}, "fast": {"fast_math": True},
-            "deinterleaved fast": {"fast_math": True, "deinterleaved": True}}
+VARIANTS = {"generic": {}, "fast": {"fast_math": True}, "deinterleaved fast": {"fast_math": True, "deinterleaved": True}}
 
 
 def variants_for(form: str, deinterleaved: bool = False) -> list[str]:
-    if form != "horizon":
-        return ["generic", "specialised"]
-    return ["generic", "specialised", "fast"] + (["deinterleaved fast"] if deinterleaved else [])
+    if form != "horizon":  # fast_math and deinterleaved are "horizon" only
+        return ["generic"]
+    return ["generic", "fast"] + (["deinterleaved fast"] if deinterleaved else [])
 
 
-def precompile(dev, cfg) -> dict:
+def precompile(dev) -> dict:
     """Define every kernel the run launches and compile all their modules at once, in parallel
     (``wp.force_load``): on a fresh machine each module is seconds of compiler time."""
     import importlib
@@ -214,8 +212,6 @@ def precompile(dev, cfg) -> dict:
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
                *upsample.fast_math_kernels(), blur_kernel(True), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, lean.lean_gather_floor_kernel, lean.lean_layered_gather_floor_kernel,
                *lean.lean_kernels(True), *lean.lean_kernels(False)]
-    for d, s in cfg["configs"]:
-        kernels += [specialised_kernel("horizon", d, s), specialised_kernel("split", d, s, 1)]
     modules = list({id(k.module): k.module for k in kernels}.values())
     workers = max(1, min(16, os.cpu_count() or 1))
     t0 = time.perf_counter()
@@ -372,8 +368,8 @@ def section_deinterleaved(scene, width, height, cfg, clock, dev) -> dict:
     for d, s in cfg["configs"]:
         base = HBAOParams(radius=radius, directions=d, steps=s)
         images = {}
-        for variant, changes in (("interleaved generic", {}), ("interleaved specialised", {"specialised": True}),
-                                 ("interleaved fast", {"fast_math": True}), ("deinterleaved", {"deinterleaved": True}),
+        for variant, changes in (("interleaved generic", {}), ("interleaved fast", {"fast_math": True}),
+                                 ("deinterleaved", {"deinterleaved": True}),
                                  ("deinterleaved fast", {"deinterleaved": True, "fast_math": True})):
             def one():
                 params = base.replace(**changes)
@@ -573,7 +569,7 @@ def main():
         write_json(args.json, results)
 
     log(f"device: {results['device']}")
-    results["compile"] = attempt("precompile", lambda: precompile(dev, cfg))
+    results["compile"] = attempt("precompile", lambda: precompile(dev))
     save()
     results["fp32"] = attempt("fp32 rate", lambda: section_fp32(dev, cfg))
     save()

@@ -11,7 +11,7 @@ from .ao import AOResult, depth_normals, hbao, hbao_raw, resolve_ao_radius
 from .baselines import ESTIMATORS, bent_normals, estimate, gtao, reference_settings, weighting_of
 from .blur import bilateral_blur
 from .deinterleave import hbao_deinterleaved
-from .fast import AOPlan, fp32_rate, specialised_kernel
+from .fast import AOPlan, fp32_rate
 from .temporal import TemporalAO, hbao_sequence
 from .upsample import hbao_half
 from .camera import Camera

@@ -116,11 +116,6 @@ class HBAOParams:
         per layer (:mod:`hbao_warp.deinterleave`): cache-friendly at large radii, a different
         noise pattern, the same image after the blur within tolerance. "horizon" only: "split"
         slices follow each pixel's normal, so a layer's samples are not coherent anyway.
-    specialised:
-        ``True`` uses kernels compiled for this ``directions``, ``steps`` and ``normal_rays``
-        (:func:`hbao_warp.fast.specialised_kernel`, the step loop unrolled). Same image, but
-        measured slower than the generic kernel on an H100 (1.2x to 3x, register pressure), and
-        each new configuration costs a compile; kept for that comparison, default ``False``.
     fast_math:
         ``True`` (``"horizon"`` only) uses the lean kernel of :mod:`hbao_warp.lean`: per-sample
         arithmetic cut to one division (affine view rays along a slice, squared tests), compiled
@@ -152,7 +147,6 @@ class HBAOParams:
     falloff_range: float | None = None
     ao_resolution: str = "full"
     deinterleaved: bool = False
-    specialised: bool = False
     fast_math: bool = False
 
     def __post_init__(self):
@@ -183,7 +177,7 @@ class HBAOParams:
         if self.falloff_range is not None:
             _check_float("falloff_range", self.falloff_range, 0.0, 1.0, lo_open=True)
         _check_choice("ao_resolution", self.ao_resolution, AO_RESOLUTIONS)
-        for name in ("deinterleaved", "specialised", "fast_math"):
+        for name in ("deinterleaved", "fast_math"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.deinterleaved and self.formulation != "horizon":

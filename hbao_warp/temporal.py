@@ -226,8 +226,7 @@ class TemporalAO:
     belongs to another surface; ``noise`` is "stratified" or "independent" (module docstring).
     "stratified" runs the generic "horizon" kernel with the frame's shifts: it needs
     ``estimator="hbao"``, ``formulation="horizon"``, full resolution, interleaved, exact math and
-    G-buffer normals (``specialised`` gives the same image, so it is accepted and the generic
-    kernel runs). "independent" takes any ``params``; with a performance variant
+    G-buffer normals. "independent" takes any ``params``; with a performance variant
     (:func:`~hbao_warp.fast.uses_ao_plan`) each frame builds its plan, so it allocates.
     ``clamp_frames`` clamps every frame's visibility before the average ("stratified" only;
     "independent" frames come clamped). ``radius`` (world units) overrides the one ``params``

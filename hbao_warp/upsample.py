@@ -223,7 +223,7 @@ def _check_sharpness(sharpness) -> float:
 
 
 class HalfResAO:
-    """Downsample, AO at half resolution (interleaved or deinterleaved, generic or specialised,
+    """Downsample, AO at half resolution (interleaved or deinterleaved, exact or fast math,
     as ``params`` says), upsample into ``out``; every buffer allocated once. ``max_radius_px`` is
     the cap in full-resolution pixels (``inf`` for none)."""
 
@@ -322,7 +322,7 @@ def hbao_half(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float 
     """Full-resolution raw AO (H, W) float32, estimated at half resolution and upsampled.
 
     ``params.ao_resolution`` is ignored (this is the "half" path); its other fields apply
-    (``specialised`` and ``deinterleaved`` choose the half-resolution kernel). ``radius`` as in
+    (``fast_math`` and ``deinterleaved`` choose the half-resolution kernel). ``radius`` as in
     :func:`~hbao_warp.ao.hbao_raw`; ``out`` is written in place if given.
     """
     from .fast import AOPlan

@@ -1,5 +1,5 @@
-"""Performance variants against the estimator they speed up: specialised and fast-math kernels,
-half resolution with its depth-aware upsample, deinterleaved layers, and the gather floors."""
+"""Performance variants against the estimator they speed up: fast-math kernels, half resolution
+with its depth-aware upsample, deinterleaved layers, and the gather floors."""
 
 import math
 
@@ -18,16 +18,13 @@ from hbao_warp.fast import (
     fp32_rate,
     gather_floor_kernel,
     horizon_noise,
-    pack_depth_kernel,
-    packed_gather_floor_kernel,
-    specialised_kernel,
 )
 from hbao_warp.pipeline import Frame
 from hbao_warp.upsample import depth_aware_upsample, downsample_gbuffer, hbao_half
 
 from test_ao import DEVICE, height_field_scene, plate_scene, planes_gbuffer
 
-SMALL = dict(directions=4, steps=3)  # one compile per configuration: keep to a few small ones
+SMALL = dict(directions=4, steps=3)  # few samples: the CPU runs stay quick
 
 
 @pytest.fixture(scope="module")
@@ -45,20 +42,8 @@ def rmse(a, b, mask):
 
 
 # ---------------------------------------------------------------------------------------------
-# Specialised and fast-math kernels
+# Fast-math kernels
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("formulation,normal_rays", [("horizon", 0), ("split", 1)])
-def test_specialised_kernels_give_the_generic_image_bit_for_bit(formulation, normal_rays, courtyard):
-    hf = height_field_scene(48, 40, amp=0.3, k=6.0)
-    for gb, radius in ((hf, 1.0), (courtyard, None)):
-        for changes in ({}, {"attenuation": "linear", "angle_bias": 30.0}, {"jitter": False}, {"normals": "depth"}):
-            p = HBAOParams(formulation=formulation, normal_rays=normal_rays, **SMALL, **changes)
-            generic = hbao_raw(gb, p, radius=radius, device=DEVICE).numpy()
-            special = hbao_raw(gb, p.replace(specialised=True), radius=radius, device=DEVICE).numpy()
-            assert generic.min() < 0.9  # something is occluded, so the comparison means something
-            np.testing.assert_array_equal(special, generic)
-
-
 def test_fast_math_matches_the_exact_kernel_to_rounding(courtyard):
     hf = height_field_scene(48, 40, amp=0.3, k=6.0)
     for gb, radius in ((hf, 1.0), (courtyard, None)):
@@ -99,23 +84,15 @@ def test_packed_gbuffers_skip_the_pack_pass_for_the_same_image(courtyard):
     np.testing.assert_array_equal(raw, first["fast"])
 
 
-def test_kernel_cache_and_bad_input():
-    a = specialised_kernel("horizon", 4, 3)
-    assert specialised_kernel("horizon", 4, 3) is a
-    assert specialised_kernel("horizon", 4, 3, packed=False) is not a
-    assert specialised_kernel("horizon", 4, 3, normal_rays=5) is a  # normal_rays means nothing to "horizon"
-    for args, name in ((("horizon", 0, 3), "directions"), (("split", 4, 300), "steps"), (("split", 4, 3, -1), "normal_rays"),
-                       (("cone", 4, 3), "formulation")):
-        with pytest.raises(ValueError, match=name):
-            specialised_kernel(*args)
+def test_variant_params_reject_bad_input():
     with pytest.raises(ValueError, match="ao_resolution"):
         HBAOParams(ao_resolution="quarter")
     with pytest.raises(ValueError, match="deinterleaved"):
         HBAOParams(formulation="split", deinterleaved=True)
     with pytest.raises(ValueError, match="fast_math"):
         HBAOParams(formulation="split", fast_math=True)
-    with pytest.raises(ValueError, match="specialised"):
-        HBAOParams(specialised=1)
+    with pytest.raises(ValueError, match="fast_math"):
+        HBAOParams(fast_math=1)
 
 
 def test_plans_write_in_place_and_frames_use_them(courtyard):
@@ -147,7 +124,7 @@ def test_downsample_is_exact_on_a_plane_and_keeps_it_open():
     rays = np.stack([(2 * x + 1 - cx) / fx, (cy - (2 * y + 1)) / fy, -np.ones(x.shape)], -1)
     expected = (n @ np.array([0.0, 0.0, -3.0])) / (rays @ n)
     np.testing.assert_allclose(half.depth.numpy(), expected, rtol=2e-6)
-    for changes in ({}, {"specialised": True}, {"fast_math": True}):
+    for changes in ({}, {"fast_math": True}):
         a = hbao_half(gb, HBAOParams(**SMALL, **changes), radius=1.0, device=DEVICE).numpy()
         assert a.min() == 1.0
 
@@ -245,11 +222,6 @@ def test_gather_floor_reads_the_horizon_kernels_texels():
     common = [gb.intrinsics_wp, radius, 0.0, directions, steps, 0, 0]
     out = wp.empty((h, w), dtype=float, device=DEVICE)
     wp.launch(gather_floor_kernel, dim=(h, w), inputs=[gb.depth, gb.normal, gb.mask, *common], outputs=[out], device=DEVICE)
-    packed = wp.empty((h, w), dtype=float, device=DEVICE)
-    wp.launch(pack_depth_kernel, dim=(h, w), inputs=[gb.depth, gb.mask], outputs=[packed], device=DEVICE)
-    out_packed = wp.empty((h, w), dtype=float, device=DEVICE)
-    wp.launch(packed_gather_floor_kernel, dim=(h, w), inputs=[packed, gb.normal, *common], outputs=[out_packed], device=DEVICE)
-    np.testing.assert_array_equal(out_packed.numpy(), out.numpy())
 
     step = np.float32(radius) * np.float32(fx) / np.float32(3.0) / np.float32(steps + 1)  # as the kernel, in float32
     expected = np.zeros((h, w))
@@ -271,12 +243,12 @@ def test_gather_floor_reads_the_horizon_kernels_texels():
 
 def test_lean_floors_read_the_lean_kernels_texels(courtyard):
     """The lean floors count what the lean kernels read: the interleaved one the texels of the
-    packed floor (checked above against numpy), the layered one those of its layer addressing,
+    generic floor (checked above against numpy), the layered one those of its layer addressing,
     counted here in numpy (float32, as the kernel) on a plane with a hole."""
     plan = AOPlan(courtyard, HBAOParams(seed=3, fast_math=True, **SMALL), device=DEVICE)
     lean_floor = plan.inner.floor().numpy()
-    packed_floor = AOPlan(courtyard, HBAOParams(seed=3, specialised=True, **SMALL), device=DEVICE).inner.floor().numpy()
-    np.testing.assert_allclose(lean_floor, packed_floor, rtol=1e-6)
+    generic_floor = AOPlan(courtyard, HBAOParams(seed=3, **SMALL), device=DEVICE).inner.floor().numpy()
+    np.testing.assert_allclose(lean_floor, generic_floor, rtol=1e-6)
 
     gb, _ = planes_gbuffer(26, 18, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), lambda q: np.hypot(q[..., 0] - 0.3, q[..., 1]) > 0.25)])
     mask = covered(gb)

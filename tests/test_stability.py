@@ -300,8 +300,7 @@ def test_invalid_pixels_never_reach_their_neighbours(frame, params):
        variant=st.sampled_from([dict(ao_resolution="half"), dict(deinterleaved=True, formulation="horizon"),
                                 dict(ao_resolution="half", deinterleaved=True, formulation="horizon")]))
 def test_performance_variants_are_finite_in_unit_interval_too(frame, params, variant):
-    """Half-resolution and deinterleaved passes (the specialised kernels compile per
-    configuration, too slow to draw here) keep the same invariants on the same extremes."""
+    """Half-resolution and deinterleaved passes keep the same invariants on the same extremes."""
     depth, normal, intr, radius = frame
     g = from_arrays(depth, normal, intr=intr)
     mask = g.mask.numpy().astype(bool)
