@@ -6,12 +6,14 @@
 
 (the two baseline files are git-ignored). On the full Dragon: the lean "horizon" kernels
 (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
-caps and the one-step-ahead prefetch of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160,
-with each image's largest difference from the previous kernel's; the blur reading the packed
-depth against reading the mask; the half-resolution upsample. Medians of CUDA-graph replays
+caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each image's largest
+difference from the previous kernel's; the exact kernels with register caps (EXACT_CAPS); the
+blur reading the packed depth against reading the mask; the half-resolution upsample. Medians of CUDA-graph replays
 (benchmarks/perf.py's clock). ``--small`` runs tiny images (a CPU check of the script). The
 table prints last. (The raster cover pass capped at 64, 80 or 96 registers was timed here too:
-no cap paid, 0.0734-0.0772 ms against 0.0738 uncapped at 800x600 on an H100, so it was dropped.)
+no cap paid, 0.0734-0.0772 ms against 0.0738 uncapped at 800x600 on an H100, so it was dropped;
+so was a one-step-ahead prefetch of the lean kernels' texels, 0.71-0.98x, and a downsample with
+unconditional loads, 0.81x at 4K.)
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ from common import describe_device, pick_device, print_table, write_json  # noqa
 
 from hbao_warp import Camera, HBAOParams, lean  # noqa: E402
 from hbao_warp.blur import bilateral_blur, blur_kernel  # noqa: E402
-from hbao_warp.fast import AOPlan  # noqa: E402
+from hbao_warp import ao as ao_module  # noqa: E402
+from hbao_warp.fast import AOPlan, FullResAO  # noqa: E402
 from hbao_warp.params import ATTENUATION_CODE  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.scene import load_scene  # noqa: E402
@@ -51,13 +54,37 @@ def baselines():
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
 
 
-# (fast_math, max_registers, prefetch) of the current lean kernels timed against the previous ones.
-LEAN_VARIANTS = [(True, None, False), (True, 64, False), (True, 64, True), (True, None, True), (True, 56, False),
-                 (False, None, False), (False, 72, False), (False, 64, False), (False, None, True), (False, 72, True)]
+# (fast_math, max_registers) of the current lean kernels timed against the previous ones; "auto"
+# is lean.MAX_REGISTERS, what the library runs.
+LEAN_VARIANTS = [(True, None), (True, 64), (True, "auto"), (True, 48), (False, None), (False, "auto"), (False, 56)]
+
+# Register caps tried on the exact kernels (hbao_warp.ao), against the compiler's own choice.
+EXACT_CAPS = (64, 56, 48)
 
 
-def lean_tag(fast, regs, prefetch) -> str:
-    return f"regs<={regs}{', prefetch' if prefetch else ''}"
+def lean_tag(fast, regs) -> str:
+    return f"regs<={lean.MAX_REGISTERS[fast] if regs == 'auto' else regs}{' (default)' if regs == 'auto' else ''}"
+
+
+def exact_cases(g, radius, capped, clock, dev, add):
+    """The exact "horizon" and "split" kernels as compiled and with the register caps of
+    ``capped`` ({(formulation, cap): kernel}), 8x8 (and 1 normal ray); the images must not change."""
+    height, width = g.depth.shape
+    for formulation, kernel in (("horizon", ao_module.horizon_kernel), ("split", ao_module.split_kernel)):
+        plan = FullResAO(g.depth, g.normal, g.mask, g.intrinsics, HBAOParams(radius=radius, formulation=formulation),
+                         radius, dev)
+        reference, base_ms = None, None
+        for regs in (None, *EXACT_CAPS):
+            plan.kernel = kernel if regs is None else capped[(formulation, regs)]
+            plan.run()
+            image = plan.out.numpy()
+            reference = image if reference is None else reference
+            props = wp.get_cuda_kernel_properties(plan.kernel, dev) if dev.is_cuda else {}
+            ms = clock(plan.run)["ms"]
+            base_ms = ms if base_ms is None else base_ms
+            add({"case": f"{width}x{height} 8x8", "kernel": f"exact {formulation}, regs<={regs}", "ms": ms,
+                 "speedup": base_ms / ms, "max_diff": float(np.abs(image - reference).max()),
+                 "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")})
 
 
 def lean_cases(g, radius, before, clock, dev, add, rows):
@@ -72,7 +99,7 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
     variants = [("before", before.lean_kernels(True), True), ("before", before.lean_kernels(False), False)]
-    variants += [(lean_tag(fast, regs, pre), lean.lean_kernels(fast, regs, pre), fast) for fast, regs, pre in LEAN_VARIANTS]
+    variants += [(lean_tag(fast, regs), lean.lean_kernels(fast, regs), fast) for fast, regs in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -117,9 +144,13 @@ def main():
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
     sizes = [(80, 60), (96, 54)] if args.small else [(800, 600), (3840, 2160)]
     rows = []
+    capped_exact = {(name, regs): wp.kernel(kernel.func, module="unique", cuda_max_registers=regs,
+                                            module_options={"enable_backward": False})
+                    for name, kernel in (("horizon", ao_module.horizon_kernel), ("split", ao_module.split_kernel))
+                    for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
     kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
-               *[k for fast, regs, pre in LEAN_VARIANTS for k in lean.lean_kernels(fast, regs, pre)],
+               *[k for fast, regs in LEAN_VARIANTS for k in lean.lean_kernels(fast, regs)], *capped_exact.values(),
                upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
                lean.deinterleave_layers_kernel]
     t0 = time.perf_counter()
@@ -163,6 +194,7 @@ def main():
             add(row)
 
         lean_cases(g, radius, before, clock, dev, add, rows)
+        exact_cases(g, radius, capped_exact, clock, dev, add)
 
     wp.synchronize_device(dev)
     write_json(args.json, {"device": describe_device(dev), "rows": rows})

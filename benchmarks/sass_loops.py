@@ -35,12 +35,12 @@ def kernels(which: str) -> dict:
 
     found = {}
     for fast in (True, False):
-        for regs, prefetch in (("auto", False), ("auto", True), (None, False)):
+        for regs in ("auto", None):
             precision = "fast" if fast else "IEEE"
             cap = "" if regs == "auto" else ", uncapped"
-            inter, layered = lean.lean_kernels(fast, regs, prefetch)
+            inter, layered = lean.lean_kernels(fast, regs)
             for layout, kernel in (("interleaved", inter), ("layered", layered)):
-                found[f"lean {layout} ({precision}{cap}{', prefetch' if prefetch else ''})"] = kernel
+                found[f"lean {layout} ({precision}{cap})"] = kernel
     if which == "all":
         found["exact horizon"] = ao.horizon_kernel
     return found

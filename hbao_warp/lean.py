@@ -278,15 +278,17 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
 
 _KERNELS: dict[tuple, tuple] = {}
 
-# Registers per thread the lean kernels are capped at on CUDA, by precision. Measured on an H100
-# (benchmarks/before_after.py, full Dragon): at 64 the fast-math kernels run 1.09-1.24x faster
-# than with the compiler's own choice (72), because more warps are resident to hide the loads'
-# latency; None leaves the choice to the compiler.
-MAX_REGISTERS = {True: 64, False: None}
+# Registers per thread the lean kernels are capped at on CUDA, by precision (fast math: True).
+# Measured on an H100 (benchmarks/before_after.py, full Dragon, 8x8 and 16x16 at 800x600 and 4K):
+# left to itself the compiler takes 72 (fast) and 79-84 (IEEE), and more resident warps hide
+# the loads' latency better. Fast math at 56 against 72: layered 1.04-1.13x faster everywhere,
+# interleaved 1.12-1.27x at 800x600 and 0.97x at 4K. IEEE at 64 against 79-84: layered
+# 1.21-1.38x, interleaved 1.04-1.23x. Reading each step's texel one step ahead (software
+# pipelining) was slower in every case (0.71-0.98x) and was dropped.
+MAX_REGISTERS = {True: 56, False: 64}
 
 
-def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto",
-                 prefetch: bool = False) -> tuple[wp.Kernel, wp.Kernel]:
+def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:
     """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
 
     Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
@@ -299,17 +301,16 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
     contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
     flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 /
-    radius``, from the host (uniform: no reciprocal left in the loop). :func:`lean_inputs` builds
-    the arguments.
+    radius``, from the host (uniform: no reciprocal left in the loop). :func:`lean_args` and
+    :func:`depth_inputs` build the arguments.
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
     spills): "auto" takes :data:`MAX_REGISTERS` for the precision, None leaves the choice to the
-    compiler. ``prefetch`` reads each step's texel one step ahead (software pipelining). Both
-    change the speed only, never the image; benchmarks/before_after.py measures them.
+    compiler. It changes the speed only, never the image; benchmarks/before_after.py measures it.
     """
     if max_registers == "auto":
         max_registers = MAX_REGISTERS[bool(fast_math)]
-    key = (bool(fast_math), None if max_registers is None else int(max_registers), bool(prefetch))
+    key = (bool(fast_math), None if max_registers is None else int(max_registers))
     if key not in _KERNELS:
         _KERNELS[key] = _build(*key)
     return _KERNELS[key]
@@ -333,7 +334,7 @@ def depth_inputs(depth) -> list:
     return [flat, wp.uint64(flat.ptr)]
 
 
-def _build(fast_math: bool, max_registers: int | None, prefetch: bool):
+def _build(fast_math: bool, max_registers: int | None):
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
 
@@ -390,45 +391,20 @@ def _build(fast_math: bool, max_registers: int | None, prefetch: bool):
             planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
             count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
             s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
-            if wp.static(prefetch):
-                # Software pipelining: step s + 1's texel is read before step s's arithmetic, so the
-                # load's latency overlaps it (the read past the last step is clamped, so harmless).
-                o = first * step_px
+            for _ in range(count):
+                o = (s_f + first) * step_px
+                s_f += 1.0
                 ti = int(q.px + o * d.dx)
                 tj = int(q.py + o * d.dy)
+                # Clamped into the buffer: a step within rounding of the image's edge can land
+                # one texel past it. Never negative, which the compiler then knows (no
+                # wrap-around of negative indices, a 32-bit offset).
                 texel = wp.max(wp.min(tj * width + ti, last), 0)
-                zt = depth[texel]
-                for _ in range(count):
-                    s_f += 1.0
-                    o_next = (s_f + first) * step_px
-                    ti_next = int(q.px + o_next * d.dx)
-                    tj_next = int(q.py + o_next * d.dy)
-                    texel_next = wp.max(wp.min(tj_next * width + ti_next, last), 0)
-                    zt_next = depth[texel_next]
-                    if texel == t:
-                        zt = 0.0
-                    state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-                    o = o_next
-                    ti = ti_next
-                    tj = tj_next
-                    texel = texel_next
-                    zt = zt_next
-            else:
-                for _ in range(count):
-                    o = (s_f + first) * step_px
-                    s_f += 1.0
-                    ti = int(q.px + o * d.dx)
-                    tj = int(q.py + o * d.dy)
-                    # Clamped into the buffer: a step within rounding of the image's edge can land
-                    # one texel past it. Never negative, which the compiler then knows (no
-                    # wrap-around of negative indices, a 32-bit offset).
-                    texel = wp.max(wp.min(tj * width + ti, last), 0)
-                    zt = depth[texel]  # unconditional: the loads do not wait on the tests
-                    if texel == t:
-                        zt = 0.0
-                    state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+                zt = depth[texel]  # unconditional: the loads do not wait on the tests
+                if texel == t:
+                    zt = 0.0
+                state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
@@ -500,40 +476,17 @@ def _build(fast_math: bool, max_registers: int | None, prefetch: bool):
             ldy = 0.25 * d.dy
             count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
             s_f = float(0.0)
-            if wp.static(prefetch):  # as in the interleaved kernel
-                o = first * step_px
+            for _ in range(count):
+                o = (s_f + first) * step_px
+                s_f += 1.0
                 tx = int(lx0 + o * ldx)
                 ty = int(ly0 + o * ldy)
-                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)
+                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
                 zt = depth[texel]
-                for _ in range(count):
-                    s_f += 1.0
-                    o_next = (s_f + first) * step_px
-                    tx_next = int(lx0 + o_next * ldx)
-                    ty_next = int(ly0 + o_next * ldy)
-                    texel_next = wp.max(wp.min(walk.base + ty_next * layer_w + tx_next, last), 0)
-                    zt_next = depth[texel_next]
-                    if texel == t:
-                        zt = 0.0
-                    state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-                    o = o_next
-                    tx = tx_next
-                    ty = ty_next
-                    texel = texel_next
-                    zt = zt_next
-            else:
-                for _ in range(count):
-                    o = (s_f + first) * step_px
-                    s_f += 1.0
-                    tx = int(lx0 + o * ldx)
-                    ty = int(ly0 + o * ldy)
-                    texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
-                    zt = depth[texel]
-                    if texel == t:
-                        zt = 0.0
-                    state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+                if texel == t:
+                    zt = 0.0
+                state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
