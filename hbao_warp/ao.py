@@ -40,6 +40,9 @@ from .camera import project, unproject, view_ray
 from .params import ATTENUATION_CODE, FLOAT32_MAX, HBAOParams
 from .raster import GBuffer
 
+# No gradients are taken through these kernels: no backward code (half the compile time).
+wp.set_module_options({"enable_backward": False})
+
 TWO_PI = wp.constant(2.0 * math.pi)
 HALF_PI = wp.constant(0.5 * math.pi)
 # A view ray whose direction makes |cos| < GRAZING with the tangent plane's normal is grazing: the

@@ -97,6 +97,9 @@ from .camera import unproject
 from .params import ATTENUATION_CODE, HBAOParams
 from .raster import GBuffer
 
+# No gradients are taken through these kernels: no backward code (half the compile time).
+wp.set_module_options({"enable_backward": False})
+
 ESTIMATORS = ("hbao", "gtao", "bitmask", "ssao_so")
 # Names that select HBAO with a given formulation.
 HBAO_ALIASES = ("horizon", "split")

@@ -12,6 +12,9 @@ from ._device import resolve_device
 from .ao import _check_gbuffer, _on_device, covered_depth, finite_depth, output_array
 from .raster import GBuffer
 
+# No gradients are taken through these kernels: no backward code (half the compile time).
+wp.set_module_options({"enable_backward": False})
+
 LN2 = wp.constant(math.log(2.0))
 MAX_BLUR_RADIUS = 32
 

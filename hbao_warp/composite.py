@@ -12,6 +12,9 @@ from .ao import AOResult, _check_gbuffer, _on_device, output_array
 from .blur import bilateral_at, bilateral_blur, blur_pass_args
 from .raster import GBuffer
 
+# No gradients are taken through these kernels: no backward code (half the compile time).
+wp.set_module_options({"enable_backward": False})
+
 DEFAULT_LIGHT_DIR = tuple(np.array([-0.4, 0.7, 0.6]) / np.linalg.norm([-0.4, 0.7, 0.6]))
 SKY = (0.62, 0.74, 0.88)
 

@@ -11,6 +11,9 @@ import warp as wp
 from ._device import resolve_device
 from .camera import Camera, project, view_ray
 
+# No gradients are taken through these kernels: no backward code (half the compile time).
+wp.set_module_options({"enable_backward": False})
+
 
 @dataclass
 class GBuffer:

@@ -53,6 +53,9 @@ from ._device import resolve_device
 from .camera import Camera, unproject
 from .params import ATTENUATION_CODE, ATTENUATIONS
 
+# No gradients are taken through these kernels: no backward code (half the compile time).
+wp.set_module_options({"enable_backward": False})
+
 WEIGHTINGS = ("uniform", "cosine")
 SAMPLERS = ("random", "stratified")
 WEIGHTING_CODE = {"uniform": 0, "cosine": 1}
