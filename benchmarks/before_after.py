@@ -6,14 +6,14 @@
 
 (the two baseline files are git-ignored). On the full Dragon: the lean "horizon" kernels
 (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
-caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each image's largest
-difference from the previous kernel's; the exact kernels with register caps (EXACT_CAPS); the
-blur reading the packed depth against reading the mask; the half-resolution upsample. Medians of CUDA-graph replays
-(benchmarks/perf.py's clock). ``--small`` runs tiny images (a CPU check of the script). The
-table prints last. (The raster cover pass capped at 64, 80 or 96 registers was timed here too:
-no cap paid, 0.0734-0.0772 ms against 0.0738 uncapped at 800x600 on an H100, so it was dropped;
-so was a one-step-ahead prefetch of the lean kernels' texels, 0.71-0.98x, and a downsample with
-unconditional loads, 0.81x at 4K.)
+caps of LEAN_VARIANTS and two directions marched per loop ("paired"), 8x8 and 16x16 at 800x600
+and 3840x2160, with each image's largest difference from the previous kernel's; the exact kernels
+with register caps (EXACT_CAPS); the blur reading the packed depth against reading the mask; the
+half-resolution upsample. Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small``
+runs tiny images (a CPU check of the script). The table prints last. (The raster cover pass capped
+at 64, 80 or 96 registers was timed here too: no cap paid, 0.0734-0.0772 ms against 0.0738
+uncapped at 800x600 on an H100, so it was dropped; so was a one-step-ahead prefetch of the lean
+kernels' texels, 0.71-0.98x, and a downsample with unconditional loads, 0.81x at 4K.)
 """
 
 from __future__ import annotations
@@ -54,16 +54,20 @@ def baselines():
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
 
 
-# (fast_math, max_registers) of the current lean kernels timed against the previous ones; "auto"
-# is lean.MAX_REGISTERS, what the library runs.
-LEAN_VARIANTS = [(True, None), (True, 64), (True, "auto"), (True, 48), (False, None), (False, "auto"), (False, 56)]
+# (fast_math, max_registers, paired) of the current lean kernels timed against the previous ones;
+# "auto" is lean.MAX_REGISTERS, what the library runs.
+LEAN_VARIANTS = [(True, None, False), (True, 64, False), (True, "auto", False), (True, 48, False),
+                 (True, "auto", True), (True, 64, True), (True, 72, True), (True, 80, True), (True, None, True),
+                 (False, None, False), (False, "auto", False), (False, 56, False),
+                 (False, "auto", True), (False, 80, True), (False, None, True)]
 
 # Register caps tried on the exact kernels (hbao_warp.ao), against the compiler's own choice.
 EXACT_CAPS = (64, 56, 48)
 
 
-def lean_tag(fast, regs) -> str:
-    return f"regs<={lean.MAX_REGISTERS[fast] if regs == 'auto' else regs}{' (default)' if regs == 'auto' else ''}"
+def lean_tag(fast, regs, paired) -> str:
+    cap = f"regs<={lean.MAX_REGISTERS[fast] if regs == 'auto' else regs}{' (default)' if regs == 'auto' else ''}"
+    return cap + (", paired" if paired else "")
 
 
 def exact_cases(g, radius, capped, clock, dev, add):
@@ -99,7 +103,7 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
     variants = [("before", before.lean_kernels(True), True), ("before", before.lean_kernels(False), False)]
-    variants += [(lean_tag(fast, regs), lean.lean_kernels(fast, regs), fast) for fast, regs in LEAN_VARIANTS]
+    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0]) for v in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -121,7 +125,10 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
                 name = f"{layout} {'fast' if fast else 'IEEE'}"
                 launch()
                 image = out.numpy()
-                row = {"case": case, "kernel": f"{name} ({tag})", "ms": clock(launch)["ms"]}
+                kernel = inter if layout == "interleaved" else layered
+                props = wp.get_cuda_kernel_properties(kernel, dev) if dev.is_cuda else {}
+                row = {"case": case, "kernel": f"{name} ({tag})", "ms": clock(launch)["ms"],
+                       "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")}
                 if tag == "before":
                     images[name], times[name] = image, row["ms"]
                 else:
@@ -150,7 +157,7 @@ def main():
                     for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
     kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
-               *[k for fast, regs in LEAN_VARIANTS for k in lean.lean_kernels(fast, regs)], *capped_exact.values(),
+               *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v)], *capped_exact.values(),
                upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
                lean.deinterleave_layers_kernel]
     t0 = time.perf_counter()

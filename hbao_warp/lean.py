@@ -288,7 +288,8 @@ _KERNELS: dict[tuple, tuple] = {}
 MAX_REGISTERS = {True: 56, False: 64}
 
 
-def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:
+def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto",
+                 paired: bool = False) -> tuple[wp.Kernel, wp.Kernel]:
     """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
 
     Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
@@ -306,11 +307,13 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
     spills): "auto" takes :data:`MAX_REGISTERS` for the precision, None leaves the choice to the
-    compiler. It changes the speed only, never the image; benchmarks/before_after.py measures it.
+    compiler. ``paired`` marches two directions in one loop: two independent chains of loads and
+    arithmetic a step. Neither changes the image (bit for bit, tested); benchmarks/before_after.py
+    measures both.
     """
     if max_registers == "auto":
         max_registers = MAX_REGISTERS[bool(fast_math)]
-    key = (bool(fast_math), None if max_registers is None else int(max_registers))
+    key = (bool(fast_math), None if max_registers is None else int(max_registers), bool(paired))
     if key not in _KERNELS:
         _KERNELS[key] = _build(*key)
     return _KERNELS[key]
@@ -334,7 +337,7 @@ def depth_inputs(depth) -> list:
     return [flat, wp.uint64(flat.ptr)]
 
 
-def _build(fast_math: bool, max_registers: int | None):
+def _build(fast_math: bool, max_registers: int | None, paired: bool):
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
 
@@ -385,27 +388,71 @@ def _build(fast_math: bool, max_registers: int | None):
         last = width * height - 1
 
         total = float(0.0)
-        for k in range(directions):
-            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-            state = d.state
-            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
-            count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
-            s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
-            for _ in range(count):
-                o = (s_f + first) * step_px
-                s_f += 1.0
-                ti = int(q.px + o * d.dx)
-                tj = int(q.py + o * d.dy)
-                # Clamped into the buffer: a step within rounding of the image's edge can land
-                # one texel past it. Never negative, which the compiler then knows (no
-                # wrap-around of negative indices, a 32-bit offset).
-                texel = wp.max(wp.min(tj * width + ti, last), 0)
-                zt = depth[texel]  # unconditional: the loads do not wait on the tests
-                if texel == t:
-                    zt = 0.0
-                state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-            total += state[0]
+        if wp.static(paired):  # two directions a loop, as in the layered kernel
+            for k2 in range((directions + 1) / 2):
+                ka = 2 * k2
+                has_b = ka + 1 < directions
+                da = lean_slice(q, noise[0] + float(ka) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+                db = lean_slice(q, noise[0] + float(ka + 1) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+                state_a = da.state
+                state_b = db.state
+                planar_a = slice_is_planar(q.n_p, q.l_p, da.l_d, radius_px, 1.0, q.grad, ray_max_sq)
+                planar_b = slice_is_planar(q.n_p, q.l_p, db.l_d, radius_px, 1.0, q.grad, ray_max_sq)
+                count_a = steps_inside(q.px, q.py, da.dx, da.dy, 0.0, 0.0, float(width), float(height), step_px, first,
+                                       steps)
+                count_b = int(0)
+                if has_b:
+                    count_b = steps_inside(q.px, q.py, db.dx, db.dy, 0.0, 0.0, float(width), float(height), step_px,
+                                           first, steps)
+                s_f = float(0.0)
+                s = int(0)
+                for _ in range(wp.max(count_a, count_b)):
+                    o = (s_f + first) * step_px
+                    s_f += 1.0
+                    ti_a = int(q.px + o * da.dx)
+                    tj_a = int(q.py + o * da.dy)
+                    ti_b = int(q.px + o * db.dx)
+                    tj_b = int(q.py + o * db.dy)
+                    texel_a = wp.max(wp.min(tj_a * width + ti_a, last), 0)
+                    texel_b = wp.max(wp.min(tj_b * width + ti_b, last), 0)
+                    z_a = depth[texel_a]
+                    z_b = depth[texel_b]
+                    if texel_a == t or s >= count_a:
+                        z_a = 0.0
+                    if texel_b == t or s >= count_b:
+                        z_b = 0.0
+                    s += 1
+                    state_a = lean_step(z_a, float(ti_a), float(tj_a), o, q.ray_p, da.d_ray, q.l_p, da.l_d, texel_ray,
+                                        texel_l, q.n_p, planar_a, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
+                                        state_a)
+                    state_b = lean_step(z_b, float(ti_b), float(tj_b), o, q.ray_p, db.d_ray, q.l_p, db.l_d, texel_ray,
+                                        texel_l, q.n_p, planar_b, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
+                                        state_b)
+                total += state_a[0]
+                if has_b:
+                    total += state_b[0]
+        else:
+            for k in range(directions):
+                d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+                state = d.state
+                planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
+                count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
+                s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
+                for _ in range(count):
+                    o = (s_f + first) * step_px
+                    s_f += 1.0
+                    ti = int(q.px + o * d.dx)
+                    tj = int(q.py + o * d.dy)
+                    # Clamped into the buffer: a step within rounding of the image's edge can land
+                    # one texel past it. Never negative, which the compiler then knows (no
+                    # wrap-around of negative indices, a 32-bit offset).
+                    texel = wp.max(wp.min(tj * width + ti, last), 0)
+                    zt = depth[texel]  # unconditional: the loads do not wait on the tests
+                    if texel == t:
+                        zt = 0.0
+                    state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+                total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[t] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
@@ -467,27 +514,78 @@ def _build(fast_math: bool, max_registers: int | None):
         last = layer_w * layer_h * 16 - 1
 
         total = float(0.0)
-        for k in range(directions):
-            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-            state = d.state
-            # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
-            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
-            ldx = 0.25 * d.dx
-            ldy = 0.25 * d.dy
-            count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
-            s_f = float(0.0)
-            for _ in range(count):
-                o = (s_f + first) * step_px
-                s_f += 1.0
-                tx = int(lx0 + o * ldx)
-                ty = int(ly0 + o * ldy)
-                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
-                zt = depth[texel]
-                if texel == t:
-                    zt = 0.0
-                state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-            total += state[0]
+        if wp.static(paired):
+            # Two directions marched in one loop: two independent chains of loads and arithmetic
+            # per step, so each hides the other's latency, and one loop's overhead for both. The
+            # shorter march's extra steps read a clamped texel and count as no sample.
+            for k2 in range((directions + 1) / 2):
+                ka = 2 * k2
+                has_b = ka + 1 < directions
+                da = lean_slice(q, noise[0] + float(ka) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+                db = lean_slice(q, noise[0] + float(ka + 1) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+                state_a = da.state
+                state_b = db.state
+                planar_a = slice_is_planar(q.n_p, q.l_p, da.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+                planar_b = slice_is_planar(q.n_p, q.l_p, db.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+                ldx_a = 0.25 * da.dx
+                ldy_a = 0.25 * da.dy
+                ldx_b = 0.25 * db.dx
+                ldy_b = 0.25 * db.dy
+                count_a = steps_inside(lx0, ly0, ldx_a, ldy_a, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px,
+                                       first, steps)
+                count_b = int(0)
+                if has_b:
+                    count_b = steps_inside(lx0, ly0, ldx_b, ldy_b, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1],
+                                           step_px, first, steps)
+                s_f = float(0.0)
+                s = int(0)
+                for _ in range(wp.max(count_a, count_b)):
+                    o = (s_f + first) * step_px
+                    s_f += 1.0
+                    tx_a = int(lx0 + o * ldx_a)
+                    ty_a = int(ly0 + o * ldy_a)
+                    tx_b = int(lx0 + o * ldx_b)
+                    ty_b = int(ly0 + o * ldy_b)
+                    texel_a = wp.max(wp.min(walk.base + ty_a * layer_w + tx_a, last), 0)
+                    texel_b = wp.max(wp.min(walk.base + ty_b * layer_w + tx_b, last), 0)
+                    z_a = depth[texel_a]
+                    z_b = depth[texel_b]
+                    if texel_a == t or s >= count_a:
+                        z_a = 0.0
+                    if texel_b == t or s >= count_b:
+                        z_b = 0.0
+                    s += 1
+                    state_a = lean_step(z_a, float(tx_a), float(ty_a), o, q.ray_p, da.d_ray, q.l_p, da.l_d, texel_ray,
+                                        texel_l, q.n_p, planar_a, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
+                                        state_a)
+                    state_b = lean_step(z_b, float(tx_b), float(ty_b), o, q.ray_p, db.d_ray, q.l_p, db.l_d, texel_ray,
+                                        texel_l, q.n_p, planar_b, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
+                                        state_b)
+                total += state_a[0]  # in direction order, as the loop below adds them
+                if has_b:
+                    total += state_b[0]
+        else:
+            for k in range(directions):
+                d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+                state = d.state
+                # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
+                planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+                ldx = 0.25 * d.dx
+                ldy = 0.25 * d.dy
+                count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
+                s_f = float(0.0)
+                for _ in range(count):
+                    o = (s_f + first) * step_px
+                    s_f += 1.0
+                    tx = int(lx0 + o * ldx)
+                    ty = int(ly0 + o * ldy)
+                    texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
+                    zt = depth[texel]
+                    if texel == t:
+                        zt = 0.0
+                    state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+                total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[pixel] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)

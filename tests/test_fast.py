@@ -313,3 +313,40 @@ def test_fp32_rate_runs_the_fma_chains():
     for _ in range(100):
         chains = [x * np.float32(0.999) + np.float32(1e-3) for x in chains]
     np.testing.assert_allclose(r["out"].numpy(), sum(chains), rtol=1e-5)
+
+
+@pytest.mark.parametrize("fast_math", [True, False])
+def test_paired_lean_kernels_give_the_same_image_bit_for_bit(courtyard, fast_math):
+    """Marching two directions in one loop (``lean_kernels(paired=True)``) reads the same texels,
+    adds the directions in the same order and so gives the same image, for an odd and an even
+    direction count (the odd one's last direction runs alone), interleaved and layered."""
+    from hbao_warp import lean
+    from hbao_warp.params import ATTENUATION_CODE
+
+    h, w = courtyard.depth.shape
+    radius = 0.6
+    hq, wq = layer_shape((h, w))
+    layers = wp.zeros((16, hq, wq), dtype=float, device=DEVICE)
+    deinterleave_depth(courtyard.depth, courtyard.mask, layers)
+    packed = AOPlan(courtyard, HBAOParams(fast_math=True, **SMALL), device=DEVICE).inner
+    packed.pack()
+    inv_f, inv_radius = lean.lean_args(courtyard.intrinsics, radius)
+    out = wp.empty((h, w), dtype=float, device=DEVICE)
+    normal = courtyard.normal.flatten()
+    for directions, steps in ((5, 3), (4, 6)):
+        tail = [math.radians(10.0), ATTENUATION_CODE["quadratic"], 1.0, 7, 1]
+        images = {}
+        for paired in (False, True):
+            inter, layered = lean.lean_kernels(fast_math, paired=paired)
+            wp.launch(inter, dim=h * w, inputs=[*lean.depth_inputs(packed.packed), normal, courtyard.intrinsics_wp, inv_f,
+                                                w, h, radius, inv_radius, 1.0e9, directions, steps, *tail],
+                      outputs=[out.flatten()], device=DEVICE)
+            images[("interleaved", paired)] = out.numpy().copy()
+            wp.launch(layered, dim=lean.layered_launch_dim(layers),
+                      inputs=[*lean.depth_inputs(layers), wq, hq, normal, courtyard.intrinsics_wp, inv_f, w, h, radius,
+                              inv_radius, 1.0e9, directions, steps, *tail], outputs=[out.flatten()], device=DEVICE)
+            images[("layered", paired)] = out.numpy().copy()
+        for layout in ("interleaved", "layered"):
+            image = images[(layout, False)]
+            assert image[covered(courtyard)].min() < 0.9  # the walls and steps occlude
+            np.testing.assert_array_equal(images[(layout, True)], image)
