@@ -21,7 +21,12 @@ layers). Every module is compiled first, in parallel.
    ratio against the interleaved kernel with the same arithmetic, RMSE of the blurred images,
    mean A;
 5. vectorised PyTorch against Warp at 1080p (8x8 horizon, the same noise): time ratio, agreement;
-6. a summary against the targets, last.
+6. the ray-traced reference at equal RMSE at 800x600: a ground truth of 1024 stratified rays per
+   pixel (HBAO's weighting and attenuation), the reference's tracing launch with N = 1, 2, 4, ...
+   256 rays (another seed; the BVH built outside the timing), RMSE and time per N; HBAO "horizon"
+   4x4, 8x8 and 16x16, generic and fast, raw and blurred: RMSE, time, and the N and time at which
+   the ray tracer reaches the same RMSE (bracketed by powers of two and log-interpolated);
+7. a summary against the targets, last.
 
 Timing: GPU time from CUDA events, median of --repeats runs after --warmup. On CUDA each stage is
 captured in a CUDA graph of k back-to-back launches (k chosen so one replay lasts about 1 ms) and
@@ -29,6 +34,7 @@ the median replay time is divided by k, so Python's launch overhead is not in th
 in the "eager" frame column). Inputs stay resident in L2 across those k launches where they fit,
 as a G-buffer just written by the rasteriser would be. Outputs are allocated before timing.
 --cpu-smoke replays graphs on the CPU too (Warp records them there), so every path runs.
+The ray tracer's launches (tens of ms at 256 rays) take at most 20 timed runs after at most 2.
 """
 
 from __future__ import annotations
@@ -82,7 +88,7 @@ except ImportError:
     _stand_in_for_missing_matplotlib()
 from common import describe_device, pick_device, print_table, write_json  # noqa: E402
 
-from hbao_warp import Camera, HBAOParams  # noqa: E402
+from hbao_warp import Camera, HBAOParams, metrics  # noqa: E402
 from hbao_warp._device import time_gpu  # noqa: E402
 from hbao_warp.ao import hbao_raw  # noqa: E402
 from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
@@ -208,10 +214,11 @@ def precompile(dev) -> dict:
     # importlib: the package exports functions named like some of its modules (composite, ...)
     ao, raster, fast, upsample = (importlib.import_module(f"hbao_warp.{m}") for m in ("ao", "raster", "fast", "upsample"))
     lean = importlib.import_module("hbao_warp.lean")
+    reference = importlib.import_module("hbao_warp.reference")
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
                *upsample.fast_math_kernels(), blur_kernel(True), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, lean.lean_gather_floor_kernel, lean.lean_layered_gather_floor_kernel,
-               *lean.lean_kernels(True), *lean.lean_kernels(False)]
+               *lean.lean_kernels(True), *lean.lean_kernels(False), reference._trace_batch, reference._batch_stats]
     modules = list({id(k.module): k.module for k in kernels}.values())
     workers = max(1, min(16, os.cpu_count() or 1))
     t0 = time.perf_counter()
@@ -459,6 +466,197 @@ def section_torch(scene, width, height, cfg, clock, dev) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
+# HBAO against the ray-traced reference at equal error
+# ---------------------------------------------------------------------------------------------
+TRUTH_SEED = 1_000_003  # the ground truth's rays; the timed tracer draws others (TRACER_SEED)
+TRACER_SEED = 7
+
+
+class RayTracer:
+    """The reference's own tracing launch (hbao_warp.reference._trace_batch) for one G-buffer, with
+    N stratified rays per pixel in one launch: one Cranley-Patterson-shifted Hammersley set of N
+    points, the image reference_ao(samples=N, batch=N, sampler="stratified") returns.
+
+    reference_ao itself allocates its accumulators, runs the statistics pass and copies the
+    images to the host on every call, so it is not what a replay should time; it also builds the
+    view-space BVH on its first call (later calls reuse it). Here the mesh and BVH are built once,
+    in the constructor, outside every timed region, and :meth:`trace` is the tracing launch alone:
+    the statistics pass (a cheap per-pixel pass) is left out of the timing, which favours the ray
+    tracer, so the speed-ups below are if anything understated."""
+
+    def __init__(self, scene, camera, g, radius: float, weighting: str, attenuation: str, dev):
+        from hbao_warp import reference
+
+        self.ref, self.dev, self.g = reference, dev, g
+        self.shape = tuple(g.depth.shape)
+        t0 = time.perf_counter()
+        self.mesh = reference._view_mesh(scene, camera, dev)  # cached: reference_ao below reuses this BVH
+        wp.synchronize_device(dev)
+        self.build_s = time.perf_counter() - t0
+        self.codes = (float(radius), reference.WEIGHTING_CODE[weighting], reference.ATTENUATION_CODE[attenuation])
+        self.acc = [wp.zeros(self.shape, dtype=wp.float64, device=dev) for _ in range(3)]
+        self.visibility = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        self.stderr = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        self.unconverged = wp.zeros(1, dtype=wp.int32, device=dev)
+
+    def trace(self, rays: int, seed: int):
+        """One launch, ``rays`` rays per covered pixel, accumulated (replays only add to the sums)."""
+        r, g = self.ref, self.g
+        radius, weighting, attenuation = self.codes
+        wp.launch(r._trace_batch, dim=self.shape, device=self.dev,
+                  inputs=[self.mesh.id, g.depth, g.normal, g.mask, wp.vec4(*g.intrinsics), radius, weighting,
+                          attenuation, 1, rays, r._batch_seed(seed, 0), r.EPS_REL, *self.acc])
+
+    def image(self, rays: int, seed: int) -> np.ndarray:
+        """The visibility image of one fresh launch (host array)."""
+        for a in self.acc:
+            a.zero_()
+        self.trace(rays, seed)
+        self.unconverged.zero_()
+        wp.launch(self.ref._batch_stats, dim=self.shape, device=self.dev,
+                  inputs=[self.g.mask, *self.acc, 1, rays, 1, -1.0, self.visibility, self.stderr, self.unconverged])
+        return self.visibility.numpy()
+
+
+def error_vs(img, truth, mask) -> tuple[float, float]:
+    """(RMSE, bias) over covered pixels, from hbao_warp.metrics' signed error (its checks: shapes,
+    finite values, a non-empty mask)."""
+    e = metrics.error_map(img, truth, mask)[mask].astype(np.float64)
+    return float(np.sqrt(np.mean(e * e))), float(np.mean(e))
+
+
+def equal_error(target: float, tracer_rows: list[dict], hbao_ms: float) -> dict:
+    """What the ray tracer needs to reach RMSE ``target``, and its time over ``hbao_ms``.
+
+    Bracketed: the smallest N (a power of two) whose RMSE <= target, and its time. Since the
+    N before it misses the target, the true N lies between the two; interpolated: N and the time
+    log-interpolated between those two points (RMSE and time taken as powers of N in between).
+    If N = 1 already meets the target, the ray tracer would need at most one ray per pixel, so
+    time(N=1) / hbao_ms is an upper bound of the ratio ("<="). If the largest N misses it, the
+    tracer needs more, so time(N_max) / hbao_ms is a lower bound (">")."""
+    rows = [r for r in tracer_rows if r.get("rmse") is not None and r.get("ms")]
+    if not rows:
+        return {}
+    hit = next((i for i, r in enumerate(rows) if r["rmse"] <= target), None)
+    if hit is None:
+        last = rows[-1]
+        ratio = last["ms"] / hbao_ms
+        return {"rays": f"> {last['rays']}", "rays_n": last["rays"], "rt_ms": last["ms"], "rt/hbao": ratio,
+                "bound": "lower", "speedup": f"> {ratio:.3g}x",
+                "note": f"{last['rays']} rays still miss HBAO's RMSE: the ratio is a lower bound"}
+    r = rows[hit]
+    ratio = r["ms"] / hbao_ms
+    if hit == 0:
+        return {"rays": f"<= {r['rays']}", "rays_n": r["rays"], "rt_ms": r["ms"], "rt/hbao": ratio, "bound": "upper",
+                "speedup": f"<= {ratio:.3g}x",
+                "note": f"{r['rays']} ray already beats HBAO's RMSE: the ratio is an upper bound"}
+    lo = rows[hit - 1]
+    f = math.log(target / lo["rmse"]) / math.log(r["rmse"] / lo["rmse"])  # in (0, 1]: where target lies
+    n = lo["rays"] * (r["rays"] / lo["rays"]) ** f
+    t = lo["ms"] * (r["ms"] / lo["ms"]) ** f
+    return {"rays": str(r["rays"]), "rays_n": r["rays"], "rt_ms": r["ms"], "rt/hbao": ratio, "bound": None,
+            "speedup": f"{ratio:.3g}x",
+            "rays_interp": n, "rt_ms_interp": t, "rt/hbao_interp": t / hbao_ms, "speedup_interp": f"{t / hbao_ms:.3g}x"}
+
+
+def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
+    """HBAO ("horizon") against the ray-traced reference, the other thing a user could run: the
+    ray tracer's error falls with its rays per pixel N, so at some N it matches HBAO's error, and
+    the ratio of the two times is how much faster HBAO gets there."""
+    from hbao_warp.baselines import reference_settings
+    from hbao_warp.reference import reference_ao
+
+    camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+    g = Rasterizer(scene, camera, device=dev).run()
+    mask = g.mask.numpy().astype(bool)
+    radius = 0.25 * scene.width
+    base = HBAOParams(radius=radius)
+    settings = reference_settings(base.estimator, base)  # what HBAO estimates: uniform weighting, its attenuation
+    tracer = RayTracer(scene, camera, g, radius, settings["weighting"], settings["attenuation"], dev)
+    log(f"reference at {width}x{height}: view-space BVH built in {tracer.build_s * 1e3:.1f} ms (outside the timing)")
+
+    # Ground truth: many stratified rays, its own seed; the same G-buffer (surface points, normals).
+    t0 = time.perf_counter()
+    truth = reference_ao(scene, camera, radius, **settings, samples=cfg["truth_rays"], sampler="stratified",
+                         gbuffer=g, seed=TRUTH_SEED, device=dev)
+    truth_s = time.perf_counter() - t0
+    mask &= truth.mask
+    # Its own noise: an N-ray image's RMSE against it cannot fall below about this.
+    truth_noise = float(np.sqrt(np.mean(truth.stderr[mask].astype(np.float64) ** 2)))
+    covered = int(mask.sum())
+    log(f"ground truth: {truth.samples} stratified rays x {covered} pixels in {truth_s:.2f} s, "
+        f"RMS standard error {truth_noise:.2g}")
+    out = {"width": width, "height": height, "covered": covered, "radius": radius, **settings,
+           "truth": {"rays": truth.samples, "sampler": "stratified", "seed": TRUTH_SEED, "seconds": truth_s,
+                     "stderr_rms": truth_noise},
+           "tracer_seed": TRACER_SEED, "bvh_build_ms": tracer.build_s * 1e3, "tracer": [], "rows": []}
+
+    # The timed launch is the library's estimator: the same image as reference_ao with one batch.
+    one = reference_ao(scene, camera, radius, **settings, samples=1, batch=1, sampler="stratified", gbuffer=g,
+                       seed=TRACER_SEED, device=dev).visibility
+    out["tracer_vs_reference_ao_max_diff"] = float(np.abs(tracer.image(1, TRACER_SEED) - one).max())
+
+    # Slow launches need few repeats for a stable median (the largest N lasts tens of ms on a GPU).
+    rt_clock = StageClock(dev, min(cfg["warmup"], 2), max(3, min(cfg["repeats"], 20)), graphs=clock.graphs)
+    rays = 1
+    while rays <= cfg["max_rays"]:
+        def one_n(n=rays):
+            img = tracer.image(n, TRACER_SEED)
+            t = rt_clock(lambda: tracer.trace(n, TRACER_SEED))
+            err, bias = error_vs(img, truth.visibility, mask)
+            return {"rays": n, "ms": t["ms"], "rmse": err, "bias": bias, "grays_s": covered * n / (t["ms"] * 1e6),
+                    "clock": t["clock"], "k": t["k"]}
+
+        row = attempt(f"ray tracer {rays} rays", one_n)
+        if row is not None:
+            prev = out["tracer"][-1] if out["tracer"] else None
+            if prev is not None:  # local log-log slope: -0.5 for independent rays, steeper when stratified
+                row["slope"] = math.log(row["rmse"] / prev["rmse"]) / math.log(row["rays"] / prev["rays"])
+            out["tracer"].append(row)
+            log(f"ray tracer {rays} rays: {row['ms']:.4g} ms, RMSE {row['rmse']:.4f}")
+        rays *= 2
+    clock.failures += rt_clock.failures
+
+    post = Post(g, base, dev)
+    blur_ms = {}
+    for d, s in cfg["vs_reference_configs"]:
+        for variant in variants_for("horizon"):
+            def one_case():
+                params = base.replace(directions=d, steps=s, **VARIANTS[variant])
+                plan = AOPlan(g, params, device=dev)
+                raw = plan.run().numpy()
+                blurred = post.blur(plan.out, fast_math=params.fast_math).numpy()
+                t_ao = clock(plan.run)
+                if params.fast_math not in blur_ms:  # the same blur for every config of this precision
+                    blur_ms[params.fast_math] = clock(lambda: post.blur(plan.out, fast_math=params.fast_math))["ms"]
+                rows = []
+                with_blur = t_ao["ms"] + blur_ms[params.fast_math]
+                for image, img, ms in (("raw", raw, t_ao["ms"]), ("blurred", blurred, with_blur)):
+                    err, bias = error_vs(img, truth.visibility, mask)
+                    row = {"config": f"{d}x{s}", "variant": variant, "image": image, "hbao_ms": ms, "rmse": err,
+                           "bias": bias, "clock": t_ao["clock"]}
+                    row.update(equal_error(err, out["tracer"], ms))
+                    rows.append(row)
+                return rows
+
+            rows = attempt(f"vs reference {d}x{s} {variant}", one_case)
+            for row in rows or []:
+                out["rows"].append(row)
+                log(f"{row['config']} {row['variant']} {row['image']}: {row['hbao_ms']:.4g} ms, RMSE {row['rmse']:.4f}; "
+                    f"ray tracer at that RMSE: {row.get('rays', '?')} rays, HBAO {row.get('speedup', '?')} faster")
+
+    print_table(f"ray-traced reference at {width}x{height}, N stratified rays per pixel, one launch (BVH built "
+                f"outside the timing; RMSE against {truth.samples} rays, whose own RMS error is {truth_noise:.2g})",
+                out["tracer"], ["rays", "ms", "rmse", "slope", "bias", "grays_s", "clock", "k"])
+    print_table(f"HBAO horizon vs the ray-traced reference at equal RMSE, {width}x{height} (hbao_ms: AO, + blur when "
+                "blurred; rays / rt_ms / speedup: smallest power of two reaching HBAO's RMSE, speedup = rt_ms / "
+                "hbao_ms; *_interp: log-interpolated; '<=' N=1 already reaches it, '>' the largest N does not)",
+                out["rows"], ["config", "variant", "image", "hbao_ms", "rmse", "bias", "rays", "rt_ms", "speedup",
+                              "rays_interp", "rt_ms_interp", "speedup_interp", "clock", "note"])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # Summary
 # ---------------------------------------------------------------------------------------------
 def summarise(results: dict, cfg) -> list[dict]:
@@ -494,13 +692,20 @@ def summarise(results: dict, cfg) -> list[dict]:
         note = f"generic {gen[0]['ao_ms']:.4g} ms (naive Warp, earlier: {naive} ms)" if gen else ""
         add(f"{big[0]}x{big[1]} {config} horizon AO <= {limit} ms (full resolution)",
             f"{b['ao_ms']:.4g} ms ({b['variant']})" if b else "not measured", b["ao_ms"] <= limit if b else None, note)
-    ratios = [r["ao/floor"] for res in per_res.values() for r in res.get("rows", [])]
-    if ratios:
-        worst = max((r for res in per_res.values() for r in res.get("rows", [])), key=lambda r: r["ao/floor"])
-        add("every AO kernel within 2x of its floor", f"worst {worst['ao/floor']:.3g} ({worst['case']})", worst["ao/floor"] <= 2.0,
-            f"{sum(x <= 2.0 for x in ratios)}/{len(ratios)} within")
+    # The issue states the floor target under its 3840x2160 one: judged at the big size, the other
+    # sizes in the note.
+    floor_target = f"every {big[0]}x{big[1]} AO kernel within 2x of its floor"
+    big_rows = big_res.get("rows", [])
+    all_rows = [r for res in per_res.values() for r in res.get("rows", [])]
+    if big_rows:
+        worst = max(big_rows, key=lambda r: r["ao/floor"])
+        worst_all = max(all_rows, key=lambda r: r["ao/floor"])
+        add(floor_target, f"worst {worst['ao/floor']:.3g} ({worst['case']})", worst["ao/floor"] <= 2.0,
+            f"{sum(r['ao/floor'] <= 2.0 for r in big_rows)}/{len(big_rows)} within; all sizes: worst "
+            f"{worst_all['ao/floor']:.3g} ({worst_all['case']}), {sum(r['ao/floor'] <= 2.0 for r in all_rows)}/"
+            f"{len(all_rows)} within")
     else:
-        add("every AO kernel within 2x of its floor", "not measured", None)
+        add(floor_target, "not measured", None)
     half = results.get("half", {}).get("rows", [])
     hrows = [r for r in half if r["resolution"] == "half"]
     if hrows:
@@ -529,6 +734,31 @@ def summarise(results: dict, cfg) -> list[dict]:
             f"mean |diff| {w['mean_abs_diff']:.2g}", w["torch/warp"] >= 10.0)
     else:
         add("Warp >= 10x faster than PyTorch", "not measured", None)
+    vr = results.get("vs_reference", {})
+    vr_target = f"HBAO vs ray-traced reference at equal RMSE ({small[0]}x{small[1]} Dragon)"
+    by = {(r["config"], r["variant"], r["image"]): r for r in vr.get("rows", []) if "rt/hbao" in r}
+    pick = by.get(("8x8", "fast", "blurred"))
+    if pick:
+        def speedup(r):  # the interpolated ratio where there is one, else the bracketed one or its bound
+            return r.get("speedup_interp") or r["speedup"]
+
+        ratio = pick.get("rt/hbao_interp", pick["rt/hbao"])
+        # No number in the issue ("report how much faster"): met when HBAO is faster at equal
+        # error, undecided when only an upper bound above 1 is known.
+        met = None if pick["bound"] == "upper" and ratio > 1.0 else ratio > 1.0
+        if "rays_interp" in pick:  # the interpolated point first, the bracketing power of two after
+            measured = (f"HBAO {pick['speedup_interp']} faster (fast 8x8 blurred, RMSE {pick['rmse']:.3g} = ray tracer "
+                        f"at {pick['rays_interp']:.3g} rays, interpolated; {pick['rays']} rays: {pick['speedup']})")
+        else:
+            measured = (f"HBAO {pick['speedup']} faster (fast 8x8 blurred, RMSE {pick['rmse']:.3g}; ray tracer "
+                        f"{pick['rays']} rays)")
+        # The others: every blurred image (what is delivered), and the raw fast 8x8.
+        others = ", ".join(f"{c} {v} {speedup(r)}" for (c, v, i), r in by.items() if i == "blurred" and r is not pick)
+        raw = by.get(("8x8", "fast", "raw"))
+        add(vr_target, measured, met, f"met = HBAO faster (no number in the issue); blurred: {others}"
+            + (f"; raw fast 8x8: {speedup(raw)}" if raw else ""))
+    else:
+        add(vr_target, "not measured", None)
     return rows
 
 
@@ -551,11 +781,14 @@ def main():
     dev = pick_device("cpu" if args.cpu_smoke and args.device is None else args.device)
     if args.cpu_smoke:
         cfg = {"resolutions": [(80, 60), (96, 54), (160, 90)], "configs": [(4, 4), (8, 8)], "repeats": 2, "warmup": 1,
-               "converged": 16}
+               "converged": 16, "truth_rays": 256, "max_rays": 64}
     else:
         res = [(800, 600), (3840, 2160)] if args.quick else [(800, 600), (1920, 1080), (3840, 2160)]
         cfg = {"resolutions": res, "configs": [(8, 8), (16, 16)], "repeats": 20 if args.quick else 50,
-               "warmup": 3 if args.quick else 5, "converged": 32}
+               "warmup": 3 if args.quick else 5, "converged": 32, "truth_rays": 1024, "max_rays": 256}
+    # Against the ray-traced reference (at the small size): HBAO's configs, the ground truth's rays
+    # and the ray tracer's N = 1, 2, 4, ... up to max_rays.
+    cfg["vs_reference_configs"] = [(4, 4), (8, 8), (16, 16)]
     cfg["repeats"] = args.repeats or cfg["repeats"]
     cfg["warmup"] = args.warmup if args.warmup is not None else cfg["warmup"]
     cfg["small"] = cfg["resolutions"][0]
@@ -602,6 +835,9 @@ def main():
     results["deinterleaved"] = section("deinterleaved", lambda: section_deinterleaved(scene, *big, cfg, clock, dev)) or {}
     save()
     results["torch"] = section("torch", lambda: section_torch(scene, *mid, cfg, clock, dev)) or {}
+    save()
+    results["vs_reference"] = section("vs reference", lambda: section_vs_reference(scene, *cfg["small"], cfg, clock,
+                                                                                    dev)) or {}
     save()
     for width, height in cfg["resolutions"]:
         if (width, height) not in first:
