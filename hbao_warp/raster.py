@@ -86,7 +86,8 @@ class GBuffer:
         depth: (H, W) float view-space linear depth (> 0 on surfaces).
         normal: (H, W, 3) float view-space normals, or a Warp vec3 array of shape (H, W); ``None``
             when normals are to be reconstructed from depth (``HBAOParams(normals="depth")``).
-        mask: (H, W) bool coverage; ``None`` means every pixel with a valid depth.
+        mask: (H, W) bool coverage; ``None`` means every pixel with a valid depth, and a depth
+            of exactly 0 is then background (the usual convention), not an invalid pixel.
         intrinsics: (fx, fy, cx, cy) in pixels, or ``camera``.
 
         Pixels whose depth is not finite or not positive (below float32's smallest normal
@@ -130,8 +131,8 @@ class GBuffer:
         invalid = wp.zeros(1, dtype=wp.int32, device=dev)
         wp.launch(
             _sanitise_kernel, dim=(h, w), device=dev,
-            inputs=[depth_wp, normal_wp, has_normal, mask_wp, out.intrinsics_wp, out.depth, out.normal, out.mask,
-                    out.triangle_id, invalid],
+            inputs=[depth_wp, normal_wp, has_normal, mask_wp, int(mask is not None), out.intrinsics_wp, out.depth,
+                    out.normal, out.mask, out.triangle_id, invalid],
         )
         out.invalid_pixels = int(invalid.numpy()[0])
         return out
@@ -704,6 +705,7 @@ def _sanitise_kernel(
     normal_in: wp.array2d(dtype=wp.vec3),
     has_normal: int,
     mask_in: wp.array2d(dtype=wp.bool),
+    mask_given: int,
     intr: wp.vec4,
     depth: wp.array2d(dtype=float),
     normal: wp.array2d(dtype=wp.vec3),
@@ -727,6 +729,8 @@ def _sanitise_kernel(
             if wp.dot(n, ray) > 0.0:
                 n = -n
     covered = mask_in[j, i]
+    if mask_given == 0 and z == 0.0:
+        covered = False  # without a mask, depth 0 is background: nothing was lost there
     if covered and not ok:
         wp.atomic_add(invalid, 0, 1)
     if covered and ok:

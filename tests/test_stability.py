@@ -158,6 +158,19 @@ BAD_ARRAYS = [
 ]
 
 
+def test_depth_zero_is_background_without_a_mask_and_invalid_with_one():
+    """Without a mask, depth 0 is background (out of the mask, not counted as invalid); NaN and
+    negative depths are invalid either way. With a mask that covers them, zeros are invalid too."""
+    depth, normal, intr = plane_buffers(9, 7, 40.0, (0.3, -0.2, 1.0), 3.0)
+    depth[:, :3] = 0.0  # 21 background pixels
+    depth[5, 6], depth[6, 7] = np.nan, -1.0
+    g = from_arrays(depth, normal, intr=intr)
+    mask = g.mask.numpy().astype(bool)
+    assert g.invalid_pixels == 2 and mask.sum() == 9 * 7 - 21 - 2 and not mask[:, :3].any()
+    g = from_arrays(depth, normal, np.ones((7, 9), bool), intr)
+    assert g.invalid_pixels == 21 + 2 and np.array_equal(g.mask.numpy().astype(bool), mask)
+
+
 @pytest.mark.parametrize("changes,message", BAD_ARRAYS, ids=[f"{m.split()[0]}{k}" for k, (_, m) in enumerate(BAD_ARRAYS)])
 def test_from_arrays_refuses_bad_arrays_naming_them(changes, message):
     kw = dict(depth=np.ones((3, 4)), normal=np.tile([0.0, 0.0, 1.0], (3, 4, 1)), mask=None,
@@ -245,11 +258,12 @@ def test_every_stage_is_finite_in_unit_interval_and_background_is_one(frame, par
     mask = g.mask.numpy().astype(bool)
     flt_min = np.finfo(np.float32).tiny  # smallest normal float32
     d32, n32 = depth.astype(np.float32), normal.astype(np.float32)
-    expected_invalid = ~(np.isfinite(d32) & (d32 >= flt_min))
-    expected_invalid |= ~np.all(np.isfinite(n32), axis=-1) | (np.max(np.abs(n32), axis=-1) < flt_min)
-    # Every invalid input pixel is reported: out of the mask and counted.
-    assert g.invalid_pixels == int(expected_invalid.sum())
-    np.testing.assert_array_equal(mask, ~expected_invalid)
+    unusable = ~(np.isfinite(d32) & (d32 >= flt_min))
+    unusable |= ~np.all(np.isfinite(n32), axis=-1) | (np.max(np.abs(n32), axis=-1) < flt_min)
+    # Every unusable input pixel is out of the mask; all but depth-0 background (no mask was
+    # given) are counted as invalid.
+    assert g.invalid_pixels == int((unusable & (d32 != 0)).sum())
+    np.testing.assert_array_equal(mask, ~unusable)
     # ...and every valid one holds a unit normal, however long the one handed over.
     np.testing.assert_allclose(np.linalg.norm(g.normal.numpy()[mask], axis=-1), 1.0, atol=1e-6)
     result = hbao(g, params=params.replace(radius=radius), device=DEVICE)
@@ -456,7 +470,7 @@ def test_render_of_an_all_background_frame_is_sky_and_unoccluded():
     assert result.radius == pytest.approx(0.25 * scene.width)
     # An external all-background buffer, with no scene to size a default radius: still A = 1.
     g = from_arrays(np.zeros((3, 5)), np.zeros((3, 5, 3)), intr=(4.0, 4.0, 2.5, 1.5))
-    assert g.invalid_pixels == 15 and not g.mask.numpy().any()
+    assert g.invalid_pixels == 0 and not g.mask.numpy().any()  # depth 0 without a mask: background
     out = hbao(g, params=HBAOParams(), device=DEVICE)
     assert np.all(out.raw.numpy() == 1.0) and np.all(out.blurred.numpy() == 1.0) and math.isfinite(out.radius)
 
