@@ -54,20 +54,39 @@ def baselines():
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
 
 
-# (fast_math, max_registers, paired) of the current lean kernels timed against the previous ones;
-# "auto" is lean.MAX_REGISTERS, what the library runs.
-LEAN_VARIANTS = [(True, None, False), (True, 64, False), (True, "auto", False), (True, 48, False),
-                 (True, "auto", True), (True, 64, True), (True, 72, True), (True, 80, True), (True, None, True),
-                 (False, None, False), (False, "auto", False), (False, 56, False),
-                 (False, "auto", True), (False, 80, True), (False, None, True)]
+# (fast_math, max_registers, paired) of the current lean kernels timed against the previous ones.
+LEAN_VARIANTS = [(True, None, False), (True, 64, False), (True, 56, False), (True, 48, False),
+                 (True, 56, True), (True, 64, True), (True, 72, True), (True, 80, True), (True, None, True),
+                 (False, None, False), (False, 64, False), (False, 56, False),
+                 (False, 64, True), (False, 80, True), (False, None, True)]
 
 # Register caps tried on the exact kernels (hbao_warp.ao), against the compiler's own choice.
 EXACT_CAPS = (64, 56, 48)
 
 
 def lean_tag(fast, regs, paired) -> str:
-    cap = f"regs<={lean.MAX_REGISTERS[fast] if regs == 'auto' else regs}{' (default)' if regs == 'auto' else ''}"
-    return cap + (", paired" if paired else "")
+    return f"regs<={regs}" + (", paired" if paired else "")
+
+
+def best_settings(rows) -> dict:
+    """Per "<precision> <layout>" (e.g. "fast layered"): the (max_registers, paired) of the
+    current lean kernel with the smallest geometric mean time over every case timed, as
+    lean.DEFAULTS takes them, with the geometric mean time of the library's current default."""
+    best = {}
+    for fast in (True, False):
+        for layout in lean.LAYOUTS:
+            name = f"{'fast' if fast else 'IEEE'} {layout}"
+            means = {}
+            for regs, paired in {(r, p) for f, r, p in LEAN_VARIANTS if f == fast}:
+                times = [r["ms"] for r in rows if r.get("lean") == [name, regs, paired]]
+                if times:
+                    means[(regs, paired)] = float(np.exp(np.mean(np.log(times))))
+            if means:
+                choice = min(means, key=means.get)
+                default = lean.DEFAULTS[(fast, layout)]
+                best[name] = {"max_registers": choice[0], "paired": choice[1], "geomean_ms": means[choice],
+                              "default": list(default), "default_geomean_ms": means.get(tuple(default))}
+    return best
 
 
 def exact_cases(g, radius, capped, clock, dev, add):
@@ -102,14 +121,14 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
     max_r = math.hypot(height, width)
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
-    variants = [("before", before.lean_kernels(True), True), ("before", before.lean_kernels(False), False)]
-    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0]) for v in LEAN_VARIANTS]
+    variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
+    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0], v) for v in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
         case = f"{width}x{height} {d}x{s}"
         images, times = {}, {}
-        for tag, (inter, layered), fast in variants:
+        for tag, (inter, layered), fast, setting in variants:
             # The previous kernels took the flat depth alone; the current ones its address too.
             depth_in = [g.depth.flatten()] if tag == "before" else lean.depth_inputs(g.depth)
             layers_in = [layers.flatten()] if tag == "before" else lean.depth_inputs(layers)
@@ -134,6 +153,7 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
                 else:
                     diff = np.abs(image - images[name])[mask]
                     row.update(max_diff=float(diff.max()), mean_diff=float(diff.mean()), speedup=times[name] / row["ms"])
+                    row["lean"] = [f"{'fast' if fast else 'IEEE'} {layout}", setting[1], setting[2]]
                 add(row)
 
 
@@ -204,10 +224,14 @@ def main():
         exact_cases(g, radius, capped_exact, clock, dev, add)
 
     wp.synchronize_device(dev)
-    write_json(args.json, {"device": describe_device(dev), "rows": rows})
+    best = best_settings(rows)
+    write_json(args.json, {"device": describe_device(dev), "rows": rows, "best": best})
     print(f"\ndevice: {describe_device(dev)}")
     print_table("changed kernels against their previous versions (ms: median GPU time of one launch)", rows,
                 ["case", "kernel", "ms", "speedup", "max_diff", "mean_diff", "register_count", "local_memory_size"])
+    print_table("best setting of each lean kernel (geometric mean over the cases above) against lean.DEFAULTS",
+                [{"kernel": k, **v} for k, v in best.items()],
+                ["kernel", "max_registers", "paired", "geomean_ms", "default", "default_geomean_ms"])
 
 
 if __name__ == "__main__":

@@ -40,6 +40,7 @@ The ray tracer's launches (tens of ms at 256 rays) take at most 20 timed runs af
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -88,7 +89,7 @@ except ImportError:
     _stand_in_for_missing_matplotlib()
 from common import describe_device, pick_device, print_table, write_json  # noqa: E402
 
-from hbao_warp import Camera, HBAOParams, metrics  # noqa: E402
+from hbao_warp import Camera, HBAOParams, lean, metrics  # noqa: E402
 from hbao_warp._device import time_gpu  # noqa: E402
 from hbao_warp.ao import hbao_raw  # noqa: E402
 from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
@@ -763,6 +764,16 @@ def summarise(results: dict, cfg) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------
+def apply_lean_settings(path: Path) -> dict:
+    """Set hbao_warp.lean.DEFAULTS from the "best" entry of a before_after.py JSON, before any lean
+    kernel is built, so that this run times the settings that run found fastest."""
+    best = json.loads(path.read_text())["best"]
+    for name, v in best.items():
+        precision, layout = name.split()
+        lean.DEFAULTS[(precision == "fast", layout)] = (v["max_registers"], bool(v["paired"]))
+    return {name: (v["max_registers"], v["paired"]) for name, v in best.items()}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data_dir", type=Path, help="folder holding stanford/dragon_vrip.ply.gz")
@@ -776,7 +787,11 @@ def main():
     p.add_argument("--json", type=Path, default=None, help="also write the results here as JSON")
     p.add_argument("--budget-s", type=float, default=300.0,
                    help="start no new section after this many seconds, so the summary always prints (default 300)")
+    p.add_argument("--lean-settings", type=Path, default=None,
+                   help="a benchmarks/before_after.py JSON: compile the lean kernels with the best settings it found "
+                        "(registers, paired) instead of hbao_warp.lean.DEFAULTS")
     args = p.parse_args()
+    lean_settings = apply_lean_settings(args.lean_settings) if args.lean_settings else None
 
     dev = pick_device("cpu" if args.cpu_smoke and args.device is None else args.device)
     if args.cpu_smoke:
@@ -796,7 +811,10 @@ def main():
     mid = (96, 54) if args.cpu_smoke else (1920, 1080)
     clock = StageClock(dev, cfg["warmup"], cfg["repeats"], graphs=not args.no_graphs)
 
-    results = {"device": describe_device(dev), "warp": wp.__version__, "config": {k: v for k, v in cfg.items()}}
+    results = {"device": describe_device(dev), "warp": wp.__version__, "config": {k: v for k, v in cfg.items()},
+               "lean_defaults": {f"{'fast' if fast else 'IEEE'} {layout}": list(v) for (fast, layout), v in lean.DEFAULTS.items()}}
+    if lean_settings:
+        log(f"lean kernels compiled with the settings of {args.lean_settings}: {lean_settings}")
 
     def save():
         write_json(args.json, results)

@@ -278,18 +278,25 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
 
 _KERNELS: dict[tuple, tuple] = {}
 
-# Registers per thread the lean kernels are capped at on CUDA, by precision (fast math: True).
-# Measured on an H100 (benchmarks/before_after.py, full Dragon, 8x8 and 16x16 at 800x600 and 4K):
-# left to itself the compiler takes 72 (fast) and 79-84 (IEEE), and more resident warps hide
-# the loads' latency better. Fast math at 56 against 72: layered 1.04-1.13x faster everywhere,
-# interleaved 1.12-1.27x at 800x600 and 0.97x at 4K. IEEE at 64 against 79-84: layered
-# 1.21-1.38x, interleaved 1.04-1.23x. Reading each step's texel one step ahead (software
-# pipelining) was slower in every case (0.71-0.98x) and was dropped.
-MAX_REGISTERS = {True: 56, False: 64}
+# How each lean kernel is compiled by default, by (fast math, layout): (the registers per thread
+# it is capped at on CUDA, whether it marches two directions per loop). Measured on an H100
+# (benchmarks/before_after.py, full Dragon, 8x8 and 16x16 at 800x600 and 4K; it also reports the
+# best setting of each). Left to itself the compiler takes 72 (fast) and 79-84 (IEEE) registers,
+# and more resident warps hide the loads' latency better: fast math at 56 against 72, layered
+# 1.04-1.13x faster everywhere, interleaved 1.12-1.27x at 800x600 and 0.97x at 4K; IEEE at 64
+# against 79-84, layered 1.21-1.38x, interleaved 1.04-1.23x. Reading each step's texel one step
+# ahead (software pipelining) was slower in every case (0.71-0.98x) and was dropped.
+DEFAULTS = {
+    (True, "interleaved"): (56, False),
+    (True, "layered"): (56, False),
+    (False, "interleaved"): (64, False),
+    (False, "layered"): (64, False),
+}
+LAYOUTS = ("interleaved", "layered")
 
 
 def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto",
-                 paired: bool = False) -> tuple[wp.Kernel, wp.Kernel]:
+                 paired: bool | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:
     """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
 
     Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
@@ -306,17 +313,21 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     :func:`depth_inputs` build the arguments.
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
-    spills): "auto" takes :data:`MAX_REGISTERS` for the precision, None leaves the choice to the
-    compiler. ``paired`` marches two directions in one loop: two independent chains of loads and
-    arithmetic a step. Neither changes the image (bit for bit, tested); benchmarks/before_after.py
-    measures both.
+    spills); None leaves the choice to the compiler. ``paired`` marches two directions in one
+    loop: two independent chains of loads and arithmetic a step. "auto" takes each kernel's
+    setting from :data:`DEFAULTS`. Neither changes the image (bit for bit, tested);
+    benchmarks/before_after.py measures both.
     """
-    if max_registers == "auto":
-        max_registers = MAX_REGISTERS[bool(fast_math)]
-    key = (bool(fast_math), None if max_registers is None else int(max_registers), bool(paired))
-    if key not in _KERNELS:
-        _KERNELS[key] = _build(*key)
-    return _KERNELS[key]
+    kernels = []
+    for index, layout in enumerate(LAYOUTS):
+        regs, pairs = DEFAULTS[(bool(fast_math), layout)]
+        regs = regs if max_registers == "auto" else max_registers
+        pairs = pairs if paired == "auto" else paired
+        key = (bool(fast_math), None if regs is None else int(regs), bool(pairs))
+        if key not in _KERNELS:
+            _KERNELS[key] = _build(*key)
+        kernels.append(_KERNELS[key][index])
+    return kernels[0], kernels[1]
 
 
 def layered_launch_dim(layers) -> int:
