@@ -35,12 +35,12 @@ def kernels(which: str) -> dict:
 
     found = {}
     for fast in (True, False):
-        for regs in ("auto", None):
-            precision = "fast" if fast else "IEEE"
-            cap = "" if regs == "auto" else ", uncapped"
-            inter, layered = lean.lean_kernels(fast, regs)
+        precision = "fast" if fast else "IEEE"
+        for regs, paired, label in (("auto", "auto", ""), (None, "auto", ", uncapped"), ("auto", True, ", paired"),
+                                    (80, True, ", paired, regs<=80")):
+            inter, layered = lean.lean_kernels(fast, regs, paired)
             for layout, kernel in (("interleaved", inter), ("layered", layered)):
-                found[f"lean {layout} ({precision}{cap})"] = kernel
+                found[f"lean {layout} ({precision}{label})"] = kernel
     if which == "all":
         found["exact horizon"] = ao.horizon_kernel
     return found
@@ -77,8 +77,12 @@ def main():
         usage = subprocess.run(["cuobjdump", "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
                                check=True).stdout
         regs = re.findall(r"REG:(\d+)", usage)
+        stack = re.findall(r"STACK:(\d+)", usage)
         spill = re.findall(r"LOCAL:(\d+)", usage)
-        print(f"== {name}: {regs[0] if regs else '?'} registers, {spill[0] if spill else '?'} bytes local per thread")
+        # STACK holds the call frames of the IEEE division and square-root subroutines and any
+        # spilled registers; LOCAL, local arrays.
+        print(f"== {name}: {regs[0] if regs else '?'} registers, {stack[0] if stack else '?'} bytes stack, "
+              f"{spill[0] if spill else '?'} bytes local per thread")
         if args.dump:
             args.dump.mkdir(parents=True, exist_ok=True)
             (args.dump / (re.sub(r"\W+", "_", name).strip("_") + ".sass")).write_text(sass)
