@@ -283,9 +283,10 @@ _KERNELS: dict[tuple, tuple] = {}
 # (benchmarks/before_after.py, full Dragon, 8x8 and 16x16 at 800x600 and 4K; it also reports the
 # best setting of each). Left to itself the compiler takes 72 (fast) and 79-84 (IEEE) registers,
 # and more resident warps hide the loads' latency better: fast math at 56 against 72, layered
-# 1.04-1.13x faster everywhere, interleaved 1.12-1.27x at 800x600 and 0.97x at 4K; IEEE at 64
-# against 79-84, layered 1.21-1.38x, interleaved 1.04-1.23x. Reading each step's texel one step
-# ahead (software pipelining) was slower in every case (0.71-0.98x) and was dropped.
+# 1.02-1.13x faster everywhere, interleaved 1.27-1.29x at 800x600 and 0.97x at 4K; IEEE at 64
+# against 79-84, layered 1.22-1.38x, interleaved 1.05-1.23x. Reading each step's texel one step
+# ahead (software pipelining) was slower in every case (0.71-0.98x) and was dropped. "paired"
+# has not been timed on a GPU yet.
 DEFAULTS = {
     (True, "interleaved"): (56, False),
     (True, "layered"): (56, False),
