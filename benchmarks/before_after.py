@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 from perf import StageClock  # noqa: E402  (also installs the matplotlib stand-in where needed)
-from common import describe_device, pick_device, print_table, write_json  # noqa: E402
+from common import describe_device, kernel_properties, pick_device, print_table, write_json  # noqa: E402
 
 from hbao_warp import Camera, HBAOParams, lean  # noqa: E402
 from hbao_warp.blur import bilateral_blur, blur_kernel  # noqa: E402
@@ -102,7 +102,7 @@ def exact_cases(g, radius, capped, clock, dev, add):
             plan.run()
             image = plan.out.numpy()
             reference = image if reference is None else reference
-            props = wp.get_cuda_kernel_properties(plan.kernel, dev) if dev.is_cuda else {}
+            props = kernel_properties(plan.kernel, dev)
             ms = clock(plan.run)["ms"]
             base_ms = ms if base_ms is None else base_ms
             add({"case": f"{width}x{height} 8x8", "kernel": f"exact {formulation}, regs<={regs}", "ms": ms,
@@ -145,7 +145,7 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
                 launch()
                 image = out.numpy()
                 kernel = inter if layout == "interleaved" else layered
-                props = wp.get_cuda_kernel_properties(kernel, dev) if dev.is_cuda else {}
+                props = kernel_properties(kernel, dev)
                 row = {"case": case, "kernel": f"{name} ({tag})", "ms": clock(launch)["ms"],
                        "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")}
                 if tag == "before":

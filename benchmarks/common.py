@@ -56,6 +56,16 @@ def _fmt(v) -> str:
     return "" if v is None else str(v)
 
 
+def kernel_properties(kernel, dev) -> dict:
+    """Registers per thread and local memory of ``kernel`` on CUDA (the driver's numbers); {} on the CPU."""
+    if not dev.is_cuda:
+        return {}
+    try:
+        return wp.get_cuda_kernel_properties(kernel, dev)
+    except Exception as exc:  # older Warp: no query
+        return {"error": str(exc)}
+
+
 def write_json(path, payload) -> None:
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 from perf import StageClock  # noqa: E402  (also installs the matplotlib stand-in where needed)
-from common import describe_device, pick_device, print_table, write_json  # noqa: E402
+from common import describe_device, kernel_properties, pick_device, print_table, write_json  # noqa: E402
 
 from hbao_warp import Camera, HBAOParams  # noqa: E402
 from hbao_warp import lean  # noqa: E402
@@ -35,15 +35,6 @@ from hbao_warp.fast import AOPlan, pack_depth_kernel  # noqa: E402
 from hbao_warp.params import ATTENUATION_CODE  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.scene import load_scene  # noqa: E402
-
-
-def kernel_properties(kernel, dev) -> dict:
-    if not dev.is_cuda:
-        return {}
-    try:
-        return wp.get_cuda_kernel_properties(kernel, dev)
-    except Exception as exc:  # older Warp: no query
-        return {"error": str(exc)}
 
 
 def main():

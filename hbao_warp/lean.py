@@ -276,6 +276,101 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
     return d
 
 
+@wp.struct
+class TexelWalk:
+    """Where a thread's steps land in its depth buffer, for either layout (:func:`march_pair`)."""
+
+    start: wp.vec2  # the thread's own position in buffer coordinates
+    scale: float  # buffer units per pixel along a slice: 1 (the image) or 1/4 (a layer)
+    base: int  # texel (tx, ty) is flat index base + ty stride + tx, clamped into [0, last]
+    stride: int
+    last: int
+    own: int  # the thread's own texel, which is never a sample
+    lo: wp.vec2  # the box of positions on the image (and on the layer)
+    hi: wp.vec2
+    reach: float  # how far a texel centre lies from its step on each axis, in pixels
+
+
+@wp.struct
+class LeanSteps:
+    """What every slice of a pixel's march shares beyond :class:`LeanPixel` (:func:`march_pair`)."""
+
+    radius_px: float
+    step_px: float
+    first: float  # the first step's fraction (jitter)
+    steps: int
+    ray_max_sq: float  # :func:`ray_bound_sq`
+    texel_ray: wp.vec4  # see :func:`lean_step`
+    texel_l: wp.vec3
+    radius_sq: float
+    inv_radius: float
+    attenuation: int
+
+
+@wp.func
+def march_pair(depth: wp.array(dtype=float), w: TexelWalk, m: LeanSteps, q: LeanPixel, da: LeanSlice, db: LeanSlice,
+               has_b: bool) -> wp.vec2:
+    """The occlusions of slices ``da`` and ``db`` (if ``has_b``), marched in one loop as the kernels'
+    own loops march one (the same texels, the same arithmetic): two independent chains
+    of loads and arithmetic a step, so each hides the other's latency, and one loop's overhead for
+    both. The shorter march's extra steps read a clamped texel and count as no sample."""
+    planar_a = slice_is_planar(q.n_p, q.l_p, da.l_d, m.radius_px, w.reach, q.grad, m.ray_max_sq)
+    planar_b = slice_is_planar(q.n_p, q.l_p, db.l_d, m.radius_px, w.reach, q.grad, m.ray_max_sq)
+    ldx_a = w.scale * da.dx
+    ldy_a = w.scale * da.dy
+    ldx_b = w.scale * db.dx
+    ldy_b = w.scale * db.dy
+    count_a = steps_inside(w.start[0], w.start[1], ldx_a, ldy_a, w.lo[0], w.lo[1], w.hi[0], w.hi[1], m.step_px,
+                           m.first, m.steps)
+    count_b = int(0)
+    if has_b:
+        count_b = steps_inside(w.start[0], w.start[1], ldx_b, ldy_b, w.lo[0], w.lo[1], w.hi[0], w.hi[1], m.step_px,
+                               m.first, m.steps)
+    state_a = da.state
+    state_b = db.state
+    s_f = float(0.0)
+    s = int(0)
+    for _ in range(wp.max(count_a, count_b)):
+        o = (s_f + m.first) * m.step_px
+        s_f += 1.0
+        tx_a = int(w.start[0] + o * ldx_a)
+        ty_a = int(w.start[1] + o * ldy_a)
+        tx_b = int(w.start[0] + o * ldx_b)
+        ty_b = int(w.start[1] + o * ldy_b)
+        texel_a = wp.max(wp.min(w.base + ty_a * w.stride + tx_a, w.last), 0)
+        texel_b = wp.max(wp.min(w.base + ty_b * w.stride + tx_b, w.last), 0)
+        z_a = depth[texel_a]
+        z_b = depth[texel_b]
+        if texel_a == w.own or s >= count_a:
+            z_a = 0.0
+        if texel_b == w.own or s >= count_b:
+            z_b = 0.0
+        s += 1
+        state_a = lean_step(z_a, float(tx_a), float(ty_a), o, q.ray_p, da.d_ray, q.l_p, da.l_d, m.texel_ray, m.texel_l,
+                            q.n_p, planar_a, q.p, m.radius_sq, m.inv_radius, q.near_sq, m.attenuation, state_a)
+        state_b = lean_step(z_b, float(tx_b), float(ty_b), o, q.ray_p, db.d_ray, q.l_p, db.l_d, m.texel_ray, m.texel_l,
+                            q.n_p, planar_b, q.p, m.radius_sq, m.inv_radius, q.near_sq, m.attenuation, state_b)
+    return wp.vec2(state_a[0], state_b[0])
+
+
+@wp.func
+def march_directions_paired(depth: wp.array(dtype=float), w: TexelWalk, m: LeanSteps, q: LeanPixel, rotation: float,
+                            directions: int, inv_f: wp.vec2, cos_bias: float, sin_bias: float) -> float:
+    """The occlusion summed over the ``directions`` slices from angle ``rotation``, two slices a
+    loop (:func:`march_pair`), added in the kernels' order."""
+    total = float(0.0)
+    for k2 in range((directions + 1) / 2):
+        ka = 2 * k2
+        has_b = ka + 1 < directions
+        da = lean_slice(q, rotation + float(ka) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+        db = lean_slice(q, rotation + float(ka + 1) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+        occlusion = march_pair(depth, w, m, q, da, db, has_b)
+        total += occlusion[0]
+        if has_b:
+            total += occlusion[1]
+    return total
+
+
 _KERNELS: dict[tuple, tuple] = {}
 
 # How each lean kernel is compiled by default, by (fast math, layout): (the registers per thread
@@ -400,49 +495,13 @@ def _build(fast_math: bool, max_registers: int | None, paired: bool):
         last = width * height - 1
 
         total = float(0.0)
-        if wp.static(paired):  # two directions a loop, as in the layered kernel
-            for k2 in range((directions + 1) / 2):
-                ka = 2 * k2
-                has_b = ka + 1 < directions
-                da = lean_slice(q, noise[0] + float(ka) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-                db = lean_slice(q, noise[0] + float(ka + 1) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-                state_a = da.state
-                state_b = db.state
-                planar_a = slice_is_planar(q.n_p, q.l_p, da.l_d, radius_px, 1.0, q.grad, ray_max_sq)
-                planar_b = slice_is_planar(q.n_p, q.l_p, db.l_d, radius_px, 1.0, q.grad, ray_max_sq)
-                count_a = steps_inside(q.px, q.py, da.dx, da.dy, 0.0, 0.0, float(width), float(height), step_px, first,
-                                       steps)
-                count_b = int(0)
-                if has_b:
-                    count_b = steps_inside(q.px, q.py, db.dx, db.dy, 0.0, 0.0, float(width), float(height), step_px,
-                                           first, steps)
-                s_f = float(0.0)
-                s = int(0)
-                for _ in range(wp.max(count_a, count_b)):
-                    o = (s_f + first) * step_px
-                    s_f += 1.0
-                    ti_a = int(q.px + o * da.dx)
-                    tj_a = int(q.py + o * da.dy)
-                    ti_b = int(q.px + o * db.dx)
-                    tj_b = int(q.py + o * db.dy)
-                    texel_a = wp.max(wp.min(tj_a * width + ti_a, last), 0)
-                    texel_b = wp.max(wp.min(tj_b * width + ti_b, last), 0)
-                    z_a = depth[texel_a]
-                    z_b = depth[texel_b]
-                    if texel_a == t or s >= count_a:
-                        z_a = 0.0
-                    if texel_b == t or s >= count_b:
-                        z_b = 0.0
-                    s += 1
-                    state_a = lean_step(z_a, float(ti_a), float(tj_a), o, q.ray_p, da.d_ray, q.l_p, da.l_d, texel_ray,
-                                        texel_l, q.n_p, planar_a, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
-                                        state_a)
-                    state_b = lean_step(z_b, float(ti_b), float(tj_b), o, q.ray_p, db.d_ray, q.l_p, db.l_d, texel_ray,
-                                        texel_l, q.n_p, planar_b, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
-                                        state_b)
-                total += state_a[0]
-                if has_b:
-                    total += state_b[0]
+        if wp.static(paired):  # two slices a loop (march_pair)
+            w = TexelWalk(start=wp.vec2(q.px, q.py), scale=1.0, base=0, stride=width, last=last, own=t,
+                          lo=wp.vec2(0.0, 0.0), hi=wp.vec2(float(width), float(height)), reach=1.0)
+            m = LeanSteps(radius_px=radius_px, step_px=step_px, first=first, steps=steps, ray_max_sq=ray_max_sq,
+                          texel_ray=texel_ray, texel_l=texel_l, radius_sq=radius_sq, inv_radius=inv_radius,
+                          attenuation=attenuation)
+            total = march_directions_paired(depth, w, m, q, noise[0], directions, inv_f, cos_bias, sin_bias)
         else:
             for k in range(directions):
                 d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
@@ -526,56 +585,13 @@ def _build(fast_math: bool, max_registers: int | None, paired: bool):
         last = layer_w * layer_h * 16 - 1
 
         total = float(0.0)
-        if wp.static(paired):
-            # Two directions marched in one loop: two independent chains of loads and arithmetic
-            # per step, so each hides the other's latency, and one loop's overhead for both. The
-            # shorter march's extra steps read a clamped texel and count as no sample.
-            for k2 in range((directions + 1) / 2):
-                ka = 2 * k2
-                has_b = ka + 1 < directions
-                da = lean_slice(q, noise[0] + float(ka) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-                db = lean_slice(q, noise[0] + float(ka + 1) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-                state_a = da.state
-                state_b = db.state
-                planar_a = slice_is_planar(q.n_p, q.l_p, da.l_d, radius_px, 2.5, q.grad, ray_max_sq)
-                planar_b = slice_is_planar(q.n_p, q.l_p, db.l_d, radius_px, 2.5, q.grad, ray_max_sq)
-                ldx_a = 0.25 * da.dx
-                ldy_a = 0.25 * da.dy
-                ldx_b = 0.25 * db.dx
-                ldy_b = 0.25 * db.dy
-                count_a = steps_inside(lx0, ly0, ldx_a, ldy_a, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px,
-                                       first, steps)
-                count_b = int(0)
-                if has_b:
-                    count_b = steps_inside(lx0, ly0, ldx_b, ldy_b, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1],
-                                           step_px, first, steps)
-                s_f = float(0.0)
-                s = int(0)
-                for _ in range(wp.max(count_a, count_b)):
-                    o = (s_f + first) * step_px
-                    s_f += 1.0
-                    tx_a = int(lx0 + o * ldx_a)
-                    ty_a = int(ly0 + o * ldy_a)
-                    tx_b = int(lx0 + o * ldx_b)
-                    ty_b = int(ly0 + o * ldy_b)
-                    texel_a = wp.max(wp.min(walk.base + ty_a * layer_w + tx_a, last), 0)
-                    texel_b = wp.max(wp.min(walk.base + ty_b * layer_w + tx_b, last), 0)
-                    z_a = depth[texel_a]
-                    z_b = depth[texel_b]
-                    if texel_a == t or s >= count_a:
-                        z_a = 0.0
-                    if texel_b == t or s >= count_b:
-                        z_b = 0.0
-                    s += 1
-                    state_a = lean_step(z_a, float(tx_a), float(ty_a), o, q.ray_p, da.d_ray, q.l_p, da.l_d, texel_ray,
-                                        texel_l, q.n_p, planar_a, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
-                                        state_a)
-                    state_b = lean_step(z_b, float(tx_b), float(ty_b), o, q.ray_p, db.d_ray, q.l_p, db.l_d, texel_ray,
-                                        texel_l, q.n_p, planar_b, q.p, radius_sq, inv_radius, q.near_sq, attenuation,
-                                        state_b)
-                total += state_a[0]  # in direction order, as the loop below adds them
-                if has_b:
-                    total += state_b[0]
+        if wp.static(paired):  # two slices a loop (march_pair)
+            w = TexelWalk(start=walk.start, scale=0.25, base=walk.base, stride=layer_w, last=last, own=t, lo=walk.lo,
+                          hi=walk.hi, reach=2.5)
+            m = LeanSteps(radius_px=radius_px, step_px=step_px, first=first, steps=steps, ray_max_sq=ray_max_sq,
+                          texel_ray=texel_ray, texel_l=texel_l, radius_sq=radius_sq, inv_radius=inv_radius,
+                          attenuation=attenuation)
+            total = march_directions_paired(depth, w, m, q, noise[0], directions, inv_f, cos_bias, sin_bias)
         else:
             for k in range(directions):
                 d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
