@@ -24,7 +24,8 @@ What the columns mean:
   per-pixel standard error over covered pixels): an RMSE near ``ref_stderr_mean`` is at the
   reference's noise floor.
 * ``key`` identifies a configuration (scene, resolution and every HBAOParams field); it is how
-  an interrupted sweep knows what it has already done.
+  an interrupted sweep knows what it has already done (also across versions that added or
+  removed a parameter: :func:`current_key`).
 
 Failures: a configuration that raises an ``Exception`` is recorded as a row with the message
 in the ``error`` column and empty scores, and the sweep goes on; such rows count as done, so a
@@ -218,6 +219,22 @@ def config_key(scene_name: str, width: int, height: int, params: HBAOParams) -> 
     """A stable string naming a configuration: scene, resolution and every parameter (repr'd)."""
     values = ";".join(f"{k}={v!r}" for k, v in sorted(params.to_dict().items()))
     return f"{scene_name}|{width}x{height}|{values}"
+
+
+def current_key(key: str) -> str:
+    """A key read from a CSV written by another version, in this version's terms: parameters that
+    HBAOParams no longer has are dropped, and those it has gained get their defaults, so the rows
+    of an older sweep still count as done. (A dropped parameter never changed the image: only
+    options that give the same estimate, such as an equivalent kernel, are ever removed.)"""
+    head, sep, values = key.rpartition("|")
+    if not sep:
+        return key
+    items = dict(part.split("=", 1) for part in values.split(";") if "=" in part)
+    if set(items) == set(PARAM_FIELDS):
+        return key
+    defaults = HBAOParams().to_dict()
+    kept = {k: items.get(k, repr(defaults[k])) for k in PARAM_FIELDS}
+    return f"{head}|" + ";".join(f"{k}={v}" for k, v in sorted(kept.items()))
 
 
 def expand(scenes: list[SweepScene], grid: dict) -> list[Configuration]:
@@ -576,7 +593,7 @@ def sweep(
     if retry_errors and any(r["error"] for r in existing):
         existing = [r for r in existing if not r["error"]]
         _rewrite_without(out_csv, existing)
-    done = {r["key"]: r for r in existing}
+    done = {current_key(r["key"]): r for r in existing}
     todo = [c for c in configs if c.key not in done]
 
     references: dict = {}

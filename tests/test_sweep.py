@@ -18,6 +18,7 @@ from hbao_warp.raster import rasterize
 from hbao_warp.scene import builtin_camera, builtin_scene
 from hbao_warp.sweep import (
     COLUMNS,
+    current_key,
     SWEEP_OPTIONS,
     decompose_error,
     expand,
@@ -217,6 +218,26 @@ def test_interrupted_sweep_resumes_without_redoing_or_losing_rows(courtyard, tmp
     # A third run has nothing left to do.
     render_calls["calls"] = 0
     assert sweep([courtyard], grid, out, **SMALL) == rows and render_calls["calls"] == 0
+
+
+def test_rows_of_an_older_version_count_as_done(courtyard, tmp_path, render_calls):
+    """A CSV whose keys name a parameter since removed, and lack one since added (at its
+    default), is resumed, not recomputed; a key with a non-default value of a new parameter is not
+    taken for the default configuration."""
+    out = tmp_path / "s.csv"
+    grid = {"directions": [2, 4], "steps": [1], "formulation": ["horizon"], "blur": [False]}
+    rows = sweep([courtyard], grid, out, **SMALL)
+    assert render_calls["calls"] == 2
+    text = out.read_text()
+    for r in rows:
+        old = r["key"].replace(";jitter=True", "").replace("formulation=", "formulation_old_flag=False;formulation=")
+        assert old != r["key"] and current_key(old) == r["key"]
+        text = text.replace(r["key"], old)
+    out.write_text(text)
+    render_calls["calls"] = 0
+    again = sweep([courtyard], grid, out, **SMALL)
+    assert render_calls["calls"] == 0 and [r["rmse"] for r in again] == [r["rmse"] for r in rows]
+    assert current_key(rows[0]["key"].replace("jitter=True", "jitter=False")) != rows[0]["key"]
 
 
 def test_failing_configuration_is_recorded_and_can_be_retried(courtyard, tmp_path, render_calls):
