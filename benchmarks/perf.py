@@ -473,52 +473,6 @@ TRUTH_SEED = 1_000_003  # the ground truth's rays; the timed tracer draws others
 TRACER_SEED = 7
 
 
-class RayTracer:
-    """The reference's own tracing launch (hbao_warp.reference._trace_batch) for one G-buffer, with
-    N stratified rays per pixel in one launch: one Cranley-Patterson-shifted Hammersley set of N
-    points, the image reference_ao(samples=N, batch=N, sampler="stratified") returns.
-
-    reference_ao itself allocates its accumulators, runs the statistics pass and copies the
-    images to the host on every call, so it is not what a replay should time; it also builds the
-    view-space BVH on its first call (later calls reuse it). Here the mesh and BVH are built once,
-    in the constructor, outside every timed region, and :meth:`trace` is the tracing launch alone:
-    the statistics pass (a cheap per-pixel pass) is left out of the timing, which favours the ray
-    tracer, so the speed-ups below are if anything understated."""
-
-    def __init__(self, scene, camera, g, radius: float, weighting: str, attenuation: str, dev):
-        from hbao_warp import reference
-
-        self.ref, self.dev, self.g = reference, dev, g
-        self.shape = tuple(g.depth.shape)
-        t0 = time.perf_counter()
-        self.mesh = reference._view_mesh(scene, camera, dev)  # cached: reference_ao below reuses this BVH
-        wp.synchronize_device(dev)
-        self.build_s = time.perf_counter() - t0
-        self.codes = (float(radius), reference.WEIGHTING_CODE[weighting], reference.ATTENUATION_CODE[attenuation])
-        self.acc = [wp.zeros(self.shape, dtype=wp.float64, device=dev) for _ in range(3)]
-        self.visibility = wp.zeros(self.shape, dtype=wp.float32, device=dev)
-        self.stderr = wp.zeros(self.shape, dtype=wp.float32, device=dev)
-        self.unconverged = wp.zeros(1, dtype=wp.int32, device=dev)
-
-    def trace(self, rays: int, seed: int):
-        """One launch, ``rays`` rays per covered pixel, accumulated (replays only add to the sums)."""
-        r, g = self.ref, self.g
-        radius, weighting, attenuation = self.codes
-        wp.launch(r._trace_batch, dim=self.shape, device=self.dev,
-                  inputs=[self.mesh.id, g.depth, g.normal, g.mask, wp.vec4(*g.intrinsics), radius, weighting,
-                          attenuation, 1, rays, r._batch_seed(seed, 0), r.EPS_REL, *self.acc])
-
-    def image(self, rays: int, seed: int) -> np.ndarray:
-        """The visibility image of one fresh launch (host array)."""
-        for a in self.acc:
-            a.zero_()
-        self.trace(rays, seed)
-        self.unconverged.zero_()
-        wp.launch(self.ref._batch_stats, dim=self.shape, device=self.dev,
-                  inputs=[self.g.mask, *self.acc, 1, rays, 1, -1.0, self.visibility, self.stderr, self.unconverged])
-        return self.visibility.numpy()
-
-
 def error_vs(img, truth, mask) -> tuple[float, float]:
     """(RMSE, bias) over covered pixels, from hbao_warp.metrics' signed error (its checks: shapes,
     finite values, a non-empty mask)."""
@@ -565,7 +519,7 @@ def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
     ray tracer's error falls with its rays per pixel N, so at some N it matches HBAO's error, and
     the ratio of the two times is how much faster HBAO gets there."""
     from hbao_warp.baselines import reference_settings
-    from hbao_warp.reference import reference_ao
+    from hbao_warp.reference import RayTracer, reference_ao
 
     camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
     g = Rasterizer(scene, camera, device=dev).run()
@@ -573,7 +527,14 @@ def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
     radius = 0.25 * scene.width
     base = HBAOParams(radius=radius)
     settings = reference_settings(base.estimator, base)  # what HBAO estimates: uniform weighting, its attenuation
-    tracer = RayTracer(scene, camera, g, radius, settings["weighting"], settings["attenuation"], dev)
+    # The library's own tracing launch, with the BVH and the accumulators built here, outside every
+    # timed region; the timed part is RayTracer.trace alone. Its statistics pass (a cheap per-pixel
+    # pass) is left out of the timing, which favours the ray tracer: the speed-ups are if anything
+    # understated.
+    t0 = time.perf_counter()
+    tracer = RayTracer(scene, camera, radius, settings["weighting"], settings["attenuation"], gbuffer=g, device=dev)
+    wp.synchronize_device(dev)
+    tracer.build_s = time.perf_counter() - t0
     log(f"reference at {width}x{height}: view-space BVH built in {tracer.build_s * 1e3:.1f} ms (outside the timing)")
 
     # Ground truth: many stratified rays, its own seed; the same G-buffer (surface points, normals).

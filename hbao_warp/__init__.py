@@ -32,7 +32,7 @@ from .io import (
 from .params import HBAOParams
 from .pipeline import RenderResult, render
 from .raster import GBuffer, Rasterizer, rasterize
-from .reference import ReferenceResult, reference_ao, reference_ao_cached, reference_ao_embree, reference_key
+from .reference import RayTracer, ReferenceResult, reference_ao, reference_ao_cached, reference_ao_embree, reference_key
 from .metrics import compare, error_map, flip_error, ssim
 from .sweep import converged_ao, decompose_error, load_sweep_config, pareto, read_csv, sweep
 from .explore import explore

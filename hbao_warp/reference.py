@@ -335,6 +335,69 @@ def _gbuffer_for(scene, camera, gbuffer, device):
     return gbuffer, arrays
 
 
+class RayTracer:
+    """The launches of :func:`reference_ao` for one scene, camera, radius and G-buffer, with the
+    view-space BVH and the accumulators built once, in the constructor: :meth:`trace` is one
+    tracing launch and nothing else (no allocation, no copy to the host), so it can be replayed
+    and timed. ``reference_ao`` is a loop over it.
+
+    ``device`` defaults to the G-buffer's device if one is given. ``visibility`` and ``stderr``
+    (device arrays, ``(height, width)``) hold the result of the last :meth:`statistics`.
+    """
+
+    def __init__(self, scene, camera: Camera, radius: float, weighting: str = "uniform",
+                 attenuation: str = "quadratic", gbuffer=None, device=None):
+        _validate(radius, weighting, attenuation, 1, None, 1, 0)
+        if device is None and gbuffer is not None:
+            device = gbuffer.device
+        self.device = resolve_device(device)
+        self.radius = float(radius)
+        self.weighting, self.attenuation = weighting, attenuation
+        self.gbuffer, (self.depth, self.normal, self.mask) = _gbuffer_for(scene, camera, gbuffer, self.device)
+        self.mesh = _view_mesh(scene, camera, self.device)
+        self.shape = (camera.height, camera.width)
+        self.acc = [wp.zeros(self.shape, dtype=wp.float64, device=self.device) for _ in range(3)]
+        self.visibility = wp.zeros(self.shape, dtype=wp.float32, device=self.device)
+        self.stderr = wp.zeros(self.shape, dtype=wp.float32, device=self.device)
+        self._unconverged = wp.zeros(1, dtype=wp.int32, device=self.device)
+
+    def reset(self) -> None:
+        """Forget every ray traced so far."""
+        for a in self.acc:
+            a.zero_()
+
+    def trace(self, rays: int, seed: int = 0, batch_index: int = 0, stratified: bool = True) -> None:
+        """One launch of ``rays`` rays per covered pixel, added to the sums. Batch ``batch_index``
+        of seed ``seed`` draws the rays of that batch of ``reference_ao(seed=seed)``; stratified,
+        they are one Cranley-Patterson-shifted Hammersley set of ``rays`` points."""
+        _check_int("rays", rays, 1)
+        wp.launch(_trace_batch, dim=self.shape, device=self.device,
+                  inputs=[self.mesh.id, self.depth, self.normal, self.mask, wp.vec4(*self.gbuffer.intrinsics),
+                          self.radius, WEIGHTING_CODE[self.weighting], ATTENUATION_CODE[self.attenuation],
+                          int(stratified), rays, _batch_seed(seed, batch_index), EPS_REL, *self.acc])
+
+    def statistics(self, batches: int, batch: int, stratified: bool = True, target_stderr: float | None = None) -> None:
+        """``visibility`` and ``stderr`` from the sums of ``batches`` launches of ``batch`` rays, and
+        the count of pixels whose standard error exceeds ``target_stderr`` (:meth:`unconverged_pixels`)."""
+        self._unconverged.zero_()
+        target = float(target_stderr) if target_stderr is not None else -1.0
+        wp.launch(_batch_stats, dim=self.shape, device=self.device,
+                  inputs=[self.mask, *self.acc, batches, batch, int(stratified), target, self.visibility,
+                          self.stderr, self._unconverged])
+
+    def unconverged_pixels(self) -> int:
+        """How many pixels the last :meth:`statistics` found above its ``target_stderr``."""
+        return int(self._unconverged.numpy()[0])
+
+    def image(self, rays: int, seed: int = 0, stratified: bool = True) -> np.ndarray:
+        """The visibility of one fresh launch of ``rays`` rays (a host array): the image of
+        ``reference_ao(samples=rays, batch=rays, seed=seed)``."""
+        self.reset()
+        self.trace(rays, seed, 0, stratified)
+        self.statistics(1, rays, stratified)
+        return self.visibility.numpy()
+
+
 def reference_ao(
     scene,
     camera: Camera,
@@ -378,58 +441,31 @@ def reference_ao(
     """
     t0 = time.perf_counter()
     _validate(radius, weighting, attenuation, samples, target_stderr, batch, seed, sampler)
-    if device is None and gbuffer is not None:
-        device = gbuffer.device
-    device = resolve_device(device)
-    radius = float(radius)
-    gbuffer, (depth, normal, mask) = _gbuffer_for(scene, camera, gbuffer, device)
-    mesh = _view_mesh(scene, camera, device)
-
-    h, w = camera.height, camera.width
-    shape = (h, w)
-    acc = [wp.zeros(shape, dtype=wp.float64, device=device) for _ in range(3)]
-    visibility = wp.zeros(shape, dtype=wp.float32, device=device)
-    stderr = wp.zeros(shape, dtype=wp.float32, device=device)
-    unconverged = wp.zeros(1, dtype=wp.int32, device=device)
-    stratified = int(sampler == "stratified")
+    tracer = RayTracer(scene, camera, radius, weighting, attenuation, gbuffer=gbuffer, device=device)
+    stratified = sampler == "stratified"
     batch = min(batch, samples)
     max_batches = max(1, -(-samples // batch))
     min_batches = MIN_STRATIFIED_BATCHES if stratified else 2
-    target = float(target_stderr) if target_stderr is not None else -1.0
     converged = False
     batches = 0
     while batches < max_batches:
-        wp.launch(
-            _trace_batch,
-            dim=shape,
-            device=device,
-            inputs=[mesh.id, depth, normal, mask, wp.vec4(*gbuffer.intrinsics), radius,
-                    WEIGHTING_CODE[weighting], ATTENUATION_CODE[attenuation], stratified, batch,
-                    _batch_seed(seed, batches), EPS_REL, *acc],
-        )
+        tracer.trace(batch, seed, batches, stratified)
         batches += 1
         last = batches == max_batches
         check = target_stderr is not None and batches >= min(min_batches, max_batches)
         if check or last:
-            unconverged.zero_()
-            wp.launch(
-                _batch_stats,
-                dim=shape,
-                device=device,
-                inputs=[mask, *acc, batches, batch, stratified, target, visibility, stderr, unconverged],
-            )
-            if check and int(unconverged.numpy()[0]) == 0:
+            tracer.statistics(batches, batch, stratified, target_stderr)
+            if check and tracer.unconverged_pixels() == 0:
                 converged = True
                 break
 
-    mask_np = mask.numpy().astype(bool)
     return ReferenceResult(
-        visibility=visibility.numpy(),
-        stderr=stderr.numpy(),
+        visibility=tracer.visibility.numpy(),
+        stderr=tracer.stderr.numpy(),
         samples=batches * batch,
         converged=converged,
-        mask=mask_np,
-        radius=radius,
+        mask=tracer.mask.numpy().astype(bool),
+        radius=tracer.radius,
         weighting=weighting,
         attenuation=attenuation,
         elapsed_ms=(time.perf_counter() - t0) * 1e3,

@@ -10,6 +10,7 @@ from hbao_warp import Camera, Scene
 from hbao_warp.camera import view_ray
 from hbao_warp.raster import GBuffer
 from hbao_warp.reference import (
+    RayTracer,
     ReferenceResult,
     reference_ao,
     reference_ao_cached,
@@ -314,6 +315,30 @@ def test_seeds_are_reproducible(corner):
     assert np.array_equal(a.visibility, b.visibility) and np.array_equal(a.stderr, b.stderr)
     near = inside & (dist < 0.9 * R)
     assert np.mean(a.visibility[near] != c.visibility[near]) > 0.9
+
+
+def test_ray_tracer_launches_give_reference_ao_images(corner):
+    """RayTracer is what reference_ao loops over: one launch of N stratified rays is its image with
+    one batch of N, and batches traced by hand are its batches."""
+    g, dist, inside = corner
+    tracer = RayTracer(CORNER, CORNER_CAMERA, R, attenuation="linear", gbuffer=g)
+    one = reference_ao(CORNER, CORNER_CAMERA, R, attenuation="linear", samples=8, batch=8, sampler="stratified",
+                       seed=5, gbuffer=g, device=DEVICE)
+    assert np.array_equal(tracer.image(8, seed=5), one.visibility)
+    tracer.reset()
+    for b in range(3):
+        tracer.trace(4, seed=2, batch_index=b, stratified=False)
+    tracer.statistics(3, 4, stratified=False, target_stderr=1e-9)
+    three = reference_ao(CORNER, CORNER_CAMERA, R, attenuation="linear", samples=12, batch=4, seed=2, gbuffer=g,
+                         device=DEVICE)
+    assert np.array_equal(tracer.visibility.numpy(), three.visibility)
+    assert np.array_equal(tracer.stderr.numpy(), three.stderr)
+    near = inside & (dist < 0.5 * R)  # occluded pixels, whose error is not zero after 12 rays
+    assert tracer.unconverged_pixels() >= int(near.sum()) > 0
+    with pytest.raises(ValueError, match="rays"):
+        tracer.trace(0)
+    with pytest.raises(ValueError, match="radius"):
+        RayTracer(CORNER, CORNER_CAMERA, -1.0, gbuffer=g)
 
 
 def test_disk_cache_round_trip(corner, tmp_path):
