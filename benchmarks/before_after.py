@@ -6,14 +6,15 @@
 
 (the two baseline files are git-ignored). On the full Dragon: the lean "horizon" kernels
 (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
-caps of LEAN_VARIANTS and two directions marched per loop ("paired"), 8x8 and 16x16 at 800x600
+caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600
 and 3840x2160, with each image's largest difference from the previous kernel's; the exact kernels
 with register caps (EXACT_CAPS); the blur reading the packed depth against reading the mask; the
 half-resolution upsample. Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small``
 runs tiny images (a CPU check of the script). The table prints last. (The raster cover pass capped
 at 64, 80 or 96 registers was timed here too: no cap paid, 0.0734-0.0772 ms against 0.0738
-uncapped at 800x600 on an H100, so it was dropped; so was a one-step-ahead prefetch of the lean
-kernels' texels, 0.71-0.98x, and a downsample with unconditional loads, 0.81x at 4K.)
+uncapped at 800x600 on an H100, so it was dropped; so were a one-step-ahead prefetch of the lean
+kernels' texels, 0.71-0.98x, a downsample with unconditional loads, 0.81x at 4K, and lean kernels
+marching two directions per loop, 0.93-1.07x against the same cap unpaired.)
 """
 
 from __future__ import annotations
@@ -54,22 +55,23 @@ def baselines():
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
 
 
-# (fast_math, max_registers, paired) of the current lean kernels timed against the previous ones.
-LEAN_VARIANTS = [(True, None, False), (True, 64, False), (True, 56, False), (True, 48, False),
-                 (True, 56, True), (True, 64, True), (True, 72, True), (True, 80, True), (True, None, True),
-                 (False, None, False), (False, 64, False), (False, 56, False),
-                 (False, 64, True), (False, 80, True), (False, None, True)]
+# (fast_math, max_registers, block_dim) of the current lean kernels timed against the previous
+# ones; block_dim None is the library's launch (256 threads interleaved, 128 layered).
+LEAN_VARIANTS = [(True, None, None), (True, 64, None), (True, 56, None), (True, 48, None), (True, 40, None),
+                 (True, 56, 128), (True, 48, 128), (True, 48, 64), (True, 40, 64), (True, 56, 64),
+                 (False, None, None), (False, 64, None), (False, 56, None), (False, 48, None), (False, 40, None),
+                 (False, 64, 128), (False, 56, 128), (False, 48, 64), (False, 64, 64)]
 
 # Register caps tried on the exact kernels (hbao_warp.ao), against the compiler's own choice.
 EXACT_CAPS = (64, 56, 48)
 
 
-def lean_tag(fast, regs, paired) -> str:
-    return f"regs<={regs}" + (", paired" if paired else "")
+def lean_tag(fast, regs, block) -> str:
+    return f"regs<={regs}" + (f", block {block}" if block else "")
 
 
 def best_settings(rows) -> dict:
-    """Per "<precision> <layout>" (e.g. "fast layered"): the (max_registers, paired) of the
+    """Per "<precision> <layout>" (e.g. "fast layered"): the (max_registers, block_dim) of the
     current lean kernel with the smallest geometric mean time over every case timed, as
     lean.DEFAULTS takes them, with the geometric mean time of the library's current default."""
     best = {}
@@ -77,15 +79,15 @@ def best_settings(rows) -> dict:
         for layout in lean.LAYOUTS:
             name = f"{'fast' if fast else 'IEEE'} {layout}"
             means = {}
-            for regs, paired in {(r, p) for f, r, p in LEAN_VARIANTS if f == fast}:
-                times = [r["ms"] for r in rows if r.get("lean") == [name, regs, paired]]
+            for regs, block in {(r, b) for f, r, b in LEAN_VARIANTS if f == fast}:
+                times = [r["ms"] for r in rows if r.get("lean") == [name, regs, block]]
                 if times:
-                    means[(regs, paired)] = float(np.exp(np.mean(np.log(times))))
+                    means[(regs, block)] = float(np.exp(np.mean(np.log(times))))
             if means:
                 choice = min(means, key=means.get)
                 default = lean.DEFAULTS[(fast, layout)]
-                best[name] = {"max_registers": choice[0], "paired": choice[1], "geomean_ms": means[choice],
-                              "default": list(default), "default_geomean_ms": means.get(tuple(default))}
+                best[name] = {"max_registers": choice[0], "block_dim": choice[1], "geomean_ms": means[choice],
+                              "default": default, "default_geomean_ms": means.get((default, None))}
     return best
 
 
@@ -122,7 +124,7 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
     variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
-    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0], v) for v in LEAN_VARIANTS]
+    variants += [(lean_tag(*v), lean.lean_kernels(*v[:2]), v[0], v) for v in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -132,13 +134,14 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
             # The previous kernels took the flat depth alone; the current ones its address too.
             depth_in = [g.depth.flatten()] if tag == "before" else lean.depth_inputs(g.depth)
             layers_in = [layers.flatten()] if tag == "before" else lean.depth_inputs(layers)
+            block = setting[2] if setting else None
             launches = {
                 "interleaved": lambda: wp.launch(inter, dim=width * height, inputs=[
                     *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
-                    outputs=[out_flat], device=dev),
+                    outputs=[out_flat], device=dev, block_dim=block or 256),
                 "layered": lambda: wp.launch(layered, dim=lean.layered_launch_dim(layers), inputs=[
                     *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
-                    *tail], outputs=[out_flat], device=dev, block_dim=128),
+                    *tail], outputs=[out_flat], device=dev, block_dim=block or 128),
             }
             for layout, launch in launches.items():
                 name = f"{layout} {'fast' if fast else 'IEEE'}"
@@ -177,7 +180,7 @@ def main():
                     for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
     kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
-               *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v)], *capped_exact.values(),
+               *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v[:2])], *capped_exact.values(),
                upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
                lean.deinterleave_layers_kernel]
     t0 = time.perf_counter()
@@ -231,7 +234,7 @@ def main():
                 ["case", "kernel", "ms", "speedup", "max_diff", "mean_diff", "register_count", "local_memory_size"])
     print_table("best setting of each lean kernel (geometric mean over the cases above) against lean.DEFAULTS",
                 [{"kernel": k, **v} for k, v in best.items()],
-                ["kernel", "max_registers", "paired", "geomean_ms", "default", "default_geomean_ms"])
+                ["kernel", "max_registers", "block_dim", "geomean_ms", "default", "default_geomean_ms"])
 
 
 if __name__ == "__main__":

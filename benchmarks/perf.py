@@ -731,8 +731,8 @@ def apply_lean_settings(path: Path) -> dict:
     best = json.loads(path.read_text())["best"]
     for name, v in best.items():
         precision, layout = name.split()
-        lean.DEFAULTS[(precision == "fast", layout)] = (v["max_registers"], bool(v["paired"]))
-    return {name: (v["max_registers"], v["paired"]) for name, v in best.items()}
+        lean.DEFAULTS[(precision == "fast", layout)] = v["max_registers"]
+    return {name: v["max_registers"] for name, v in best.items()}
 
 
 def main():
@@ -750,7 +750,7 @@ def main():
                    help="start no new section after this many seconds, so the summary always prints (default 300)")
     p.add_argument("--lean-settings", type=Path, default=None,
                    help="a benchmarks/before_after.py JSON: compile the lean kernels with the best settings it found "
-                        "(registers, paired) instead of hbao_warp.lean.DEFAULTS")
+                        "(register caps) instead of hbao_warp.lean.DEFAULTS")
     args = p.parse_args()
     lean_settings = apply_lean_settings(args.lean_settings) if args.lean_settings else None
 
@@ -773,7 +773,7 @@ def main():
     clock = StageClock(dev, cfg["warmup"], cfg["repeats"], graphs=not args.no_graphs)
 
     results = {"device": describe_device(dev), "warp": wp.__version__, "config": {k: v for k, v in cfg.items()},
-               "lean_defaults": {f"{'fast' if fast else 'IEEE'} {layout}": list(v) for (fast, layout), v in lean.DEFAULTS.items()}}
+               "lean_defaults": {f"{'fast' if fast else 'IEEE'} {layout}": v for (fast, layout), v in lean.DEFAULTS.items()}}
     if lean_settings:
         log(f"lean kernels compiled with the settings of {args.lean_settings}: {lean_settings}")
 

@@ -36,9 +36,8 @@ def kernels(which: str) -> dict:
     found = {}
     for fast in (True, False):
         precision = "fast" if fast else "IEEE"
-        for regs, paired, label in (("auto", "auto", ""), (None, "auto", ", uncapped"), ("auto", True, ", paired"),
-                                    (80, True, ", paired, regs<=80")):
-            inter, layered = lean.lean_kernels(fast, regs, paired)
+        for regs, label in (("auto", ""), (None, ", uncapped")):
+            inter, layered = lean.lean_kernels(fast, regs)
             for layout, kernel in (("interleaved", inter), ("layered", layered)):
                 found[f"lean {layout} ({precision}{label})"] = kernel
     if which == "all":

@@ -276,123 +276,28 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
     return d
 
 
-@wp.struct
-class TexelWalk:
-    """Where a thread's steps land in its depth buffer, for either layout (:func:`march_pair`)."""
-
-    start: wp.vec2  # the thread's own position in buffer coordinates
-    scale: float  # buffer units per pixel along a slice: 1 (the image) or 1/4 (a layer)
-    base: int  # texel (tx, ty) is flat index base + ty stride + tx, clamped into [0, last]
-    stride: int
-    last: int
-    own: int  # the thread's own texel, which is never a sample
-    lo: wp.vec2  # the box of positions on the image (and on the layer)
-    hi: wp.vec2
-    reach: float  # how far a texel centre lies from its step on each axis, in pixels
-
-
-@wp.struct
-class LeanSteps:
-    """What every slice of a pixel's march shares beyond :class:`LeanPixel` (:func:`march_pair`)."""
-
-    radius_px: float
-    step_px: float
-    first: float  # the first step's fraction (jitter)
-    steps: int
-    ray_max_sq: float  # :func:`ray_bound_sq`
-    texel_ray: wp.vec4  # see :func:`lean_step`
-    texel_l: wp.vec3
-    radius_sq: float
-    inv_radius: float
-    attenuation: int
-
-
-@wp.func
-def march_pair(depth: wp.array(dtype=float), w: TexelWalk, m: LeanSteps, q: LeanPixel, da: LeanSlice, db: LeanSlice,
-               has_b: bool) -> wp.vec2:
-    """The occlusions of slices ``da`` and ``db`` (if ``has_b``), marched in one loop as the kernels'
-    own loops march one (the same texels, the same arithmetic): two independent chains
-    of loads and arithmetic a step, so each hides the other's latency, and one loop's overhead for
-    both. The shorter march's extra steps read a clamped texel and count as no sample."""
-    planar_a = slice_is_planar(q.n_p, q.l_p, da.l_d, m.radius_px, w.reach, q.grad, m.ray_max_sq)
-    planar_b = slice_is_planar(q.n_p, q.l_p, db.l_d, m.radius_px, w.reach, q.grad, m.ray_max_sq)
-    ldx_a = w.scale * da.dx
-    ldy_a = w.scale * da.dy
-    ldx_b = w.scale * db.dx
-    ldy_b = w.scale * db.dy
-    count_a = steps_inside(w.start[0], w.start[1], ldx_a, ldy_a, w.lo[0], w.lo[1], w.hi[0], w.hi[1], m.step_px,
-                           m.first, m.steps)
-    count_b = int(0)
-    if has_b:
-        count_b = steps_inside(w.start[0], w.start[1], ldx_b, ldy_b, w.lo[0], w.lo[1], w.hi[0], w.hi[1], m.step_px,
-                               m.first, m.steps)
-    state_a = da.state
-    state_b = db.state
-    s_f = float(0.0)
-    s = int(0)
-    for _ in range(wp.max(count_a, count_b)):
-        o = (s_f + m.first) * m.step_px
-        s_f += 1.0
-        tx_a = int(w.start[0] + o * ldx_a)
-        ty_a = int(w.start[1] + o * ldy_a)
-        tx_b = int(w.start[0] + o * ldx_b)
-        ty_b = int(w.start[1] + o * ldy_b)
-        texel_a = wp.max(wp.min(w.base + ty_a * w.stride + tx_a, w.last), 0)
-        texel_b = wp.max(wp.min(w.base + ty_b * w.stride + tx_b, w.last), 0)
-        z_a = depth[texel_a]
-        z_b = depth[texel_b]
-        if texel_a == w.own or s >= count_a:
-            z_a = 0.0
-        if texel_b == w.own or s >= count_b:
-            z_b = 0.0
-        s += 1
-        state_a = lean_step(z_a, float(tx_a), float(ty_a), o, q.ray_p, da.d_ray, q.l_p, da.l_d, m.texel_ray, m.texel_l,
-                            q.n_p, planar_a, q.p, m.radius_sq, m.inv_radius, q.near_sq, m.attenuation, state_a)
-        state_b = lean_step(z_b, float(tx_b), float(ty_b), o, q.ray_p, db.d_ray, q.l_p, db.l_d, m.texel_ray, m.texel_l,
-                            q.n_p, planar_b, q.p, m.radius_sq, m.inv_radius, q.near_sq, m.attenuation, state_b)
-    return wp.vec2(state_a[0], state_b[0])
-
-
-@wp.func
-def march_directions_paired(depth: wp.array(dtype=float), w: TexelWalk, m: LeanSteps, q: LeanPixel, rotation: float,
-                            directions: int, inv_f: wp.vec2, cos_bias: float, sin_bias: float) -> float:
-    """The occlusion summed over the ``directions`` slices from angle ``rotation``, two slices a
-    loop (:func:`march_pair`), added in the kernels' order."""
-    total = float(0.0)
-    for k2 in range((directions + 1) / 2):
-        ka = 2 * k2
-        has_b = ka + 1 < directions
-        da = lean_slice(q, rotation + float(ka) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-        db = lean_slice(q, rotation + float(ka + 1) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-        occlusion = march_pair(depth, w, m, q, da, db, has_b)
-        total += occlusion[0]
-        if has_b:
-            total += occlusion[1]
-    return total
-
-
 _KERNELS: dict[tuple, tuple] = {}
 
-# How each lean kernel is compiled by default, by (fast math, layout): (the registers per thread
-# it is capped at on CUDA, whether it marches two directions per loop). Measured on an H100
-# (benchmarks/before_after.py, full Dragon, 8x8 and 16x16 at 800x600 and 4K; it also reports the
-# best setting of each). Left to itself the compiler takes 72 (fast) and 79-84 (IEEE) registers,
-# and more resident warps hide the loads' latency better: fast math at 56 against 72, layered
-# 1.02-1.13x faster everywhere, interleaved 1.27-1.29x at 800x600 and 0.97x at 4K; IEEE at 64
-# against 79-84, layered 1.22-1.38x, interleaved 1.05-1.23x. Reading each step's texel one step
-# ahead (software pipelining) was slower in every case (0.71-0.98x) and was dropped. "paired"
-# has not been timed on a GPU yet.
+# The registers per thread each lean kernel is capped at on CUDA by default, by (fast math,
+# layout). Measured on an H100 (benchmarks/before_after.py: the full Dragon, 8x8 and 16x16 at
+# 800x600 and 4K; it reports the best setting of each). Left to itself the compiler takes 72
+# (fast) and 79-84 (IEEE) registers; fewer leave room for more resident warps, which hide the
+# loads' latency better, until the spills cost more than that buys. Against the compiler's own
+# choice: fast interleaved at 56, 1.28-1.30x at 800x600 and 0.97-1.03x at 4K; fast layered at
+# 48, 1.14-1.19x everywhere; IEEE interleaved at 64, 1.05-1.22x; IEEE layered at 48, 1.36-1.45x.
+# Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
+# directions in one loop, two independent chains of loads and arithmetic a step (at best 1.07x
+# at 800x600 16x16, 0.93-0.97x at 4K interleaved, behind the plain loop at 48 registers layered).
 DEFAULTS = {
-    (True, "interleaved"): (56, False),
-    (True, "layered"): (56, False),
-    (False, "interleaved"): (64, False),
-    (False, "layered"): (64, False),
+    (True, "interleaved"): 56,
+    (True, "layered"): 48,
+    (False, "interleaved"): 64,
+    (False, "layered"): 48,
 }
 LAYOUTS = ("interleaved", "layered")
 
 
-def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto",
-                 paired: bool | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:
+def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:
     """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
 
     Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
@@ -409,17 +314,13 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     :func:`depth_inputs` build the arguments.
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
-    spills); None leaves the choice to the compiler. ``paired`` marches two directions in one
-    loop: two independent chains of loads and arithmetic a step. "auto" takes each kernel's
-    setting from :data:`DEFAULTS`. Neither changes the image (bit for bit, tested);
-    benchmarks/before_after.py measures both.
+    spills); None leaves the choice to the compiler, "auto" takes each kernel's cap from
+    :data:`DEFAULTS`. It does not change the image; benchmarks/before_after.py measures it.
     """
     kernels = []
     for index, layout in enumerate(LAYOUTS):
-        regs, pairs = DEFAULTS[(bool(fast_math), layout)]
-        regs = regs if max_registers == "auto" else max_registers
-        pairs = pairs if paired == "auto" else paired
-        key = (bool(fast_math), None if regs is None else int(regs), bool(pairs))
+        regs = DEFAULTS[(bool(fast_math), layout)] if max_registers == "auto" else max_registers
+        key = (bool(fast_math), None if regs is None else int(regs))
         if key not in _KERNELS:
             _KERNELS[key] = _build(*key)
         kernels.append(_KERNELS[key][index])
@@ -444,7 +345,7 @@ def depth_inputs(depth) -> list:
     return [flat, wp.uint64(flat.ptr)]
 
 
-def _build(fast_math: bool, max_registers: int | None, paired: bool):
+def _build(fast_math: bool, max_registers: int | None):
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
 
@@ -495,35 +396,27 @@ def _build(fast_math: bool, max_registers: int | None, paired: bool):
         last = width * height - 1
 
         total = float(0.0)
-        if wp.static(paired):  # two slices a loop (march_pair)
-            w = TexelWalk(start=wp.vec2(q.px, q.py), scale=1.0, base=0, stride=width, last=last, own=t,
-                          lo=wp.vec2(0.0, 0.0), hi=wp.vec2(float(width), float(height)), reach=1.0)
-            m = LeanSteps(radius_px=radius_px, step_px=step_px, first=first, steps=steps, ray_max_sq=ray_max_sq,
-                          texel_ray=texel_ray, texel_l=texel_l, radius_sq=radius_sq, inv_radius=inv_radius,
-                          attenuation=attenuation)
-            total = march_directions_paired(depth, w, m, q, noise[0], directions, inv_f, cos_bias, sin_bias)
-        else:
-            for k in range(directions):
-                d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-                state = d.state
-                planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
-                count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
-                s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
-                for _ in range(count):
-                    o = (s_f + first) * step_px
-                    s_f += 1.0
-                    ti = int(q.px + o * d.dx)
-                    tj = int(q.py + o * d.dy)
-                    # Clamped into the buffer: a step within rounding of the image's edge can land
-                    # one texel past it. Never negative, which the compiler then knows (no
-                    # wrap-around of negative indices, a 32-bit offset).
-                    texel = wp.max(wp.min(tj * width + ti, last), 0)
-                    zt = depth[texel]  # unconditional: the loads do not wait on the tests
-                    if texel == t:
-                        zt = 0.0
-                    state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-                total += state[0]
+        for k in range(directions):
+            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+            state = d.state
+            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
+            count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
+            s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
+            for _ in range(count):
+                o = (s_f + first) * step_px
+                s_f += 1.0
+                ti = int(q.px + o * d.dx)
+                tj = int(q.py + o * d.dy)
+                # Clamped into the buffer: a step within rounding of the image's edge can land
+                # one texel past it. Never negative, which the compiler then knows (no
+                # wrap-around of negative indices, a 32-bit offset).
+                texel = wp.max(wp.min(tj * width + ti, last), 0)
+                zt = depth[texel]  # unconditional: the loads do not wait on the tests
+                if texel == t:
+                    zt = 0.0
+                state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+            total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[t] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
@@ -585,35 +478,27 @@ def _build(fast_math: bool, max_registers: int | None, paired: bool):
         last = layer_w * layer_h * 16 - 1
 
         total = float(0.0)
-        if wp.static(paired):  # two slices a loop (march_pair)
-            w = TexelWalk(start=walk.start, scale=0.25, base=walk.base, stride=layer_w, last=last, own=t, lo=walk.lo,
-                          hi=walk.hi, reach=2.5)
-            m = LeanSteps(radius_px=radius_px, step_px=step_px, first=first, steps=steps, ray_max_sq=ray_max_sq,
-                          texel_ray=texel_ray, texel_l=texel_l, radius_sq=radius_sq, inv_radius=inv_radius,
-                          attenuation=attenuation)
-            total = march_directions_paired(depth, w, m, q, noise[0], directions, inv_f, cos_bias, sin_bias)
-        else:
-            for k in range(directions):
-                d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-                state = d.state
-                # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
-                planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
-                ldx = 0.25 * d.dx
-                ldy = 0.25 * d.dy
-                count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
-                s_f = float(0.0)
-                for _ in range(count):
-                    o = (s_f + first) * step_px
-                    s_f += 1.0
-                    tx = int(lx0 + o * ldx)
-                    ty = int(ly0 + o * ldy)
-                    texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
-                    zt = depth[texel]
-                    if texel == t:
-                        zt = 0.0
-                    state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-                total += state[0]
+        for k in range(directions):
+            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+            state = d.state
+            # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
+            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+            ldx = 0.25 * d.dx
+            ldy = 0.25 * d.dy
+            count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
+            s_f = float(0.0)
+            for _ in range(count):
+                o = (s_f + first) * step_px
+                s_f += 1.0
+                tx = int(lx0 + o * ldx)
+                ty = int(ly0 + o * ldy)
+                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
+                zt = depth[texel]
+                if texel == t:
+                    zt = 0.0
+                state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+            total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[pixel] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
