@@ -14,7 +14,7 @@ runs tiny images (a CPU check of the script). The table prints last. (The raster
 at 64, 80 or 96 registers was timed here too: no cap paid, 0.0734-0.0772 ms against 0.0738
 uncapped at 800x600 on an H100, so it was dropped; so were a one-step-ahead prefetch of the lean
 kernels' texels, 0.71-0.98x, a downsample with unconditional loads, 0.81x at 4K, and lean kernels
-marching two directions per loop, 0.93-1.07x against the same cap unpaired.)
+marching two directions per loop, 0.92-1.08x (best cap against best cap, case by case).)
 """
 
 from __future__ import annotations

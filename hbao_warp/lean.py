@@ -283,11 +283,11 @@ _KERNELS: dict[tuple, tuple] = {}
 # 800x600 and 4K; it reports the best setting of each). Left to itself the compiler takes 72
 # (fast) and 79-84 (IEEE) registers; fewer leave room for more resident warps, which hide the
 # loads' latency better, until the spills cost more than that buys. Against the compiler's own
-# choice: fast interleaved at 56, 1.28-1.30x at 800x600 and 0.97-1.03x at 4K; fast layered at
+# choice: fast interleaved at 56, 1.28-1.30x at 800x600 and 0.97x at 4K; fast layered at
 # 48, 1.14-1.19x everywhere; IEEE interleaved at 64, 1.05-1.22x; IEEE layered at 48, 1.36-1.45x.
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
-# directions in one loop, two independent chains of loads and arithmetic a step (at best 1.07x
-# at 800x600 16x16, 0.93-0.97x at 4K interleaved, behind the plain loop at 48 registers layered).
+# directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
+# against the plain loop's fastest, case by case: 0.92-1.08x).
 DEFAULTS = {
     (True, "interleaved"): 56,
     (True, "layered"): 48,
