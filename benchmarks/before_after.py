@@ -1,10 +1,10 @@
-"""Kernels changed since commit 7f747e0 against their versions there, on the same inputs, in one run.
+"""Changed kernels against their earlier versions, on the same inputs, in one run.
 
     git show 7f747e0:hbao_warp/lean.py > hbao_warp/_lean_before.py
-    git show 7f747e0:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
+    git show 853b024:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--json out.json]
 
-(the two baseline files are git-ignored). On the full Dragon: the lean "horizon" kernels
+(the two baseline files are git-ignored; the upsample's is the last 2-D one). On the full Dragon: the lean "horizon" kernels
 (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600
 and 3840x2160, with each image's largest difference from the previous kernel's; the exact kernels
@@ -210,11 +210,20 @@ def main():
         half = AOPlan(g, HBAOParams(radius=radius, ao_resolution="half", fast_math=True), device=dev).inner
         half.run()
         images = {}
-        for tag, kernel in (("before", upsample_before.fast_math_kernels()[1]), ("after", upsample_after.fast_math_kernels()[1])):
-            def upsample(kernel=kernel):
-                wp.launch(kernel, dim=half.shape, inputs=[half.half_ao, half.half_depth, half.half_normal, half.half_intr,
-                                                          half.depth, half.mask, half.intr, half.sharpness],
-                          outputs=[half.out], device=dev)
+        flat_inputs = upsample_after.upsample_inputs(half.half_ao, half.half_depth, half.half_normal, half.half_intr,
+                                                     half.depth, half.mask, half.intr, half.sharpness)
+        launches = {
+            # the previous kernel: 2-D arrays, a 2-D launch
+            "before": (upsample_before.fast_math_kernels()[1], half.shape,
+                       [half.half_ao, half.half_depth, half.half_normal, half.half_intr, half.depth, half.mask, half.intr,
+                        half.sharpness], half.out),
+            # the current one: flat views, a 1-D launch
+            "after": (upsample_after.fast_math_kernels()[1], half.shape[0] * half.shape[1], flat_inputs,
+                      half.out.flatten()),
+        }
+        for tag, (kernel, dim, inputs, out) in launches.items():
+            def upsample(kernel=kernel, dim=dim, inputs=inputs, out=out):
+                wp.launch(kernel, dim=dim, inputs=inputs, outputs=[out], device=dev)
             upsample()
             images[tag] = half.out.numpy()
             row = {"case": case, "kernel": f"upsample fast ({tag})", "ms": clock(upsample)["ms"]}

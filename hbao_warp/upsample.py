@@ -29,7 +29,7 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth, facing_normal, tangent_plane_depth
+from .ao import GRAZING, _check_gbuffer, _check_params, _on_device, facing_normal, tangent_plane_depth
 from .camera import unproject, view_ray
 from .params import HBAOParams
 from .raster import GBuffer
@@ -52,16 +52,28 @@ def half_intrinsics(intrinsics) -> tuple[float, float, float, float]:
 
 @wp.kernel
 def downsample_kernel(
-    depth: wp.array2d(dtype=float),
-    normal: wp.array2d(dtype=wp.vec3),
-    mask: wp.array2d(dtype=wp.bool),
+    depth_ptr: wp.uint64,
+    normal_ptr: wp.uint64,
+    mask_ptr: wp.uint64,
+    width: int,
+    height: int,
     intr: wp.vec4,
-    out_depth: wp.array2d(dtype=float),
-    out_normal: wp.array2d(dtype=wp.vec3),
-    out_mask: wp.array2d(dtype=wp.bool),
+    half_width: int,
+    out_depth: wp.array(dtype=float),
+    out_normal: wp.array(dtype=wp.vec3),
+    out_mask: wp.array(dtype=wp.bool),
 ):
-    """One half-resolution texel from its 2x2 block; depth 0 (and mask False) where none is covered."""
-    y, x = wp.tid()
+    """One half-resolution texel from its 2x2 block; depth 0 (and mask False) where none is covered.
+    Launched 1-D over the half-resolution texels, on flat buffers (:func:`downsample_inputs`): the
+    full-resolution ones read through arrays built here from their addresses, whose element stride
+    the compiler then knows, as in :data:`upsample_kernel`."""
+    t = wp.tid()
+    y = t / half_width
+    x = t - y * half_width
+    n_full = width * height
+    depth = wp.array(ptr=depth_ptr, shape=(n_full,), dtype=float)
+    normal = wp.array(ptr=normal_ptr, shape=(n_full,), dtype=wp.vec3)
+    mask = wp.array(ptr=mask_ptr, shape=(n_full,), dtype=wp.bool)
     farthest = (x + y) % 2 == 1
     best_z = float(0.0)
     best_i = int(0)
@@ -72,7 +84,12 @@ def downsample_kernel(
         for a in range(2):
             i = 2 * x + a
             j = 2 * y + b
-            z = covered_depth(depth, mask, i, j)  # 0 outside the image too
+            z = float(0.0)  # 0 outside the image, on background and on a bad depth (covered_depth)
+            if i < width and j < height:
+                if mask[j * width + i]:  # read first: a background depth may be anything, NaN included
+                    z = depth[j * width + i]
+                    if not (wp.isfinite(z) and z > 0.0):
+                        z = 0.0
             if z > 0.0:
                 if best_z == 0.0:
                     z_lo = z
@@ -88,20 +105,32 @@ def downsample_kernel(
                         best_i = i
                         best_j = j
     if best_z == 0.0:
-        out_depth[y, x] = 0.0
-        out_normal[y, x] = wp.vec3(0.0)
-        out_mask[y, x] = False
+        out_depth[t] = 0.0
+        out_normal[t] = wp.vec3(0.0)
+        out_mask[t] = False
         return
     p = unproject(float(best_i) + 0.5, float(best_j) + 0.5, best_z, intr)
-    n = facing_normal(normal[best_j, best_i], p)
+    n = facing_normal(normal[best_j * width + best_i], p)
     z_centre = tangent_plane_depth(float(2 * x + 1), float(2 * y + 1), p, n, intr)
     if z_centre > 0.0:
         z_centre = wp.clamp(z_centre, z_lo, z_hi)
     else:
         z_centre = best_z  # grazing tangent plane: keep the sample's own depth
-    out_depth[y, x] = z_centre
-    out_normal[y, x] = n
-    out_mask[y, x] = True
+    out_depth[t] = z_centre
+    out_normal[t] = n
+    out_mask[t] = True
+
+
+def downsample_inputs(depth, normal, mask, intr) -> list:
+    """The arguments of :data:`downsample_kernel` before its outputs (the half-resolution depth,
+    normal and mask, flattened), from the (H, W) buffers (contiguous, kept alive by the caller);
+    launch it over the (H/2) (W/2) texels."""
+    for name, a in (("depth", depth), ("normal", normal), ("mask", mask)):
+        if not a.is_contiguous:
+            raise ValueError(f"{name} must be a contiguous array")
+    height, width = depth.shape
+    return [wp.uint64(depth.ptr), wp.uint64(normal.ptr), wp.uint64(mask.ptr), int(width), int(height), intr,
+            half_shape(depth.shape)[1]]
 
 
 @wp.func
@@ -140,20 +169,37 @@ def upsample_tap(acc: wp.vec4, zs: float, value: float, n: wp.vec3, x: int, y: i
 
 @wp.kernel
 def upsample_kernel(
-    ao_half: wp.array2d(dtype=float),
-    depth_half: wp.array2d(dtype=float),
-    normal_half: wp.array2d(dtype=wp.vec3),
+    ao_half_ptr: wp.uint64,
+    depth_half_ptr: wp.uint64,
+    normal_half_ptr: wp.uint64,
+    half_width: int,
+    half_height: int,
     intr_half: wp.vec4,
-    depth: wp.array2d(dtype=float),
-    mask: wp.array2d(dtype=wp.bool),
+    depth: wp.array(dtype=float),
+    mask: wp.array(dtype=wp.bool),
+    width: int,
     intr: wp.vec4,
     sharpness: float,
-    out: wp.array2d(dtype=float),
+    out: wp.array(dtype=float),
 ):
-    j, i = wp.tid()
-    z = covered_depth(depth, mask, i, j)
+    """Launched 1-D over the H W pixels, on flat views of every buffer (:func:`upsample_inputs`),
+    the half-resolution ones read through arrays built here from their addresses, whose element
+    stride the compiler then knows: a tap's address is one 32-bit multiply-add, where 2-D indexing
+    costs a 64-bit one and sign extensions for each of the twelve loads."""
+    t = wp.tid()
+    n_half = half_width * half_height
+    ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
+    depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
+    normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
+    j = t / width
+    i = t - j * width
+    z = float(0.0)
+    if mask[t]:  # read first: the depth of a background pixel may be anything, NaN included
+        z = depth[t]
+        if not (wp.isfinite(z) and z > 0.0):
+            z = 0.0
     if z == 0.0:
-        out[j, i] = 1.0
+        out[t] = 1.0
         return
     px = float(i) + 0.5
     py = float(j) + 0.5
@@ -175,32 +221,45 @@ def upsample_kernel(
     # The four taps' twelve loads come first, unconditional, from indices clamped into the buffer,
     # and every test after them: the loads are then in flight together, where a test between
     # them would make each tap's loads wait on the one before.
-    last_x = depth_half.shape[1] - 1
-    last_y = depth_half.shape[0] - 1
-    xa = wp.clamp(x0, 0, last_x)
-    xb = wp.clamp(x0 + 1, 0, last_x)
-    ya = wp.clamp(y0, 0, last_y)
-    yb = wp.clamp(y0 + 1, 0, last_y)
-    z_aa, z_ba, z_ab, z_bb = depth_half[ya, xa], depth_half[ya, xb], depth_half[yb, xa], depth_half[yb, xb]
-    v_aa, v_ba, v_ab, v_bb = ao_half[ya, xa], ao_half[ya, xb], ao_half[yb, xa], ao_half[yb, xb]
-    n_aa, n_ba, n_ab, n_bb = normal_half[ya, xa], normal_half[ya, xb], normal_half[yb, xa], normal_half[yb, xb]
+    xa = wp.clamp(x0, 0, half_width - 1)
+    xb = wp.clamp(x0 + 1, 0, half_width - 1)
+    row_a = wp.clamp(y0, 0, half_height - 1) * half_width
+    row_b = wp.clamp(y0 + 1, 0, half_height - 1) * half_width
+    aa, ba, ab, bb = row_a + xa, row_a + xb, row_b + xa, row_b + xb
+    z_aa, z_ba, z_ab, z_bb = depth_half[aa], depth_half[ba], depth_half[ab], depth_half[bb]
+    v_aa, v_ba, v_ab, v_bb = ao_half[aa], ao_half[ba], ao_half[ab], ao_half[bb]
+    n_aa, n_ba, n_ab, n_bb = normal_half[aa], normal_half[ba], normal_half[ab], normal_half[bb]
     in_a = xa == x0
     in_b = xb == x0 + 1
+    in_ya = y0 >= 0 and y0 < half_height
+    in_yb = y0 + 1 < half_height and y0 + 1 >= 0
     # (sum of w AO, sum of w, smallest |error|, the AO at it), the taps in the order (x, y) =
     # (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1).
     acc = wp.vec4(0.0, 0.0, 1.0e30, 1.0)
-    acc = upsample_tap(acc, z_aa, v_aa, n_aa, x0, y0, in_a and ya == y0, (1.0 - fx) * (1.0 - fy), z, ray, grazing,
+    acc = upsample_tap(acc, z_aa, v_aa, n_aa, x0, y0, in_a and in_ya, (1.0 - fx) * (1.0 - fy), z, ray, grazing,
                        sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_ba, v_ba, n_ba, x0 + 1, y0, in_b and ya == y0, fx * (1.0 - fy), z, ray, grazing,
+    acc = upsample_tap(acc, z_ba, v_ba, n_ba, x0 + 1, y0, in_b and in_ya, fx * (1.0 - fy), z, ray, grazing,
                        sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_ab, v_ab, n_ab, x0, y0 + 1, in_a and yb == y0 + 1, (1.0 - fx) * fy, z, ray, grazing,
+    acc = upsample_tap(acc, z_ab, v_ab, n_ab, x0, y0 + 1, in_a and in_yb, (1.0 - fx) * fy, z, ray, grazing,
                        sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and yb == y0 + 1, fx * fy, z, ray, grazing,
+    acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and in_yb, fx * fy, z, ray, grazing,
                        sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
     if acc[1] > 1.0e-20:
-        out[j, i] = wp.clamp(acc[0] / acc[1], 0.0, 1.0)
+        out[t] = wp.clamp(acc[0] / acc[1], 0.0, 1.0)
     else:
-        out[j, i] = wp.clamp(acc[3], 0.0, 1.0)
+        out[t] = wp.clamp(acc[3], 0.0, 1.0)
+
+
+def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float) -> list:
+    """The arguments of :data:`upsample_kernel` before ``out`` (``out.flatten()``), from the (H/2,
+    W/2) and (H, W) buffers: the addresses of the first three (contiguous, kept alive by the
+    caller), flat views of the others, and the sizes; launch it over H W."""
+    half_height, half_width = depth_half.shape
+    for name, a in (("ao_half", ao_half), ("depth_half", depth_half), ("normal_half", normal_half)):
+        if not a.is_contiguous:
+            raise ValueError(f"{name} must be a contiguous array")
+    return [wp.uint64(ao_half.ptr), wp.uint64(depth_half.ptr), wp.uint64(normal_half.ptr), int(half_width),
+            int(half_height), intr_half, depth.flatten(), mask.flatten(), int(depth.shape[1]), intr, float(sharpness)]
 
 
 _FAST: dict[str, wp.Kernel] = {}
@@ -244,6 +303,12 @@ class HalfResAO:
         self.half_ao = wp.empty(hshape, dtype=float, device=dev)
         self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
         self.sharpness = _check_sharpness(sharpness)
+        # Flat views made once, so that a replay only launches.
+        self._upsample_inputs = upsample_inputs(self.half_ao, self.half_depth, self.half_normal, self.half_intr,
+                                                depth, mask, self.intr, self.sharpness)
+        self._out_flat = self.out.flatten()
+        self._downsample_inputs = downsample_inputs(depth, normal, mask, self.intr)
+        self._half_flat = [self.half_depth.flatten(), self.half_normal.flatten(), self.half_mask.flatten()]
         self.kernels = fast_math_kernels() if params.fast_math else (downsample_kernel, upsample_kernel)
         inner_params = params.replace(ao_resolution="full")
         args = (self.half_depth, self.half_normal, self.half_mask, self.half_intrinsics, inner_params, radius, dev)
@@ -256,14 +321,12 @@ class HalfResAO:
             self.inner = FullResAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
 
     def downsample(self):
-        wp.launch(self.kernels[0], dim=self.half_depth.shape, inputs=[self.depth, self.normal, self.mask, self.intr],
-                  outputs=[self.half_depth, self.half_normal, self.half_mask], device=self.device)
+        wp.launch(self.kernels[0], dim=self.half_depth.size, inputs=self._downsample_inputs,
+                  outputs=self._half_flat, device=self.device)
 
     def upsample(self):
-        wp.launch(self.kernels[1], dim=self.shape,
-                  inputs=[self.half_ao, self.half_depth, self.half_normal, self.half_intr, self.depth, self.mask,
-                          self.intr, self.sharpness],
-                  outputs=[self.out], device=self.device)
+        wp.launch(self.kernels[1], dim=self.shape[0] * self.shape[1], inputs=self._upsample_inputs,
+                  outputs=[self._out_flat], device=self.device)
 
     def run(self) -> wp.array:
         self.downsample()
@@ -287,10 +350,9 @@ def downsample_gbuffer(gbuffer: GBuffer, device=None) -> GBuffer:
         camera=None,
         scene_width=gbuffer.scene_width,
     )
-    wp.launch(downsample_kernel, dim=hshape,
-              inputs=[_on_device(gbuffer.depth, dev), _on_device(gbuffer.normal, dev), _on_device(gbuffer.mask, dev),
-                      gbuffer.intrinsics_wp],
-              outputs=[half.depth, half.normal, half.mask], device=dev)
+    full = [_on_device(gbuffer.depth, dev), _on_device(gbuffer.normal, dev), _on_device(gbuffer.mask, dev)]
+    wp.launch(downsample_kernel, dim=hshape[0] * hshape[1], inputs=downsample_inputs(*full, gbuffer.intrinsics_wp),
+              outputs=[half.depth.flatten(), half.normal.flatten(), half.mask.flatten()], device=dev)
     return half
 
 
@@ -309,11 +371,10 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
         raise ValueError(f"ao_half must be a float32 array of shape {hshape}, got {getattr(ao_half, 'dtype', type(ao_half))} "
                          f"{getattr(ao_half, 'shape', '')}")
     out = wp.empty(shape, dtype=float, device=dev) if out is None else out
-    wp.launch(upsample_kernel, dim=shape,
-              inputs=[_on_device(ao_half, dev), _on_device(half.depth, dev), _on_device(half.normal, dev),
-                      half.intrinsics_wp, _on_device(gbuffer.depth, dev), _on_device(gbuffer.mask, dev),
-                      gbuffer.intrinsics_wp, _check_sharpness(sharpness)],
-              outputs=[out], device=dev)
+    inputs = upsample_inputs(_on_device(ao_half, dev), _on_device(half.depth, dev), _on_device(half.normal, dev),
+                             half.intrinsics_wp, _on_device(gbuffer.depth, dev), _on_device(gbuffer.mask, dev),
+                             gbuffer.intrinsics_wp, _check_sharpness(sharpness))
+    wp.launch(upsample_kernel, dim=shape[0] * shape[1], inputs=inputs, outputs=[out.flatten()], device=dev)
     return out
 
 
