@@ -9,7 +9,7 @@
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600
 and 3840x2160, with each image's largest difference from the previous kernel's; the exact kernels
 with register caps (EXACT_CAPS); the blur reading the packed depth against reading the mask; the
-half-resolution upsample. Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small``
+half-resolution downsample and upsample. Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small``
 runs tiny images (a CPU check of the script). The table prints last. (The raster cover pass capped
 at 64, 80 or 96 registers was timed here too: no cap paid, 0.0734-0.0772 ms against 0.0738
 uncapped at 800x600 on an H100, so it was dropped; so were a one-step-ahead prefetch of the lean
@@ -221,14 +221,25 @@ def main():
             "after": (upsample_after.fast_math_kernels()[1], half.shape[0] * half.shape[1], flat_inputs,
                       half.out.flatten()),
         }
+        halves = [half.half_depth, half.half_normal, half.half_mask]
+        launches |= {
+            "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.shape,
+                            [half.depth, half.normal, half.mask, half.intr], halves),
+            "down after": (upsample_after.fast_math_kernels()[0], half.half_depth.size,
+                           upsample_after.downsample_inputs(half.depth, half.normal, half.mask, half.intr),
+                           [a.flatten() for a in halves]),
+        }
         for tag, (kernel, dim, inputs, out) in launches.items():
-            def upsample(kernel=kernel, dim=dim, inputs=inputs, out=out):
-                wp.launch(kernel, dim=dim, inputs=inputs, outputs=[out], device=dev)
-            upsample()
-            images[tag] = half.out.numpy()
-            row = {"case": case, "kernel": f"upsample fast ({tag})", "ms": clock(upsample)["ms"]}
-            if tag == "after":
-                row["max_diff"] = float(np.abs(images["after"] - images["before"]).max())
+            def launch(kernel=kernel, dim=dim, inputs=inputs, out=out):
+                wp.launch(kernel, dim=dim, inputs=inputs, outputs=out if isinstance(out, list) else [out], device=dev)
+            launch()
+            images[tag] = np.concatenate([a.numpy().reshape(-1).astype(np.float64) for a in halves]) \
+                if tag.startswith("down") else half.out.numpy()
+            name = f"downsample fast ({tag.split()[1]})" if tag.startswith("down") else f"upsample fast ({tag})"
+            row = {"case": case, "kernel": name, "ms": clock(launch)["ms"]}
+            if tag.endswith("after"):
+                previous = tag.replace("after", "before")
+                row["max_diff"] = float(np.abs(images[tag] - images[previous]).max())
                 row["speedup"] = rows[-1]["ms"] / row["ms"]
             add(row)
 
