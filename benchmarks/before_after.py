@@ -4,17 +4,20 @@
     git show 853b024:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--json out.json]
 
-(the two baseline files are git-ignored; the upsample's is the last 2-D one). On the full Dragon: the lean "horizon" kernels
-(interleaved and layered, fast math and IEEE) as they were, and as they are with the register
-caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600
-and 3840x2160, with each image's largest difference from the previous kernel's; the exact kernels
-with register caps (EXACT_CAPS); the blur reading the packed depth against reading the mask; the
-half-resolution downsample and upsample. Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small``
-runs tiny images (a CPU check of the script). The table prints last. (The raster cover pass capped
-at 64, 80 or 96 registers was timed here too: no cap paid, 0.0734-0.0772 ms against 0.0738
-uncapped at 800x600 on an H100, so it was dropped; so were a one-step-ahead prefetch of the lean
-kernels' texels, 0.71-0.98x, a downsample with unconditional loads, 0.81x at 4K, and lean kernels
-marching two directions per loop, 0.92-1.08x (best cap against best cap, case by case).)
+(the two baseline files are git-ignored; the upsample's is the last 2-D one). On the full
+Dragon: the lean "horizon" kernels (interleaved and layered, fast math and IEEE) as they were, and
+as they are with the register caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at
+800x600 and 3840x2160, with each image's largest difference from the previous kernel's; the
+exact kernels with register caps (EXACT_CAPS); the blur reading the packed depth against reading
+the mask; the half-resolution downsample and upsample (flat against 2-D: 1.13x and 1.71x at 4K on
+an H100, kept). Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small`` runs tiny
+images (a CPU check of the script). The table prints last.
+
+Timed here and dropped, on an H100: register caps of 64, 80 or 96 on the raster cover pass
+(0.0734-0.0772 ms against 0.0738 uncapped at 800x600); a one-step-ahead prefetch of the lean
+kernels' texels (0.71-0.98x); a downsample with unconditional loads (0.81x at 4K); lean kernels
+marching two directions per loop (0.92-1.08x, best cap against best cap, case by case); launch
+blocks of 64 or 128 threads for the lean kernels (0.95-1.13x, none faster everywhere).
 """
 
 from __future__ import annotations

@@ -287,7 +287,8 @@ _KERNELS: dict[tuple, tuple] = {}
 # 48, 1.14-1.19x everywhere; IEEE interleaved at 64, 1.05-1.22x; IEEE layered at 48, 1.36-1.45x.
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
-# against the plain loop's fastest, case by case: 0.92-1.08x).
+# against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
+# threads in place of 256 (interleaved) and 128 (layered): 0.95-1.13x, none faster everywhere.
 DEFAULTS = {
     (True, "interleaved"): 56,
     (True, "layered"): 48,
