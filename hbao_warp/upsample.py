@@ -350,6 +350,7 @@ def downsample_gbuffer(gbuffer: GBuffer, device=None) -> GBuffer:
         camera=None,
         scene_width=gbuffer.scene_width,
     )
+    # Held here: the kernel gets them by address, so copies made for another device must outlive the launch.
     full = [_on_device(gbuffer.depth, dev), _on_device(gbuffer.normal, dev), _on_device(gbuffer.mask, dev)]
     wp.launch(downsample_kernel, dim=hshape[0] * hshape[1], inputs=downsample_inputs(*full, gbuffer.intrinsics_wp),
               outputs=[half.depth.flatten(), half.normal.flatten(), half.mask.flatten()], device=dev)
@@ -371,9 +372,11 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
         raise ValueError(f"ao_half must be a float32 array of shape {hshape}, got {getattr(ao_half, 'dtype', type(ao_half))} "
                          f"{getattr(ao_half, 'shape', '')}")
     out = wp.empty(shape, dtype=float, device=dev) if out is None else out
-    inputs = upsample_inputs(_on_device(ao_half, dev), _on_device(half.depth, dev), _on_device(half.normal, dev),
-                             half.intrinsics_wp, _on_device(gbuffer.depth, dev), _on_device(gbuffer.mask, dev),
-                             gbuffer.intrinsics_wp, _check_sharpness(sharpness))
+    # Held here: the kernel gets the first three by address, so copies made for another device
+    # must outlive the launch.
+    sources = [_on_device(a, dev) for a in (ao_half, half.depth, half.normal, gbuffer.depth, gbuffer.mask)]
+    inputs = upsample_inputs(*sources[:3], half.intrinsics_wp, *sources[3:], gbuffer.intrinsics_wp,
+                             _check_sharpness(sharpness))
     wp.launch(upsample_kernel, dim=shape[0] * shape[1], inputs=inputs, outputs=[out.flatten()], device=dev)
     return out
 
