@@ -534,8 +534,8 @@ def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
     t0 = time.perf_counter()
     tracer = RayTracer(scene, camera, radius, settings["weighting"], settings["attenuation"], gbuffer=g, device=dev)
     wp.synchronize_device(dev)
-    tracer.build_s = time.perf_counter() - t0
-    log(f"reference at {width}x{height}: view-space BVH built in {tracer.build_s * 1e3:.1f} ms (outside the timing)")
+    build_s = time.perf_counter() - t0
+    log(f"reference at {width}x{height}: view-space BVH built in {build_s * 1e3:.1f} ms (outside the timing)")
 
     # Ground truth: many stratified rays, its own seed; the same G-buffer (surface points, normals).
     t0 = time.perf_counter()
@@ -551,7 +551,7 @@ def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
     out = {"width": width, "height": height, "covered": covered, "radius": radius, **settings,
            "truth": {"rays": truth.samples, "sampler": "stratified", "seed": TRUTH_SEED, "seconds": truth_s,
                      "stderr_rms": truth_noise},
-           "tracer_seed": TRACER_SEED, "bvh_build_ms": tracer.build_s * 1e3, "tracer": [], "rows": []}
+           "tracer_seed": TRACER_SEED, "bvh_build_ms": build_s * 1e3, "tracer": [], "rows": []}
 
     # The timed launch is the library's estimator: the same image as reference_ao with one batch.
     one = reference_ao(scene, camera, radius, **settings, samples=1, batch=1, sampler="stratified", gbuffer=g,

@@ -73,6 +73,18 @@ def covered_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool
 
 
 @wp.func
+def covered_depth_at(depth: wp.array(dtype=float), mask: wp.array(dtype=wp.bool), k: int) -> float:
+    """:func:`covered_depth` of texel ``k`` (in range) of flat buffers: the mask read first, so the
+    depth of a background texel (which may be anything, NaN included) is never looked at."""
+    z = float(0.0)
+    if mask[k]:
+        z = depth[k]
+        if not (wp.isfinite(z) and z > 0.0):
+            z = 0.0
+    return z
+
+
+@wp.func
 def finite_depth(depth: wp.array2d(dtype=float), i: int, j: int) -> float:
     """Depth of texel (column i, row j), or 0 outside the image or where it is not finite and
     positive: :func:`covered_depth` of a packed depth (0 wherever there is no surface)."""

@@ -29,7 +29,8 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import GRAZING, _check_gbuffer, _check_params, _on_device, facing_normal, tangent_plane_depth
+from .ao import (GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth_at, facing_normal,
+                 tangent_plane_depth)
 from .camera import unproject, view_ray
 from .params import HBAOParams
 from .raster import GBuffer
@@ -84,12 +85,9 @@ def downsample_kernel(
         for a in range(2):
             i = 2 * x + a
             j = 2 * y + b
-            z = float(0.0)  # 0 outside the image, on background and on a bad depth (covered_depth)
+            z = float(0.0)  # 0 outside the image too
             if i < width and j < height:
-                if mask[j * width + i]:  # read first: a background depth may be anything, NaN included
-                    z = depth[j * width + i]
-                    if not (wp.isfinite(z) and z > 0.0):
-                        z = 0.0
+                z = covered_depth_at(depth, mask, j * width + i)
             if z > 0.0:
                 if best_z == 0.0:
                     z_lo = z
@@ -193,11 +191,7 @@ def upsample_kernel(
     normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
     j = t / width
     i = t - j * width
-    z = float(0.0)
-    if mask[t]:  # read first: the depth of a background pixel may be anything, NaN included
-        z = depth[t]
-        if not (wp.isfinite(z) and z > 0.0):
-            z = 0.0
+    z = covered_depth_at(depth, mask, t)
     if z == 0.0:
         out[t] = 1.0
         return
