@@ -1,17 +1,19 @@
 """Changed kernels against their earlier versions, on the same inputs, in one run.
 
-    git show 7f747e0:hbao_warp/lean.py > hbao_warp/_lean_before.py
+    git show 5f520c9:hbao_warp/lean.py > hbao_warp/_lean_before.py
     git show 853b024:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
-    python benchmarks/before_after.py DATA_DIR [--small] [--json out.json]
+    python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
 
-(the two baseline files are git-ignored; the upsample's is the last 2-D one). On the full
-Dragon: the lean "horizon" kernels (interleaved and layered, fast math and IEEE) as they were, and
-as they are with the register caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at
-800x600 and 3840x2160, with each image's largest difference from the previous kernel's; the
-exact kernels with register caps (EXACT_CAPS); the blur reading the packed depth against reading
-the mask; the half-resolution downsample and upsample (flat against 2-D: 1.13x and 1.71x at 4K on
-an H100, kept). Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small`` runs tiny
-images (a CPU check of the script). The table prints last.
+(the baseline files are git-ignored: the lean kernels before the slice-plane step and the
+host-side bias, the last 2-D upsample; an optional ``hbao_warp/_lean_alt.py``, a variant under
+trial with the current arguments, is timed too). On the full Dragon: the lean "horizon" kernels
+(interleaved and layered, fast math and IEEE) as they were, and as they are with the register
+caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
+image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
+with register caps (EXACT_CAPS), the blur reading the packed depth against reading the mask, and
+the half-resolution downsample and upsample (flat against 2-D: 1.13x and 1.71x at 4K on an H100,
+kept). Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small`` runs tiny images
+(a CPU check of the script). The table prints last.
 
 Timed here and dropped, on an H100: register caps of 64, 80 or 96 on the raster cover pass
 (0.0734-0.0772 ms against 0.0738 uncapped at 800x600); a one-step-ahead prefetch of the lean
@@ -58,12 +60,19 @@ def baselines():
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
 
 
+def alternative():
+    """An optional third version of lean.py, ``hbao_warp/_lean_alt.py`` (a variant under trial,
+    with the current kernels' arguments), timed with its own default caps; None if absent."""
+    try:
+        return importlib.import_module("hbao_warp._lean_alt")
+    except ImportError:
+        return None
+
+
 # (fast_math, max_registers, block_dim) of the current lean kernels timed against the previous
 # ones; block_dim None is the library's launch (256 threads interleaved, 128 layered).
 LEAN_VARIANTS = [(True, None, None), (True, 64, None), (True, 56, None), (True, 48, None), (True, 40, None),
-                 (True, 56, 128), (True, 48, 128), (True, 48, 64), (True, 40, 64), (True, 56, 64),
-                 (False, None, None), (False, 64, None), (False, 56, None), (False, 48, None), (False, 40, None),
-                 (False, 64, 128), (False, 56, 128), (False, 48, 64), (False, 64, 64)]
+                 (False, None, None), (False, 64, None), (False, 56, None), (False, 48, None), (False, 40, None)]
 
 # Register caps tried on the exact kernels (hbao_warp.ao), against the compiler's own choice.
 EXACT_CAPS = (64, 56, 48)
@@ -115,8 +124,9 @@ def exact_cases(g, radius, capped, clock, dev, add):
                  "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")})
 
 
-def lean_cases(g, radius, before, clock, dev, add, rows):
-    """The lean kernels before and after (and after, capped at 64 registers), 8x8 and 16x16."""
+def lean_cases(g, radius, before, alt, clock, dev, add, rows):
+    """The lean kernels before, after with each setting of LEAN_VARIANTS, and the alternative
+    (if any), 8x8 and 16x16; every image against the previous kernel's."""
     height, width = g.depth.shape
     mask = g.mask.numpy().astype(bool)
     hq, wq = (height + 3) // 4, (width + 3) // 4
@@ -124,27 +134,32 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
     lean.deinterleave_depth(g.depth, g.mask, layers, use_mask=False)
     out = wp.empty((height, width), dtype=float, device=dev)
     max_r = math.hypot(height, width)
-    inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
+    fx, fy = float(g.intrinsics[0]), float(g.intrinsics[1])
+    inv_f, inv_radius = wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / radius
     normal, out_flat = g.normal.flatten(), out.flatten()
     variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
     variants += [(lean_tag(*v), lean.lean_kernels(*v[:2]), v[0], v) for v in LEAN_VARIANTS]
+    if alt is not None:
+        variants += [("alt", alt.lean_kernels(fast), fast, None) for fast in (True, False)]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
         case = f"{width}x{height} {d}x{s}"
         images, times = {}, {}
         for tag, (inter, layered), fast, setting in variants:
-            # The previous kernels took the flat depth alone; the current ones its address too.
-            depth_in = [g.depth.flatten()] if tag == "before" else lean.depth_inputs(g.depth)
-            layers_in = [layers.flatten()] if tag == "before" else lean.depth_inputs(layers)
+            depth_in = lean.depth_inputs(g.depth)
+            layers_in = lean.depth_inputs(layers)
+            # The previous kernels took the bias in radians; the current ones its cosine and sine.
+            bias = tail[0] if tag == "before" else lean.lean_args(g.intrinsics, radius, params.angle_bias)[2]
             block = setting[2] if setting else None
             launches = {
                 "interleaved": lambda: wp.launch(inter, dim=width * height, inputs=[
-                    *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
+                    *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, bias,
+                    *tail[1:]],
                     outputs=[out_flat], device=dev, block_dim=block or 256),
                 "layered": lambda: wp.launch(layered, dim=lean.layered_launch_dim(layers), inputs=[
                     *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
-                    *tail], outputs=[out_flat], device=dev, block_dim=block or 128),
+                    bias, *tail[1:]], outputs=[out_flat], device=dev, block_dim=block or 128),
             }
             for layout, launch in launches.items():
                 name = f"{layout} {'fast' if fast else 'IEEE'}"
@@ -159,7 +174,8 @@ def lean_cases(g, radius, before, clock, dev, add, rows):
                 else:
                     diff = np.abs(image - images[name])[mask]
                     row.update(max_diff=float(diff.max()), mean_diff=float(diff.mean()), speedup=times[name] / row["ms"])
-                    row["lean"] = [f"{'fast' if fast else 'IEEE'} {layout}", setting[1], setting[2]]
+                    if setting is not None:
+                        row["lean"] = [f"{'fast' if fast else 'IEEE'} {layout}", setting[1], setting[2]]
                 add(row)
 
 
@@ -170,8 +186,10 @@ def main():
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--small", action="store_true", help="tiny images (a CPU check of the script)")
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--lean-only", action="store_true", help="only the lean kernels (no blur, upsample or exact caps)")
     args = p.parse_args()
     before, upsample_before = baselines()
+    alt = alternative()
     dev = pick_device(args.device)
     clock = StageClock(dev, warmup=3, repeats=args.repeats)
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
@@ -183,6 +201,7 @@ def main():
                     for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
     kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
+               *([*alt.lean_kernels(True), *alt.lean_kernels(False)] if alt is not None else []),
                *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v[:2])], *capped_exact.values(),
                upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
                lean.deinterleave_layers_kernel]
@@ -200,6 +219,10 @@ def main():
         g = Rasterizer(scene, camera, device=dev).run()
         case = f"{width}x{height}"
         radius = 0.25 * scene.width
+
+        if args.lean_only:
+            lean_cases(g, radius, before, alt, clock, dev, add, rows)
+            continue
 
         # The blur: the packed depth alone against the mask and depth.
         noisy = wp.array(np.random.default_rng(0).uniform(0.3, 1, (height, width)).astype(np.float32), device=dev)
@@ -246,7 +269,7 @@ def main():
                 row["speedup"] = rows[-1]["ms"] / row["ms"]
             add(row)
 
-        lean_cases(g, radius, before, clock, dev, add, rows)
+        lean_cases(g, radius, before, alt, clock, dev, add, rows)
         exact_cases(g, radius, capped_exact, clock, dev, add)
 
     wp.synchronize_device(dev)
