@@ -4,9 +4,9 @@
     git show 853b024:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
 
-(the baseline files are git-ignored: the lean kernels before the slice-plane step and the
-host-side bias, the last 2-D upsample; an optional ``hbao_warp/_lean_alt.py``, a variant under
-trial with the current arguments, is timed too). On the full Dragon: the lean "horizon" kernels
+(the baseline files are git-ignored: the lean kernels as shipped at that commit, the last 2-D
+upsample; an optional ``hbao_warp/_lean_alt.py``, a variant under trial with the current
+arguments, is timed too). On the full Dragon: the lean "horizon" kernels
 (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
@@ -19,7 +19,11 @@ Timed here and dropped, on an H100: register caps of 64, 80 or 96 on the raster 
 (0.0734-0.0772 ms against 0.0738 uncapped at 800x600); a one-step-ahead prefetch of the lean
 kernels' texels (0.71-0.98x); a downsample with unconditional loads (0.81x at 4K); lean kernels
 marching two directions per loop (0.92-1.08x, best cap against best cap, case by case); launch
-blocks of 64 or 128 threads for the lean kernels (0.95-1.13x, none faster everywhere).
+blocks of 64 or 128 threads for the lean kernels (0.95-1.13x, none faster everywhere); a lean
+step with 6 fewer instructions on its common path (|h|^2 as a quadratic form in the slice plane,
+the bias's cosine and sine from the host), 0.94-0.98x layered and 0.99-1.00x interleaved, and with
+planar slices in a loop of their own besides (11 fewer), 0.91-1.00x layered and 0.91-1.03x
+interleaved, each at its best cap: the step loops are not bound by their instruction count.
 """
 
 from __future__ import annotations
@@ -134,8 +138,7 @@ def lean_cases(g, radius, before, alt, clock, dev, add, rows):
     lean.deinterleave_depth(g.depth, g.mask, layers, use_mask=False)
     out = wp.empty((height, width), dtype=float, device=dev)
     max_r = math.hypot(height, width)
-    fx, fy = float(g.intrinsics[0]), float(g.intrinsics[1])
-    inv_f, inv_radius = wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / radius
+    inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
     variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
     variants += [(lean_tag(*v), lean.lean_kernels(*v[:2]), v[0], v) for v in LEAN_VARIANTS]
@@ -149,17 +152,14 @@ def lean_cases(g, radius, before, alt, clock, dev, add, rows):
         for tag, (inter, layered), fast, setting in variants:
             depth_in = lean.depth_inputs(g.depth)
             layers_in = lean.depth_inputs(layers)
-            # The previous kernels took the bias in radians; the current ones its cosine and sine.
-            bias = tail[0] if tag == "before" else lean.lean_args(g.intrinsics, radius, params.angle_bias)[2]
             block = setting[2] if setting else None
             launches = {
                 "interleaved": lambda: wp.launch(inter, dim=width * height, inputs=[
-                    *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, bias,
-                    *tail[1:]],
+                    *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
                     outputs=[out_flat], device=dev, block_dim=block or 256),
                 "layered": lambda: wp.launch(layered, dim=lean.layered_launch_dim(layers), inputs=[
                     *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
-                    bias, *tail[1:]], outputs=[out_flat], device=dev, block_dim=block or 128),
+                    *tail], outputs=[out_flat], device=dev, block_dim=block or 128),
             }
             for layout, launch in launches.items():
                 name = f"{layout} {'fast' if fast else 'IEEE'}"

@@ -99,8 +99,7 @@ def main():
             for name, plan in plans.items():
                 images[name] = plan.run().numpy()
 
-            inv_f, inv_radius, bias = lean.lean_args(g.intrinsics, radius, params.angle_bias)
-            tail = [bias, *tail[1:]]  # the lean kernels take the bias's cosine and sine
+            inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
             flat_normal, flat_out = g.normal.flatten(), out.flatten()
 
             def launcher(kernel, layered, block_dim=256):

@@ -69,11 +69,12 @@ class DeinterleavedAO:
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))
         h, w = self.shape
-        inv_f, inv_radius, bias = lean_args(intrinsics, self.radius, params.angle_bias)
+        inv_f, inv_radius = lean_args(intrinsics, self.radius)
         # Flat views: the kernel is launched 1-D over the layer texels.
         self.inputs = [*depth_inputs(self.layers), self.layer_w, self.layer_h, normal.flatten(), self.intr, inv_f, w, h,
-                       self.radius, inv_radius, self.max_radius_px, params.directions, params.steps, bias,
-                       ATTENUATION_CODE[params.attenuation], float(params.contrast), params.seed, int(params.jitter)]
+                       self.radius, inv_radius, self.max_radius_px, params.directions, params.steps,
+                       math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
+                       params.seed, int(params.jitter)]
         self.out_flat = self.out.flatten()
 
     def deinterleave(self):

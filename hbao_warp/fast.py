@@ -224,11 +224,11 @@ class FullResAO:
             # The lean fast-math kernel reads the packed depth; the exact one reads depth and mask.
             self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
             self.kernel = lean_kernels(fast_math=True)[0]
-            inv_f, inv_radius, bias = lean_args(intrinsics, self.radius, params.angle_bias)
+            inv_f, inv_radius = lean_args(intrinsics, self.radius)
             h, w = self.shape
             # Flat views: the lean kernel is launched 1-D over the pixels.
             self.inputs = [*depth_inputs(self.packed), normal.flatten(), self.intr, inv_f, w, h, self.radius, inv_radius,
-                           self.max_radius_px, *head, bias, *tail[1:]]
+                           self.max_radius_px, *head, *tail]
         else:
             self.kernel = horizon_kernel if params.formulation == "horizon" else split_kernel
             if params.formulation == "split":

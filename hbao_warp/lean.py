@@ -35,13 +35,34 @@ threads of a warp step together through neighbouring texels.
 
 from __future__ import annotations
 
-import math
-
 import warp as wp
 
 from .ao import REL_EPS, TWO_PI, facing_normal, projected_radius, slice_noise
 
 GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
+
+
+@wp.func
+def lean_offset(zt: float, ray_q: wp.vec3, l_q: float, tx: float, ty: float, texel_ray: wp.vec4, l_c: float, n_p: float,
+                planar: bool, p: wp.vec3) -> wp.vec3:
+    """``h``, the offset from P of the height-field point of :func:`hbao_warp.ao.surface_at` for a
+    texel of depth ``zt``: its height above the tangent plane moved onto the ray ``ray_q`` through
+    the step position, or the texel's own point on its centre ray (``texel_ray`` at the texel's
+    coordinates ``(tx, ty)``, see :func:`lean_step`) where the plane faces away, grazes either ray
+    or lies behind the camera there. ``l_q = n . ray_q``, ``l_c = n . ray_c``, ``n_p = n . p``.
+
+    The plane's depths along the two rays are ``n_p / l_q`` and ``n_p / l_c``, so the height moved
+    over is ``n_p (l_c - l_q) / (l_q l_c)``: one division. ``planar`` (:func:`slice_is_planar`)
+    says the facing and grazing tests pass for every ray of the slice, so they are not made. The
+    centre ray is built only where it is used, and P is subtracted in each branch (fused
+    multiply-adds).
+    """
+    if planar or (n_p < 0.0 and l_q < 0.0 and l_c < 0.0 and l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q)
+                  and l_c * l_c > GRAZING_SQ * wp.dot(texel_centre_ray(tx, ty, texel_ray), texel_centre_ray(tx, ty, texel_ray))):
+        zq = zt + n_p * (l_c - l_q) / (l_q * l_c)
+        if zq > 0.0:
+            return zq * ray_q - p
+    return zt * texel_centre_ray(tx, ty, texel_ray) - p
 
 
 @wp.func
@@ -91,6 +112,44 @@ def steps_inside(x0: float, y0: float, ddx: float, ddy: float, lo_x: float, lo_y
         o_exit = wp.min(o_exit, (lo_y - y0) / ddy)
     # s < o_exit / step_px - first; clamped before the conversion so that it cannot overflow
     return int(wp.ceil(wp.clamp(o_exit / step_px - first, 0.0, float(steps))))
+
+
+@wp.func
+def lean_step(
+    zt: float, tx: float, ty: float, o: float, ray_p: wp.vec3, d_ray: wp.vec2, l_p: float, l_d: float,
+    texel_ray: wp.vec4, texel_l: wp.vec3, n_p: float, planar: bool, p: wp.vec3, radius_sq: float,
+    inv_radius: float, near_sq: float, attenuation: int, state: wp.vec3,
+) -> wp.vec3:
+    """One step of the horizon march at offset ``o`` along the slice, reading a texel of depth
+    ``zt`` (0: no sample, as outside, background or the own texel) at integer coordinates
+    ``(tx, ty)`` (as floats) of its buffer. ``state = (occlusion, sin_h, sin_h |sin_h|)``.
+
+    Everything is affine: the step's ray ``ray_p + o d_ray`` and ``n . ray = l_p + o l_d``; the
+    texel centre's ray ``(sx tx + ox, sy ty + oy, -1)`` for ``texel_ray = (sx, ox, sy, oy)`` and
+    its ``n . ray = Gx tx + Gy ty + K`` for ``texel_l = (Gx, Gy, K)``.
+
+    The horizon test compares ``h_z |h_z|`` with ``sin_h |sin_h| r^2`` (``x |x|`` is monotonic),
+    so ``r`` is needed only where the horizon rises."""
+    if not (zt > 0.0):  # also refuses NaN
+        return state
+    ray_q = wp.vec3(ray_p[0] + o * d_ray[0], ray_p[1] + o * d_ray[1], -1.0)
+    l_q = l_p + o * l_d
+    l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
+    h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p)
+    r_sq = wp.dot(h, h)
+    if r_sq >= radius_sq or r_sq <= near_sq:
+        return state
+    hz = h[2]
+    if hz * wp.abs(hz) <= state[2] * r_sq:
+        return state
+    inv_r = 1.0 / wp.sqrt(r_sq)
+    sin_s = hz * inv_r
+    weight = float(1.0)
+    if attenuation == 2:
+        weight = 1.0 - r_sq * inv_radius * inv_radius
+    elif attenuation == 1:
+        weight = 1.0 - r_sq * inv_r * inv_radius
+    return wp.vec3(state[0] + weight * (sin_s - state[1]), sin_s, sin_s * wp.abs(sin_s))
 
 
 @wp.func
@@ -169,14 +228,12 @@ class LeanPixel:
     px: float  # its centre in pixels
     py: float
     ray_p: wp.vec3  # its view ray (z = -1)
-    z: float  # its depth
-    p: wp.vec3  # its point, z ray_p
+    p: wp.vec3  # its point
     n: wp.vec3  # its normal, facing the camera
     n_p: float  # n . p
     l_p: float  # n . ray_p
     grad: wp.vec2  # the change of n . ray per pixel in x and y: (n_x / fx, -n_y / fy)
     near_sq: float  # squared lengths below this count as zero
-    ray_sq: float  # |ray_p|^2, the first coefficient of |h|^2 in the slice plane (lean_offset)
 
 
 @wp.func
@@ -186,14 +243,12 @@ def lean_pixel(i: int, j: int, z: float, normal: wp.vec3, intr: wp.vec4, inv_f: 
     q.px = float(i) + 0.5
     q.py = float(j) + 0.5
     q.ray_p = wp.vec3((q.px - intr[2]) * inv_f[0], (intr[3] - q.py) * inv_f[1], -1.0)
-    q.z = z
     q.p = z * q.ray_p
     q.n = facing_normal(normal, q.p)
     q.n_p = wp.dot(q.n, q.p)
     q.l_p = wp.dot(q.n, q.ray_p)
     q.grad = wp.vec2(q.n[0] * inv_f[0], -q.n[1] * inv_f[1])
     q.near_sq = (REL_EPS * z) * (REL_EPS * z)
-    q.ray_sq = wp.dot(q.ray_p, q.ray_p)
     return q
 
 
@@ -205,8 +260,6 @@ class LeanSlice:
     dy: float
     d_ray: wp.vec2  # the view ray's change per pixel along it
     l_d: float  # the change of n . ray per pixel along it
-    ray_cross: float  # -2 ray_p . (d_ray, 0) and |d_ray|^2: the other coefficients of |h|^2 (lean_offset)
-    d_ray_sq: float
     state: wp.vec3  # the march's start: (occlusion 0, sin_h, sin_h |sin_h|), sin_h from the biased tangent
 
 
@@ -218,124 +271,9 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
     d.dy = wp.sin(theta)
     d.d_ray = wp.vec2(d.dx * inv_f[0], -d.dy * inv_f[1])
     d.l_d = q.grad[0] * d.dx + q.grad[1] * d.dy
-    d.ray_cross = -2.0 * (q.ray_p[0] * d.d_ray[0] + q.ray_p[1] * d.d_ray[1])
-    d.d_ray_sq = d.d_ray[0] * d.d_ray[0] + d.d_ray[1] * d.d_ray[1]
     sin_h = lean_start(q.px, q.py, d.dx, d.dy, q.p, q.n, q.n_p, q.l_p, d.l_d, q.ray_p, d.d_ray, cos_bias, sin_bias)
     d.state = wp.vec3(0.0, sin_h, sin_h * wp.abs(sin_h))
     return d
-
-
-@wp.func
-def lean_offset(zt: float, o: float, l_q: float, tx: float, ty: float, texel_ray: wp.vec4, l_c: float, q: LeanPixel,
-                d: LeanSlice, planar: bool) -> wp.vec2:
-    """``(h_z, |h|^2)`` for ``h``, the offset from P of the height-field point of
-    :func:`hbao_warp.ao.surface_at` for a texel of depth ``zt``: its height above the tangent
-    plane moved onto the ray ``ray_q = ray_p + o d_ray`` through the step position, or the
-    texel's own point on its centre ray (``texel_ray`` at the texel's coordinates ``(tx, ty)``,
-    see :func:`lean_step`) where the plane faces away, grazes either ray or lies behind the camera
-    there. ``l_q = n . ray_q``, ``l_c = n . ray_c``.
-
-    The plane's depths along the two rays are ``n_p / l_q`` and ``n_p / l_c``, so the depth moved
-    to is ``zq = zt + n_p (l_c - l_q) / (l_q l_c)``: one division. The point ``zq ray_q`` lies in
-    the plane of the slice's rays, ``h = (z - zq) (-ray_p) + zq o (d_ray, 0)``, so ``h_z = z - zq``
-    and ``|h|^2`` is a quadratic form in those two coordinates (:class:`LeanSlice`): no 3-D point
-    is built, and ``ray_q`` only for the grazing tests. ``planar`` (:func:`slice_is_planar`) says
-    the facing and grazing tests pass for every ray of the slice, so they are not made."""
-    ray_q = wp.vec3(q.ray_p[0] + o * d.d_ray[0], q.ray_p[1] + o * d.d_ray[1], -1.0)
-    if planar or (q.n_p < 0.0 and l_q < 0.0 and l_c < 0.0 and l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q)
-                  and l_c * l_c > GRAZING_SQ * wp.dot(texel_centre_ray(tx, ty, texel_ray), texel_centre_ray(tx, ty, texel_ray))):
-        zq = zt + q.n_p * (l_c - l_q) / (l_q * l_c)
-        if zq > 0.0:
-            hz = q.z - zq
-            b = zq * o
-            return wp.vec2(hz, hz * (hz * q.ray_sq + b * d.ray_cross) + b * (b * d.d_ray_sq))
-    h = zt * texel_centre_ray(tx, ty, texel_ray) - q.p
-    return wp.vec2(h[2], wp.dot(h, h))
-
-
-@wp.func
-def lean_step(
-    zt: float, tx: float, ty: float, o: float, q: LeanPixel, d: LeanSlice, texel_ray: wp.vec4, texel_l: wp.vec3,
-    planar: bool, radius_sq: float, inv_radius: float, attenuation: int, state: wp.vec3,
-) -> wp.vec3:
-    """One step of the horizon march at offset ``o`` along the slice, reading a texel of depth
-    ``zt`` (0: no sample, as outside, background or the own texel) at integer coordinates
-    ``(tx, ty)`` (as floats) of its buffer. ``state = (occlusion, sin_h, sin_h |sin_h|)``.
-
-    Everything is affine: ``n . ray`` at the step is ``l_p + o l_d``; the texel centre's ray is
-    ``(sx tx + ox, sy ty + oy, -1)`` for ``texel_ray = (sx, ox, sy, oy)`` and its ``n . ray`` is
-    ``Gx tx + Gy ty + K`` for ``texel_l = (Gx, Gy, K)``.
-
-    The horizon test compares ``h_z |h_z|`` with ``sin_h |sin_h| r^2`` (``x |x|`` is monotonic),
-    so ``r`` is needed only where the horizon rises."""
-    if not (zt > 0.0):  # also refuses NaN
-        return state
-    l_q = q.l_p + o * d.l_d
-    l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
-    hr = lean_offset(zt, o, l_q, tx, ty, texel_ray, l_c, q, d, planar)
-    hz = hr[0]
-    r_sq = hr[1]
-    if r_sq >= radius_sq or r_sq <= q.near_sq:
-        return state
-    if hz * wp.abs(hz) <= state[2] * r_sq:
-        return state
-    inv_r = 1.0 / wp.sqrt(r_sq)
-    sin_s = hz * inv_r
-    weight = float(1.0)
-    if attenuation == 2:
-        weight = 1.0 - r_sq * inv_radius * inv_radius
-    elif attenuation == 1:
-        weight = 1.0 - r_sq * inv_r * inv_radius
-    return wp.vec3(state[0] + weight * (sin_s - state[1]), sin_s, sin_s * wp.abs(sin_s))
-
-
-@wp.func
-def march_packed(depth: wp.array(dtype=float), t: int, last: int, width: int, count: int, first: float, step_px: float,
-                 q: LeanPixel, d: LeanSlice, texel_ray: wp.vec4, texel_l: wp.vec3, planar: bool, radius_sq: float,
-                 inv_radius: float, attenuation: int) -> float:
-    """The occlusion of one slice of pixel ``t`` of the packed depth (:data:`horizon_lean_kernel`):
-    its first ``count`` steps (:func:`steps_inside`), those on the image."""
-    state = d.state
-    s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
-    for _ in range(count):
-        o = (s_f + first) * step_px
-        s_f += 1.0
-        ti = int(q.px + o * d.dx)
-        tj = int(q.py + o * d.dy)
-        # Clamped into the buffer: a step within rounding of the image's edge can land one texel
-        # past it. Never negative, which the compiler then knows (no wrap-around of negative
-        # indices, a 32-bit offset).
-        texel = wp.max(wp.min(tj * width + ti, last), 0)
-        zt = depth[texel]  # unconditional: the loads do not wait on the tests
-        if texel == t:
-            zt = 0.0
-        state = lean_step(zt, float(ti), float(tj), o, q, d, texel_ray, texel_l, planar, radius_sq, inv_radius,
-                          attenuation, state)
-    return state[0]
-
-
-@wp.func
-def march_layered(depth: wp.array(dtype=float), t: int, last: int, walk: LayerWalk, layer_w: int, count: int,
-                  first: float, step_px: float, q: LeanPixel, d: LeanSlice, texel_ray: wp.vec4, texel_l: wp.vec3,
-                  planar: bool, radius_sq: float, inv_radius: float, attenuation: int) -> float:
-    """:func:`march_packed` for layer texel ``t`` of the deinterleaved layers: its steps move in
-    its own layer (:func:`layer_walk`)."""
-    state = d.state
-    ldx = 0.25 * d.dx
-    ldy = 0.25 * d.dy
-    s_f = float(0.0)
-    for _ in range(count):
-        o = (s_f + first) * step_px
-        s_f += 1.0
-        tx = int(walk.start[0] + o * ldx)
-        ty = int(walk.start[1] + o * ldy)
-        texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in march_packed
-        zt = depth[texel]
-        if texel == t:
-            zt = 0.0
-        state = lean_step(zt, float(tx), float(ty), o, q, d, texel_ray, texel_l, planar, radius_sq, inv_radius,
-                          attenuation, state)
-    return state[0]
 
 
 _KERNELS: dict[tuple, tuple] = {}
@@ -373,8 +311,7 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
     contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
     flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 /
-    radius`` and ``bias = (cos b, sin b)`` for the angle bias b, from the host (uniform values in
-    constant memory: no reciprocal or cosine left in the kernel, no register to hold them). :func:`lean_args` and
+    radius``, from the host (uniform: no reciprocal left in the loop). :func:`lean_args` and
     :func:`depth_inputs` build the arguments.
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
@@ -396,12 +333,10 @@ def layered_launch_dim(layers) -> int:
     return int(layers.shape[0] * layers.shape[1] * layers.shape[2])
 
 
-def lean_args(intr, radius: float, angle_bias: float) -> tuple:
-    """``(inv_f, inv_radius, bias)`` the lean kernels take: ``(1/fx, 1/fy)`` as a vec2, ``1 / radius``
-    and the cosine and sine of ``angle_bias`` (degrees) as a vec2."""
+def lean_args(intr, radius: float) -> tuple:
+    """``(inv_f, inv_radius)`` the lean kernels take: ``(1/fx, 1/fy)`` as a vec2 and ``1 / radius``."""
     fx, fy = float(intr[0]), float(intr[1])
-    b = math.radians(float(angle_bias))
-    return wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / float(radius), wp.vec2(math.cos(b), math.sin(b))
+    return wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / float(radius)
 
 
 def depth_inputs(depth) -> list:
@@ -429,7 +364,7 @@ def _build(fast_math: bool, max_registers: int | None):
         max_radius_px: float,
         directions: int,
         steps: int,
-        bias: wp.vec2,
+        bias: float,
         attenuation: int,
         contrast: float,
         seed: int,
@@ -455,8 +390,8 @@ def _build(fast_math: bool, max_registers: int | None):
         texel_ray = wp.vec4(inv_f[0], (0.5 - intr[2]) * inv_f[0], -inv_f[1], (intr[3] - 0.5) * inv_f[1])
         texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
-        cos_bias = bias[0]
-        sin_bias = bias[1]
+        cos_bias = wp.cos(bias)
+        sin_bias = wp.sin(bias)
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
         depth = wp.array(ptr=packed_ptr, shape=(width * height,), dtype=float)
         last = width * height - 1
@@ -464,15 +399,25 @@ def _build(fast_math: bool, max_registers: int | None):
         total = float(0.0)
         for k in range(directions):
             d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
+            state = d.state
+            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
             count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
-            # Two copies of the loop, so that the planar one (most slices) holds nothing the
-            # tests of the other need.
-            if slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq):
-                total += march_packed(depth, t, last, width, count, first, step_px, q, d, texel_ray, texel_l, True,
-                                      radius_sq, inv_radius, attenuation)
-            else:
-                total += march_packed(depth, t, last, width, count, first, step_px, q, d, texel_ray, texel_l, False,
-                                      radius_sq, inv_radius, attenuation)
+            s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
+            for _ in range(count):
+                o = (s_f + first) * step_px
+                s_f += 1.0
+                ti = int(q.px + o * d.dx)
+                tj = int(q.py + o * d.dy)
+                # Clamped into the buffer: a step within rounding of the image's edge can land
+                # one texel past it. Never negative, which the compiler then knows (no
+                # wrap-around of negative indices, a 32-bit offset).
+                texel = wp.max(wp.min(tj * width + ti, last), 0)
+                zt = depth[texel]  # unconditional: the loads do not wait on the tests
+                if texel == t:
+                    zt = 0.0
+                state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+            total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[t] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
@@ -493,7 +438,7 @@ def _build(fast_math: bool, max_registers: int | None):
         max_radius_px: float,
         directions: int,
         steps: int,
-        bias: wp.vec2,
+        bias: float,
         attenuation: int,
         contrast: float,
         seed: int,
@@ -525,24 +470,36 @@ def _build(fast_math: bool, max_registers: int | None):
                             (intr[3] - float(walk.b) - 0.5) * inv_f[1])
         texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
-        cos_bias = bias[0]
-        sin_bias = bias[1]
+        cos_bias = wp.cos(bias)
+        sin_bias = wp.sin(bias)
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
+        lx0 = walk.start[0]
+        ly0 = walk.start[1]
         depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
         last = layer_w * layer_h * 16 - 1
 
         total = float(0.0)
         for k in range(directions):
             d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-            count = steps_inside(walk.start[0], walk.start[1], 0.25 * d.dx, 0.25 * d.dy, walk.lo[0], walk.lo[1],
-                                 walk.hi[0], walk.hi[1], step_px, first, steps)
+            state = d.state
             # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
-            if slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq):
-                total += march_layered(depth, t, last, walk, layer_w, count, first, step_px, q, d, texel_ray, texel_l,
-                                       True, radius_sq, inv_radius, attenuation)
-            else:
-                total += march_layered(depth, t, last, walk, layer_w, count, first, step_px, q, d, texel_ray, texel_l,
-                                       False, radius_sq, inv_radius, attenuation)
+            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+            ldx = 0.25 * d.dx
+            ldy = 0.25 * d.dy
+            count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
+            s_f = float(0.0)
+            for _ in range(count):
+                o = (s_f + first) * step_px
+                s_f += 1.0
+                tx = int(lx0 + o * ldx)
+                ty = int(ly0 + o * ldy)
+                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
+                zt = depth[texel]
+                if texel == t:
+                    zt = 0.0
+                state = lean_step(zt, float(tx), float(ty), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+            total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[pixel] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
