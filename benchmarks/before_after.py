@@ -5,8 +5,8 @@
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the last 2-D
-upsample; an optional ``hbao_warp/_lean_alt.py``, a variant under trial with the current
-arguments, is timed too). On the full Dragon: the lean "horizon" kernels
+upsample; any ``hbao_warp/_lean_alt*.py``, a variant under trial with the current
+arguments, is timed too, with the same register caps). On the full Dragon: the lean "horizon" kernels
 (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
@@ -64,13 +64,13 @@ def baselines():
         sys.exit("the baselines are missing: write them with the two git show commands in this script's docstring")
 
 
-def alternative():
-    """An optional third version of lean.py, ``hbao_warp/_lean_alt.py`` (a variant under trial,
-    with the current kernels' arguments), timed with its own default caps; None if absent."""
-    try:
-        return importlib.import_module("hbao_warp._lean_alt")
-    except ImportError:
-        return None
+def alternatives() -> dict:
+    """Optional further versions of lean.py under trial, ``hbao_warp/_lean_alt*.py`` (with the
+    current kernels' arguments), by the name after ``_lean_``."""
+    found = {}
+    for path in sorted((Path(__file__).resolve().parents[1] / "hbao_warp").glob("_lean_alt*.py")):
+        found[path.stem[len("_lean_"):]] = importlib.import_module(f"hbao_warp.{path.stem}")
+    return found
 
 
 # (fast_math, max_registers, block_dim) of the current lean kernels timed against the previous
@@ -128,9 +128,9 @@ def exact_cases(g, radius, capped, clock, dev, add):
                  "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")})
 
 
-def lean_cases(g, radius, before, alt, clock, dev, add, rows):
-    """The lean kernels before, after with each setting of LEAN_VARIANTS, and the alternative
-    (if any), 8x8 and 16x16; every image against the previous kernel's."""
+def lean_cases(g, radius, before, alts, clock, dev, add, rows):
+    """The lean kernels before, after and as in each alternative, with each setting of
+    LEAN_VARIANTS, 8x8 and 16x16; every image against the previous kernel's."""
     height, width = g.depth.shape
     mask = g.mask.numpy().astype(bool)
     hq, wq = (height + 3) // 4, (width + 3) // 4
@@ -142,8 +142,8 @@ def lean_cases(g, radius, before, alt, clock, dev, add, rows):
     normal, out_flat = g.normal.flatten(), out.flatten()
     variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
     variants += [(lean_tag(*v), lean.lean_kernels(*v[:2]), v[0], v) for v in LEAN_VARIANTS]
-    if alt is not None:
-        variants += [("alt", alt.lean_kernels(fast), fast, None) for fast in (True, False)]
+    for name, module in alts.items():
+        variants += [(f"{name}, {lean_tag(*v)}", module.lean_kernels(*v[:2]), v[0], None) for v in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -189,7 +189,7 @@ def main():
     p.add_argument("--lean-only", action="store_true", help="only the lean kernels (no blur, upsample or exact caps)")
     args = p.parse_args()
     before, upsample_before = baselines()
-    alt = alternative()
+    alts = alternatives()
     dev = pick_device(args.device)
     clock = StageClock(dev, warmup=3, repeats=args.repeats)
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
@@ -201,7 +201,7 @@ def main():
                     for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
     kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
-               *([*alt.lean_kernels(True), *alt.lean_kernels(False)] if alt is not None else []),
+               *[k for module in alts.values() for v in LEAN_VARIANTS for k in module.lean_kernels(*v[:2])],
                *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v[:2])], *capped_exact.values(),
                upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
                lean.deinterleave_layers_kernel]
@@ -221,7 +221,7 @@ def main():
         radius = 0.25 * scene.width
 
         if args.lean_only:
-            lean_cases(g, radius, before, alt, clock, dev, add, rows)
+            lean_cases(g, radius, before, alts, clock, dev, add, rows)
             continue
 
         # The blur: the packed depth alone against the mask and depth.
@@ -269,7 +269,7 @@ def main():
                 row["speedup"] = rows[-1]["ms"] / row["ms"]
             add(row)
 
-        lean_cases(g, radius, before, alt, clock, dev, add, rows)
+        lean_cases(g, radius, before, alts, clock, dev, add, rows)
         exact_cases(g, radius, capped_exact, clock, dev, add)
 
     wp.synchronize_device(dev)
