@@ -150,14 +150,17 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
         case = f"{width}x{height} {d}x{s}"
         images, times = {}, {}
         for tag, (inter, layered), fast, setting in variants:
+            module = alts.get(tag.split(",")[0], lean)  # its launch dimensions (tiled alternatives differ)
+            inter_dim = getattr(module, "packed_launch_dim", lambda w, h: w * h)(width, height)
+            layered_dim = module.layered_launch_dim(layers)
             depth_in = lean.depth_inputs(g.depth)
             layers_in = lean.depth_inputs(layers)
             block = setting[2] if setting else None
             launches = {
-                "interleaved": lambda: wp.launch(inter, dim=width * height, inputs=[
+                "interleaved": lambda: wp.launch(inter, dim=inter_dim, inputs=[
                     *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
                     outputs=[out_flat], device=dev, block_dim=block or 256),
-                "layered": lambda: wp.launch(layered, dim=lean.layered_launch_dim(layers), inputs=[
+                "layered": lambda: wp.launch(layered, dim=layered_dim, inputs=[
                     *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
                     *tail], outputs=[out_flat], device=dev, block_dim=block or 128),
             }
