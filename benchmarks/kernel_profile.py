@@ -108,7 +108,7 @@ def main():
                                              inputs=[*lean.depth_inputs(layers), wq, hq, flat_normal, intr, inv_f, width, height,
                                                      radius, inv_radius, max_r, d, s, *tail],
                                              outputs=[flat_out], device=dev, block_dim=block_dim)
-                return lambda: wp.launch(kernel, dim=width * height,
+                return lambda: wp.launch(kernel, dim=lean.packed_launch_dim(width, height),
                                          inputs=[*lean.depth_inputs(packed), flat_normal, intr, inv_f, width, height, radius,
                                                  inv_radius, max_r, d, s, *tail],
                                          outputs=[flat_out], device=dev, block_dim=block_dim)

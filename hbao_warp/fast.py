@@ -43,7 +43,7 @@ from .ao import (
     resolve_ao_radius,
     split_kernel,
 )
-from .lean import depth_inputs, lean_args, lean_gather_floor_kernel, lean_kernels
+from .lean import depth_inputs, lean_args, lean_gather_floor_kernel, lean_kernels, packed_launch_dim
 from .params import ATTENUATION_CODE, HBAOParams
 from .raster import GBuffer
 
@@ -245,8 +245,8 @@ class FullResAO:
         if self._needs_pack:
             self.pack()
         if self.lean:
-            wp.launch(self.kernel, dim=self.shape[0] * self.shape[1], inputs=self.inputs, outputs=[self.out_flat],
-                      device=self.device)
+            wp.launch(self.kernel, dim=packed_launch_dim(self.shape[1], self.shape[0]), inputs=self.inputs,
+                      outputs=[self.out_flat], device=self.device)
         else:
             wp.launch(self.kernel, dim=self.shape, inputs=self.inputs, outputs=[self.out], device=self.device)
         return self.out
@@ -267,7 +267,7 @@ class FullResAO:
             self.pack()
         if self.lean:
             h, w = self.shape
-            wp.launch(lean_gather_floor_kernel, dim=h * w,
+            wp.launch(lean_gather_floor_kernel, dim=packed_launch_dim(w, h),
                       inputs=[*depth_inputs(self.packed), self.normal.flatten(), self.intr, w, h, self.radius,
                               self.max_radius_px, p.directions, steps, p.seed, int(p.jitter)],
                       outputs=[out.flatten()], device=self.device)

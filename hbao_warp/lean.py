@@ -181,6 +181,31 @@ def lean_start(
     return sin_t * cos_bias + wp.sqrt(wp.max(1.0 - sin_t * sin_t, 0.0)) * sin_bias
 
 
+@wp.func
+def tiled_index(thread: int, width: int, height: int) -> int:
+    """The flat index (row-major, ``width`` x ``height``) that ``thread`` of a tiled launch works
+    on: each run of 32 threads (a warp) takes an 8 x 4 tile, tiles row-major; -1 past the edge."""
+    tiles_x = (width + 7) / 8
+    tile = thread / 32
+    k = thread - tile * 32
+    i = (tile % tiles_x) * 8 + k % 8
+    j = (tile / tiles_x) * 4 + k / 8
+    if i >= width or j >= height:
+        return -1
+    return j * width + i
+
+
+@wp.func
+def tiled_layer_index(thread: int, layer_w: int, layer_h: int) -> int:
+    """:func:`tiled_index` within each of the 16 layers in turn: the layer texel index."""
+    per_layer = ((layer_w + 7) / 8) * ((layer_h + 3) / 4) * 32
+    layer = thread / per_layer
+    inner = tiled_index(thread - layer * per_layer, layer_w, layer_h)
+    if inner < 0:
+        return -1
+    return layer * layer_w * layer_h + inner
+
+
 @wp.struct
 class LayerWalk:
     """Where a thread of the layered kernels sits and how its steps move (:func:`layer_walk`)."""
@@ -198,8 +223,8 @@ class LayerWalk:
 
 @wp.func
 def layer_walk(t: int, layer_w: int, layer_h: int, width: int, height: int) -> LayerWalk:
-    """Thread ``t`` of a layered launch: layer texel ``t`` in layer-major order, so a warp is 32
-    neighbours of one layer row and the thread index is the texel's own index.
+    """The thread of a layered launch that works on layer texel ``t`` (layer-major order; the
+    launch maps its warps to 8 x 4 tiles of one layer, :func:`tiled_layer_index`).
 
     Steps move in layer coordinates: the nearest layer texel to full-resolution position q is
     floor(q / 4 + shift) with shift = 3/8 - a/4 (per axis), and a step is on the image and on the
@@ -304,10 +329,13 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
     32-bit multiply-add (2-D Warp indexing costs some twenty integer instructions a sample). The
     depth is read through an array built in the kernel from its address (``ptr``), whose element
-    stride the compiler then knows. interleaved, over the H W pixels: ``(packed, packed.ptr,
+    stride the compiler then knows. Each warp takes an 8 x 4 tile of pixels (or of one layer's
+    texels): at a silhouette fewer warps are part covered than with 32 pixels of a row, and a
+    warp's loads still touch four 32-byte sectors. interleaved, over :func:`packed_launch_dim`
+    threads: ``(packed, packed.ptr,
     normal, intr, inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias,
-    attenuation, contrast, seed, jitter, out)``. layered, over the 16 Hq Wq layer texels
-    (:func:`layered_launch_dim`): ``(layers, layers.ptr, layer_w, layer_h, normal, intr, inv_f,
+    attenuation, contrast, seed, jitter, out)``. layered, over :func:`layered_launch_dim`
+    threads: ``(layers, layers.ptr, layer_w, layer_h, normal, intr, inv_f,
     width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
     contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
     flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 /
@@ -329,8 +357,13 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
 
 
 def layered_launch_dim(layers) -> int:
-    """The 1-D launch of the layered kernel: one thread per layer texel (16 Hq Wq)."""
-    return int(layers.shape[0] * layers.shape[1] * layers.shape[2])
+    """The 1-D launch of the layered kernel: 8 x 4 tiles of each layer, 32 threads a tile."""
+    return int(layers.shape[0] * ((layers.shape[1] + 3) // 4) * ((layers.shape[2] + 7) // 8) * 32)
+
+
+def packed_launch_dim(width: int, height: int) -> int:
+    """The 1-D launch of the interleaved kernel: 8 x 4 tiles of pixels, 32 threads a tile."""
+    return int(((height + 3) // 4) * ((width + 7) // 8) * 32)
 
 
 def lean_args(intr, radius: float) -> tuple:
@@ -371,7 +404,9 @@ def _build(fast_math: bool, max_registers: int | None):
         jitter: int,
         out: wp.array(dtype=float),
     ):
-        t = wp.tid()
+        t = tiled_index(wp.tid(), width, height)
+        if t < 0:
+            return
         z = packed[t]
         if not (z > 0.0 and wp.isfinite(z)):  # a G-buffer written after it was made may hold anything
             out[t] = 1.0
@@ -445,7 +480,9 @@ def _build(fast_math: bool, max_registers: int | None):
         jitter: int,
         out: wp.array(dtype=float),
     ):
-        t = wp.tid()
+        t = tiled_layer_index(wp.tid(), layer_w, layer_h)
+        if t < 0:
+            return
         walk = layer_walk(t, layer_w, layer_h, width, height)
         i = walk.i
         j = walk.j
@@ -529,7 +566,9 @@ def lean_gather_floor_kernel(
     """The floor of the interleaved lean kernel: its noise, its step count per slice and its
     loads (the packed depth through the same typed pointer, the own texel skipped), summed; no AO
     math. Written per pixel: the depth, the normal's components and every texel read."""
-    t = wp.tid()
+    t = tiled_index(wp.tid(), width, height)
+    if t < 0:
+        return
     z = packed[t]
     if not (z > 0.0 and wp.isfinite(z)):
         out[t] = 0.0
@@ -582,7 +621,9 @@ def lean_layered_gather_floor_kernel(
 ):
     """The floor of the layered lean kernel (its thread order, layer noise, step counts and
     loads), as :data:`lean_gather_floor_kernel` is of the interleaved one."""
-    t = wp.tid()
+    t = tiled_layer_index(wp.tid(), layer_w, layer_h)
+    if t < 0:
+        return
     walk = layer_walk(t, layer_w, layer_h, width, height)
     if walk.i >= width or walk.j >= height:
         return
