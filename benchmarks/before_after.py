@@ -23,7 +23,12 @@ blocks of 64 or 128 threads for the lean kernels (0.95-1.13x, none faster everyw
 step with 6 fewer instructions on its common path (|h|^2 as a quadratic form in the slice plane,
 the bias's cosine and sine from the host), 0.94-0.98x layered and 0.99-1.00x interleaved, and with
 planar slices in a loop of their own besides (11 fewer), 0.91-1.00x layered and 0.91-1.03x
-interleaved, each at its best cap: the step loops are not bound by their instruction count.
+interleaved, each at its best cap: the step loops are not bound by their instruction count;
+two steps a loop iteration, both loads first (1.01-1.11x for fast interleaved uncapped,
+0.91-1.01x for the other three at their best caps). Kept: warps on 8 x 4 tiles of pixels or layer
+texels in place of 32 of a row (bit-identical images; at the default caps 1.08-1.19x layered and
+1.03-1.20x interleaved; fewer warps are part covered at the Dragon's silhouette: at 4K 32,584
+against 36,201 layered, 29,958 against 31,695 interleaved).
 """
 
 from __future__ import annotations

@@ -304,21 +304,25 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
 _KERNELS: dict[tuple, tuple] = {}
 
 # The registers per thread each lean kernel is capped at on CUDA by default, by (fast math,
-# layout). Measured on an H100 (benchmarks/before_after.py: the full Dragon, 8x8 and 16x16 at
-# 800x600 and 4K; it reports the best setting of each). Left to itself the compiler takes 72
-# (fast) and 79-84 (IEEE) registers; fewer leave room for more resident warps, which hide the
-# loads' latency better, until the spills cost more than that buys. Against the compiler's own
-# choice: fast interleaved at 56, 1.28-1.30x at 800x600 and 0.97x at 4K; fast layered at
-# 48, 1.14-1.19x everywhere; IEEE interleaved at 64, 1.05-1.22x; IEEE layered at 48, 1.36-1.45x.
+# layout); None leaves the choice to the compiler. Measured on an H100 with the 8 x 4 warp tiles
+# (benchmarks/before_after.py: the full Dragon, 8x8 and 16x16 at 800x600 and 4K; it reports the
+# best setting of each by geometric mean). Left to itself the compiler takes 71-72 (fast) and
+# 78-80 (IEEE) registers; fewer leave room for more resident warps, which hide the loads' latency
+# better, until the spills cost more than that buys. Against the compiler's own choice: fast
+# interleaved is fastest uncapped (56 registers: 0.84-0.97x); fast layered at 48, 1.14-1.15x at
+# 4K, 0.85-0.95x at 800x600 (64 ties it on the geometric mean, 0.94x at 4K); IEEE interleaved
+# at 64, 1.32-1.41x; IEEE layered at 64, 1.25-1.31x.
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
-# threads in place of 256 (interleaved) and 128 (layered): 0.95-1.13x, none faster everywhere.
+# threads in place of 256 (interleaved) and 128 (layered): 0.95-1.13x, none faster everywhere;
+# two steps a loop iteration, both loads first (with the tiles: 1.01-1.11x for fast interleaved
+# uncapped, 0.91-1.01x for the others at their best caps).
 DEFAULTS = {
-    (True, "interleaved"): 56,
+    (True, "interleaved"): None,
     (True, "layered"): 48,
     (False, "interleaved"): 64,
-    (False, "layered"): 48,
+    (False, "layered"): 64,
 }
 LAYOUTS = ("interleaved", "layered")
 
