@@ -26,8 +26,8 @@ planar slices in a loop of their own besides (11 fewer), 0.91-1.00x layered and 
 interleaved, each at its best cap: the step loops are not bound by their instruction count;
 two steps a loop iteration, both loads first (1.01-1.11x for fast interleaved uncapped,
 0.91-1.01x for the other three at their best caps). Kept: warps on 8 x 4 tiles of pixels or layer
-texels in place of 32 of a row (bit-identical images; at the default caps 1.08-1.19x layered and
-1.03-1.20x interleaved; fewer warps are part covered at the Dragon's silhouette: at 4K 32,584
+texels in place of 32 of a row (bit-identical images; at the previous caps 1.08-1.20x layered and
+1.03-1.22x interleaved; fewer warps are part covered at the Dragon's silhouette: at 4K 32,584
 against 36,201 layered, 29,958 against 31,695 interleaved).
 """
 
