@@ -57,6 +57,25 @@ def test_fast_math_matches_the_exact_kernel_to_rounding(courtyard):
             assert diff.max() < 1e-4 and diff.mean() < 1e-6
 
 
+def test_tiled_launches_write_every_pixel_once_on_odd_sizes():
+    """The lean kernels' warps take 8x4 tiles (of pixels, or of one layer's texels), padded past
+    the image: on sizes that are no multiple of the tiles every pixel is still written, by the
+    thread the untiled order would have used (the image matches the exact kernel's)."""
+    gb = height_field_scene(37, 23, amp=0.3, k=6.0)
+    mask = covered(gb)
+    assert mask.all()
+    p = HBAOParams(**SMALL)
+    exact = hbao_raw(gb, p, radius=1.0, device=DEVICE).numpy()
+    for changes in ({"fast_math": True}, {"fast_math": True, "deinterleaved": True}, {"deinterleaved": True}):
+        out = wp.full((23, 37), float("nan"), dtype=float, device=DEVICE)
+        image = AOPlan(gb, p.replace(**changes), radius=1.0, device=DEVICE, out=out).run().numpy()
+        assert np.isfinite(image).all() and image.min() >= 0.0 and image.max() <= 1.0
+        if not changes.get("deinterleaved"):
+            assert np.abs(image - exact).max() < 1e-4
+        else:  # one direction set per layer: the same estimator, other noise
+            assert abs(float(image.mean()) - float(exact.mean())) < 0.02 and image.min() < 0.95
+
+
 def test_packed_gbuffers_skip_the_pack_pass_for_the_same_image(courtyard):
     """The rasteriser and from_arrays promise depth 0 exactly off the mask, so the fast passes read
     depth alone; a G-buffer without the promise is packed first. Both give one image."""
