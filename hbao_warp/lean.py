@@ -335,13 +335,13 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     depth is read through an array built in the kernel from its address (``ptr``), whose element
     stride the compiler then knows. Each warp takes an 8 x 4 tile of pixels (or of one layer's
     texels): at a silhouette fewer warps are part covered than with 32 pixels of a row, and a
-    warp's loads still touch four 32-byte sectors. interleaved, over :func:`packed_launch_dim`
-    threads: ``(packed, packed.ptr,
-    normal, intr, inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias,
-    attenuation, contrast, seed, jitter, out)``. layered, over :func:`layered_launch_dim`
-    threads: ``(layers, layers.ptr, layer_w, layer_h, normal, intr, inv_f,
-    width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
-    contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
+    warp's loads still touch four 32-byte sectors.
+
+    interleaved, over :func:`packed_launch_dim` threads: ``(packed, packed.ptr, normal, intr,
+    inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
+    contrast, seed, jitter, out)``. layered, over :func:`layered_launch_dim` threads: ``(layers,
+    layers.ptr, layer_w, layer_h, normal, intr, inv_f, width, height, radius, inv_radius,
+    max_radius_px, directions, steps, bias, attenuation, contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
     flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 /
     radius``, from the host (uniform: no reciprocal left in the loop). :func:`lean_args` and
     :func:`depth_inputs` build the arguments.

@@ -59,8 +59,8 @@ def test_fast_math_matches_the_exact_kernel_to_rounding(courtyard):
 
 def test_tiled_launches_write_every_pixel_once_on_odd_sizes():
     """The lean kernels' warps take 8x4 tiles (of pixels, or of one layer's texels), padded past
-    the image: on sizes that are no multiple of the tiles every pixel is still written, by the
-    thread the untiled order would have used (the image matches the exact kernel's)."""
+    the image: on sizes that are no multiple of the tiles every pixel is still written, and the
+    image is the one the exact kernel gives (to rounding)."""
     gb = height_field_scene(37, 23, amp=0.3, k=6.0)
     mask = covered(gb)
     assert mask.all()
