@@ -6,8 +6,8 @@
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the last 2-D
 upsample; any ``hbao_warp/_lean_alt*.py``, a variant under trial with the current
-arguments, is timed too, with the same register caps). On the full Dragon: the lean "horizon" kernels
-(interleaved and layered, fast math and IEEE) as they were, and as they are with the register
+arguments, is timed too, with the same register caps). On the full Dragon: the lean "horizon"
+kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
 with register caps (EXACT_CAPS), the blur reading the packed depth against reading the mask, and
@@ -155,7 +155,8 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
         case = f"{width}x{height} {d}x{s}"
         images, times = {}, {}
         for tag, (inter, layered), fast, setting in variants:
-            module = alts.get(tag.split(",")[0], lean)  # its launch dimensions (tiled alternatives differ)
+            # Each version launches with its own dimensions (the tiled kernels pad to 8 x 4 tiles).
+            module = before if tag == "before" else alts.get(tag.split(",")[0], lean)
             inter_dim = getattr(module, "packed_launch_dim", lambda w, h: w * h)(width, height)
             layered_dim = module.layered_launch_dim(layers)
             depth_in = lean.depth_inputs(g.depth)
