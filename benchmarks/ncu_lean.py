@@ -39,7 +39,7 @@ COLUMNS = {  # table column: ncu metric
     "regs": "launch__registers_per_thread",
     "L1hit%": "l1tex__t_sector_hit_rate.pct",
     "L2hit%": "lts__t_sector_hit_rate.pct",
-    "dram%": "dram__throughput.avg.pct_of_peak_sustained_elapsed",
+    "dram%": "gpu__dram_throughput.avg.pct_of_peak_sustained_elapsed",
     "cpi": "smsp__average_warp_latency_per_inst_issued.ratio",
     "thr/warp": "smsp__thread_inst_executed_per_inst_executed.ratio",  # active threads an instruction, of 32
 }
@@ -96,7 +96,8 @@ def number(value: str) -> float:
 
 
 def summarise(raw_rows: list[dict], units: dict, labels: list[str]) -> list[dict]:
-    to_ms = {"nsecond": 1e-6, "usecond": 1e-3, "msecond": 1.0, "second": 1e3}.get(units.get(COLUMNS["ms"]), math.nan)
+    to_ms = {"nsecond": 1e-6, "ns": 1e-6, "usecond": 1e-3, "us": 1e-3, "msecond": 1.0, "ms": 1.0, "second": 1e3,
+             "s": 1e3}.get(units.get(COLUMNS["ms"]), math.nan)
     table = []
     for k, r in enumerate(raw_rows):
         row = {"launch": labels[k] if k < len(labels) else r.get("Kernel Name", "?")[:40]}
