@@ -145,6 +145,7 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
     max_r = math.hypot(height, width)
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
+    depth_in, layers_in = lean.depth_inputs(g.depth), lean.depth_inputs(layers)
     variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
     variants += [(lean_tag(*v), lean.lean_kernels(*v[:2]), v[0], v) for v in LEAN_VARIANTS]
     for name, module in alts.items():
@@ -159,8 +160,6 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
             module = before if tag == "before" else alts.get(tag.split(",")[0], lean)
             inter_dim = getattr(module, "packed_launch_dim", lambda w, h: w * h)(width, height)
             layered_dim = module.layered_launch_dim(layers)
-            depth_in = lean.depth_inputs(g.depth)
-            layers_in = lean.depth_inputs(layers)
             block = setting[2] if setting else None
             launches = {
                 "interleaved": lambda: wp.launch(inter, dim=inter_dim, inputs=[

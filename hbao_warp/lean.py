@@ -341,10 +341,10 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
     contrast, seed, jitter, out)``. layered, over :func:`layered_launch_dim` threads: ``(layers,
     layers.ptr, layer_w, layer_h, normal, intr, inv_f, width, height, radius, inv_radius,
-    max_radius_px, directions, steps, bias, attenuation, contrast, seed, jitter, out)``. ``packed``, ``normal`` and ``out`` are the (H, W) buffers
-    flattened, ``layers`` the (16, Hq, Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 /
-    radius``, from the host (uniform: no reciprocal left in the loop). :func:`lean_args` and
-    :func:`depth_inputs` build the arguments.
+    max_radius_px, directions, steps, bias, attenuation, contrast, seed, jitter, out)``.
+    ``packed``, ``normal`` and ``out`` are the (H, W) buffers flattened, ``layers`` the (16, Hq,
+    Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 / radius``, from the host (uniform: no
+    reciprocal left in the loop). :func:`lean_args` and :func:`depth_inputs` build the arguments.
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
     spills); None leaves the choice to the compiler, "auto" takes each kernel's cap from
@@ -360,14 +360,15 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     return kernels[0], kernels[1]
 
 
-def layered_launch_dim(layers) -> int:
-    """The 1-D launch of the layered kernel: 8 x 4 tiles of each layer, 32 threads a tile."""
-    return int(layers.shape[0] * ((layers.shape[1] + 3) // 4) * ((layers.shape[2] + 7) // 8) * 32)
-
-
 def packed_launch_dim(width: int, height: int) -> int:
-    """The 1-D launch of the interleaved kernel: 8 x 4 tiles of pixels, 32 threads a tile."""
+    """The 1-D launch of the interleaved kernel: 8 x 4 tiles of pixels, 32 threads a tile
+    (:func:`tiled_index`)."""
     return int(((height + 3) // 4) * ((width + 7) // 8) * 32)
+
+
+def layered_launch_dim(layers) -> int:
+    """The 1-D launch of the layered kernel: each layer's 8 x 4 tiles in turn (:func:`tiled_layer_index`)."""
+    return int(layers.shape[0]) * packed_launch_dim(layers.shape[2], layers.shape[1])
 
 
 def lean_args(intr, radius: float) -> tuple:
