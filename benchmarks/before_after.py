@@ -1,7 +1,7 @@
 """Changed kernels against their earlier versions, on the same inputs, in one run.
 
     git show 5f520c9:hbao_warp/lean.py > hbao_warp/_lean_before.py
-    git show 853b024:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
+    git show 2453d08:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the last 2-D
@@ -244,24 +244,21 @@ def main():
         half = AOPlan(g, HBAOParams(radius=radius, ao_resolution="half", fast_math=True), device=dev).inner
         half.run()
         images = {}
-        flat_inputs = upsample_after.upsample_inputs(half.half_ao, half.half_depth, half.half_normal, half.half_intr,
-                                                     half.depth, half.mask, half.intr, half.sharpness)
-        launches = {
-            # the previous kernel: 2-D arrays, a 2-D launch
-            "before": (upsample_before.fast_math_kernels()[1], half.shape,
-                       [half.half_ao, half.half_depth, half.half_normal, half.half_intr, half.depth, half.mask, half.intr,
-                        half.sharpness], half.out),
-            # the current one: flat views, a 1-D launch
-            "after": (upsample_after.fast_math_kernels()[1], half.shape[0] * half.shape[1], flat_inputs,
-                      half.out.flatten()),
-        }
         halves = [half.half_depth, half.half_normal, half.half_mask]
-        launches |= {
-            "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.shape,
-                            [half.depth, half.normal, half.mask, half.intr], halves),
+        up_args = (half.half_ao, half.half_depth, half.half_normal, half.half_intr, half.depth, half.mask, half.intr,
+                   half.sharpness)
+        down_args = (half.depth, half.normal, half.mask, half.intr)
+        launches = {
+            # the previous kernels: one pixel a thread; the downsample looping over its block
+            "before": (upsample_before.fast_math_kernels()[1], half.shape[0] * half.shape[1],
+                       upsample_before.upsample_inputs(*up_args), half.out.flatten()),
+            # the current ones: four pixels a thread; the block written out
+            "after": (upsample_after.fast_math_kernels()[1], upsample_after.upsample_launch_dim(half.shape),
+                      upsample_after.upsample_inputs(*up_args), half.out.flatten()),
+            "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.size,
+                            upsample_before.downsample_inputs(*down_args), [a.flatten() for a in halves]),
             "down after": (upsample_after.fast_math_kernels()[0], half.half_depth.size,
-                           upsample_after.downsample_inputs(half.depth, half.normal, half.mask, half.intr),
-                           [a.flatten() for a in halves]),
+                           upsample_after.downsample_inputs(*down_args), [a.flatten() for a in halves]),
         }
         for tag, (kernel, dim, inputs, out) in launches.items():
             def launch(kernel=kernel, dim=dim, inputs=inputs, out=out):

@@ -1,6 +1,6 @@
 """Why the lean "horizon" kernels take the time they do: Nsight Compute counters, one run.
 
-    python benchmarks/ncu_lean.py DATA_DIR [--out DIR] [--sizes 3840x2160x1,3840x2160x2] [--ncu ncu]
+    python benchmarks/ncu_lean.py DATA_DIR [--out DIR] [--sizes 3840x2160x1,3840x2160x2] [--ncu ncu] [--passes]
 
 Runs itself under ``ncu`` (which must be on PATH or given by ``--ncu``; it needs access to the
 GPU's performance counters). The inner run rasterises the full Dragon at each size (width x height
@@ -12,6 +12,10 @@ and stall reasons are what this is for). Then the report is read back and a tabl
 one row a launch: duration, issue-slot use, achieved occupancy, registers, L1 and L2 hit rates,
 DRAM throughput, cycles per issued instruction, active threads per executed instruction (of 32),
 and the three largest stall reasons in cycles per issued instruction. The raw CSV is kept in ``--out``.
+
+``--passes`` profiles the full-resolution passes instead: the depth pack, the deinterleave, and the
+half-resolution downsample and upsample (8x8 fast), whose time is their memory's latency rather
+than its bandwidth or their arithmetic.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 KERNELS = r"regex:horizon_lean|gather_floor"
+PASS_KERNELS = r"regex:pack_depth|deinterleave_layers|downsample|upsample"
 SECTIONS = ("SpeedOfLight", "Occupancy", "LaunchStats", "SchedulerStats", "WarpStateStats", "MemoryWorkloadAnalysis",
             "ComputeWorkloadAnalysis")
 COLUMNS = {  # table column: ncu metric
@@ -42,7 +47,10 @@ COLUMNS = {  # table column: ncu metric
     "dram%": "gpu__dram_throughput.avg.pct_of_peak_sustained_elapsed",
     "cpi": "smsp__average_warp_latency_per_inst_issued.ratio",
     "thr/warp": "smsp__thread_inst_executed_per_inst_executed.ratio",  # active threads an instruction, of 32
+    "dram rd MB": "dram__bytes_read.sum",
+    "dram wr MB": "dram__bytes_write.sum",
 }
+BYTE_UNITS = {"byte": 1e-6, "Kbyte": 1e-3, "Mbyte": 1.0, "Gbyte": 1e3, "KB": 1e-3, "MB": 1.0, "GB": 1e3}
 STALL_PREFIX = "smsp__average_warps_issue_stalled_"
 STALL_SUFFIX = "_per_issue_active.ratio"
 
@@ -79,6 +87,34 @@ def launch_all(data_dir: Path, sizes) -> None:
                 wp.synchronize_device(dev)
 
 
+def launch_passes(data_dir: Path, sizes) -> None:
+    """The inner run of ``--passes``: each full-resolution pass once, its label printed before it."""
+    import warp as wp
+
+    wp.config.enable_backward = False
+    from common import pick_device
+    from hbao_warp import Camera, HBAOParams
+    from hbao_warp.fast import AOPlan
+    from hbao_warp.raster import Rasterizer
+    from hbao_warp.scene import load_scene
+
+    dev = pick_device(None)
+    scene = load_scene(data_dir / "stanford/dragon_vrip.ply.gz")
+    for width, height, scale in sizes:
+        g = Rasterizer(scene, Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0)), device=dev).run()
+        base = HBAOParams(radius=0.25 * scene.width * scale, directions=8, steps=8, fast_math=True)
+        full = AOPlan(g, base, device=dev).inner
+        layered = AOPlan(g, base.replace(deinterleaved=True), device=dev).inner
+        half = AOPlan(g, base.replace(ao_resolution="half"), device=dev).inner
+        half.run()  # the half-resolution AO the upsample reads
+        wp.synchronize_device(dev)
+        for name, fn in (("pack", full.pack), ("deinterleave", layered.deinterleave), ("downsample", half.downsample),
+                         ("upsample", half.upsample)):
+            print(f"LAUNCH {width}x{height} | {name}", flush=True)
+            fn()
+            wp.synchronize_device(dev)
+
+
 def parse_raw(text: str) -> tuple[list[dict], dict]:
     """``ncu --page raw --csv``: a header row, a units row, then one row per launch."""
     rows = list(csv.reader(io.StringIO(text)))
@@ -104,6 +140,8 @@ def summarise(raw_rows: list[dict], units: dict, labels: list[str]) -> list[dict
         for column, metric in COLUMNS.items():
             row[column] = number(r.get(metric, ""))
         row["ms"] *= to_ms
+        for column in ("dram rd MB", "dram wr MB"):
+            row[column] *= BYTE_UNITS.get(units.get(COLUMNS[column]), math.nan)
         stalls = {m[len(STALL_PREFIX):-len(STALL_SUFFIX)]: number(v) for m, v in r.items()
                   if m.startswith(STALL_PREFIX) and m.endswith(STALL_SUFFIX) and "not_issued" not in m}
         top = sorted(((v, name) for name, v in stalls.items() if not math.isnan(v)), reverse=True)[:3]
@@ -118,19 +156,22 @@ def main():
     p.add_argument("--out", type=Path, default=Path("ncu_lean"))
     p.add_argument("--sizes", default="3840x2160x1,3840x2160x2", help="width x height x radius scale, comma-separated")
     p.add_argument("--ncu", default="ncu")
+    p.add_argument("--passes", action="store_true", help="the full-resolution passes, not the lean kernels")
     p.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     sizes = [(int(w), int(h), float(r)) for w, h, r in (item.split("x") for item in args.sizes.split(","))]
     if args.inner:
-        launch_all(args.data_dir, sizes)
+        (launch_passes if args.passes else launch_all)(args.data_dir, sizes)
         return
     ncu = shutil.which(args.ncu) or args.ncu
     args.out.mkdir(parents=True, exist_ok=True)
     report = args.out / "lean"
-    cmd = [ncu, "--target-processes", "all", "-k", KERNELS, "-f", "-o", str(report)]
+    cmd = [ncu, "--target-processes", "all", "-k", PASS_KERNELS if args.passes else KERNELS, "-f", "-o", str(report)]
     for section in SECTIONS:
         cmd += ["--section", section]
+    cmd += ["--metrics", f"{COLUMNS['dram rd MB']},{COLUMNS['dram wr MB']}"]
     cmd += [sys.executable, str(Path(__file__).resolve()), str(args.data_dir), "--sizes", args.sizes, "--inner"]
+    cmd += ["--passes"] if args.passes else []
     run = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     (args.out / "ncu_stdout.txt").write_text(run.stdout + "\n--- stderr ---\n" + run.stderr)
     if run.returncode != 0:
@@ -143,7 +184,7 @@ def main():
     table = summarise(*parse_raw(raw), labels)
     from common import print_table
 
-    print_table("lean kernels under Nsight Compute (clocks locked to base, caches flushed: compare rows, not with "
+    print_table(("full-resolution passes" if args.passes else "lean kernels") + " under Nsight Compute (clocks locked to base, caches flushed: compare rows, not with "
                 "the benchmarks' times)", table, ["launch", *COLUMNS, "top stalls (cycles per issue)"])
 
 

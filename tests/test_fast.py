@@ -184,6 +184,56 @@ def test_upsample_does_not_cross_depth_edges():
     assert (half_depth > 4.0).sum() > 0 and ((half_depth > 0) & (half_depth < 4.0)).sum() > 0
 
 
+def upsample_in_numpy(ao_half, half, gb, sharpness):
+    """The upsample of the upsample module's docstring, written again in float64 numpy."""
+    depth, mask = gb.depth.numpy().astype(np.float64), covered(gb)
+    zh, nh, vh = half.depth.numpy().astype(np.float64), half.normal.numpy().astype(np.float64), ao_half.astype(np.float64)
+    fx, fy, cx, cy = gb.intrinsics
+    hfx, hfy, hcx, hcy = half.intrinsics
+    hh, hw = zh.shape
+    out = np.ones(depth.shape)
+    for j, i in zip(*np.nonzero(mask & np.isfinite(depth) & (depth > 0))):
+        z, px, py = depth[j, i], i + 0.5, j + 0.5
+        ray = np.array([(px - cx) / fx, (cy - py) / fy, -1.0])
+        hx, hy = 0.5 * px - 0.5, 0.5 * py - 0.5
+        x0, y0 = int(np.floor(hx)), int(np.floor(hy))
+        ax, ay = hx - x0, hy - y0
+        total = weight = 0.0
+        best_error, best_ao = np.inf, 1.0
+        for x, y, bilinear in ((x0, y0, (1 - ax) * (1 - ay)), (x0 + 1, y0, ax * (1 - ay)), (x0, y0 + 1, (1 - ax) * ay),
+                               (x0 + 1, y0 + 1, ax * ay)):
+            if not (0 <= x < hw and 0 <= y < hh) or zh[y, x] == 0 or not np.isfinite(vh[y, x]):
+                continue
+            zs, n = zh[y, x], nh[y, x]
+            n_p = zs * n @ np.array([(x + 0.5 - hcx) / hfx, (hcy - y - 0.5) / hfy, -1.0])
+            n_ray = n @ ray
+            predicted = zs
+            if n_p < 0 and n_ray < -1e-3 * np.linalg.norm(ray) and n_p / n_ray > 0:
+                predicted = n_p / n_ray
+            error = (z - predicted) * sharpness / z
+            total += bilinear * np.exp(-error * error) * vh[y, x]
+            weight += bilinear * np.exp(-error * error)
+            if abs(error) < best_error:
+                best_error, best_ao = abs(error), vh[y, x]
+        out[j, i] = np.clip(total / weight if weight > 1e-20 else best_ao, 0.0, 1.0)
+    return out
+
+
+def test_upsample_matches_its_formula_in_numpy():
+    """Every pixel of an odd-sized image (the last column and row of 2x2 blocks cut in half) against
+    the formula in float64, for random half-resolution AO with a NaN texel."""
+    gb = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 67, 45), device=DEVICE)
+    half = downsample_gbuffer(gb)
+    rng = np.random.default_rng(3)
+    ao_half = rng.uniform(0.0, 1.0, half.depth.shape).astype(np.float32)
+    ao_half[10, 12] = np.nan
+    expected = upsample_in_numpy(ao_half, half, gb, 40.0)
+    got = depth_aware_upsample(ao_half, half, gb, sharpness=40.0).numpy()
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, expected, atol=2e-5)
+    assert np.all(got[~covered(gb)] == 1.0) and (expected[covered(gb)] < 0.99).mean() > 0.5
+
+
 # ---------------------------------------------------------------------------------------------
 # Deinterleaved layers
 # ---------------------------------------------------------------------------------------------
