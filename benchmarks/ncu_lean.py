@@ -13,9 +13,8 @@ one row a launch: duration, issue-slot use, achieved occupancy, registers, L1 an
 DRAM throughput, cycles per issued instruction, active threads per executed instruction (of 32),
 and the three largest stall reasons in cycles per issued instruction. The raw CSV is kept in ``--out``.
 
-``--passes`` profiles the full-resolution passes instead: the depth pack, the deinterleave, and the
-half-resolution downsample and upsample (8x8 fast), whose time is their memory's latency rather
-than its bandwidth or their arithmetic.
+``--passes`` profiles the full-resolution passes instead: the deinterleave and the half-resolution
+downsample and upsample (fast math), which do little arithmetic per byte.
 """
 
 from __future__ import annotations
@@ -34,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 KERNELS = r"regex:horizon_lean|gather_floor"
-PASS_KERNELS = r"regex:pack_depth|deinterleave_layers|downsample|upsample"
+PASS_KERNELS = r"regex:deinterleave_layers|downsample|upsample"
 SECTIONS = ("SpeedOfLight", "Occupancy", "LaunchStats", "SchedulerStats", "WarpStateStats", "MemoryWorkloadAnalysis",
             "ComputeWorkloadAnalysis")
 COLUMNS = {  # table column: ncu metric
@@ -103,12 +102,11 @@ def launch_passes(data_dir: Path, sizes) -> None:
     for width, height, scale in sizes:
         g = Rasterizer(scene, Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0)), device=dev).run()
         base = HBAOParams(radius=0.25 * scene.width * scale, directions=8, steps=8, fast_math=True)
-        full = AOPlan(g, base, device=dev).inner
         layered = AOPlan(g, base.replace(deinterleaved=True), device=dev).inner
         half = AOPlan(g, base.replace(ao_resolution="half"), device=dev).inner
         half.run()  # the half-resolution AO the upsample reads
         wp.synchronize_device(dev)
-        for name, fn in (("pack", full.pack), ("deinterleave", layered.deinterleave), ("downsample", half.downsample),
+        for name, fn in (("deinterleave", layered.deinterleave), ("downsample", half.downsample),
                          ("upsample", half.upsample)):
             print(f"LAUNCH {width}x{height} | {name}", flush=True)
             fn()
