@@ -1,7 +1,7 @@
 """Changed kernels against their earlier versions, on the same inputs, in one run.
 
     git show 5f520c9:hbao_warp/lean.py > hbao_warp/_lean_before.py
-    git show 2453d08:hbao_warp/upsample.py | sed 's/covered_depth_at(depth, mask, /&1, /' > hbao_warp/_upsample_before.py
+    git show 2453d08:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the last 2-D

@@ -73,12 +73,11 @@ def covered_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool
 
 
 @wp.func
-def covered_depth_at(depth: wp.array(dtype=float), mask: wp.array(dtype=wp.bool), use_mask: int, k: int) -> float:
+def covered_depth_at(depth: wp.array(dtype=float), mask: wp.array(dtype=wp.bool), k: int) -> float:
     """:func:`covered_depth` of texel ``k`` (in range) of flat buffers: the mask read first, so the
-    depth of a background texel (which may be anything, NaN included) is never looked at; with
-    ``use_mask`` 0 (a packed depth, ``GBuffer.depth_is_packed``) the depth alone, one load."""
+    depth of a background texel (which may be anything, NaN included) is never looked at."""
     z = float(0.0)
-    if use_mask == 0 or mask[k]:
+    if mask[k]:
         z = depth[k]
         if not (wp.isfinite(z) and z > 0.0):
             z = 0.0

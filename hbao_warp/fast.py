@@ -311,7 +311,7 @@ class AOPlan:
             from .upsample import HalfResAO
 
             self.inner = HalfResAO(depth, normal, mask, self.intrinsics, params, self.radius, self.device,
-                                   max_radius_px=cap, out=self.out, depth_is_packed=gbuffer.depth_is_packed)
+                                   max_radius_px=cap, out=self.out)
         elif params.deinterleaved:
             from .deinterleave import DeinterleavedAO
 

@@ -62,7 +62,6 @@ def downsample_kernel(
     depth_ptr: wp.uint64,
     normal_ptr: wp.uint64,
     mask_ptr: wp.uint64,
-    use_mask: int,
     width: int,
     height: int,
     intr: wp.vec4,
@@ -92,16 +91,16 @@ def downsample_kernel(
     right = i0 + 1 < width
     down = j0 + 1 < height
     # The block's covered depths (0 outside the image too), in the order (0, 0), (1, 0), (0, 1), (1, 1).
-    z00 = covered_depth_at(depth, mask, use_mask, k0)
+    z00 = covered_depth_at(depth, mask, k0)
     z10 = float(0.0)
     z01 = float(0.0)
     z11 = float(0.0)
     if right:
-        z10 = covered_depth_at(depth, mask, use_mask, k0 + 1)
+        z10 = covered_depth_at(depth, mask, k0 + 1)
     if down:
-        z01 = covered_depth_at(depth, mask, use_mask, k0 + width)
+        z01 = covered_depth_at(depth, mask, k0 + width)
         if right:
-            z11 = covered_depth_at(depth, mask, use_mask, k0 + width + 1)
+            z11 = covered_depth_at(depth, mask, k0 + width + 1)
     farthest = (x + y) % 2 == 1
     best_z = float(0.0)
     best = int(0)  # a + 2 b of the sample (a, b)
@@ -140,16 +139,16 @@ def downsample_kernel(
     out_mask[t] = True
 
 
-def downsample_inputs(depth, normal, mask, intr, depth_is_packed: bool = False) -> list:
+def downsample_inputs(depth, normal, mask, intr) -> list:
     """The arguments of :data:`downsample_kernel` before its outputs (the half-resolution depth,
     normal and mask, flattened), from the (H, W) buffers (contiguous, kept alive by the caller);
-    launch it over the (H/2) (W/2) texels. ``depth_is_packed``: read the depth alone (no mask)."""
+    launch it over the (H/2) (W/2) texels."""
     for name, a in (("depth", depth), ("normal", normal), ("mask", mask)):
         if not a.is_contiguous:
             raise ValueError(f"{name} must be a contiguous array")
     height, width = depth.shape
-    return [wp.uint64(depth.ptr), wp.uint64(normal.ptr), wp.uint64(mask.ptr), 0 if depth_is_packed else 1, int(width),
-            int(height), intr, half_shape(depth.shape)[1]]
+    return [wp.uint64(depth.ptr), wp.uint64(normal.ptr), wp.uint64(mask.ptr), int(width), int(height), intr,
+            half_shape(depth.shape)[1]]
 
 
 @wp.func
@@ -231,7 +230,6 @@ def upsample_kernel(
     intr_half: wp.vec4,
     depth: wp.array(dtype=float),
     mask: wp.array(dtype=wp.bool),
-    use_mask: int,
     width: int,
     intr: wp.vec4,
     sharpness: float,
@@ -258,13 +256,13 @@ def upsample_kernel(
     z2 = float(0.0)
     z3 = float(0.0)
     if i0 < width:
-        z0 = covered_depth_at(depth, mask, use_mask, row + i0)
+        z0 = covered_depth_at(depth, mask, row + i0)
     if i0 + 1 < width:
-        z1 = covered_depth_at(depth, mask, use_mask, row + i0 + 1)
+        z1 = covered_depth_at(depth, mask, row + i0 + 1)
     if i0 + 2 < width:
-        z2 = covered_depth_at(depth, mask, use_mask, row + i0 + 2)
+        z2 = covered_depth_at(depth, mask, row + i0 + 2)
     if i0 + 3 < width:
-        z3 = covered_depth_at(depth, mask, use_mask, row + i0 + 3)
+        z3 = covered_depth_at(depth, mask, row + i0 + 3)
     if z0 == 0.0 and z1 == 0.0 and z2 == 0.0 and z3 == 0.0:
         for a in range(4):
             if i0 + a < width:
@@ -330,20 +328,17 @@ def upsample_launch_dim(shape) -> int:
     return int(shape[0]) * ((int(shape[1]) + 3) // 4)
 
 
-def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float,
-                    depth_is_packed: bool = False) -> list:
+def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float) -> list:
     """The arguments of :data:`upsample_kernel` before ``out`` (``out.flatten()``), from the (H/2,
     W/2) and (H, W) buffers: the addresses of the first three (contiguous, kept alive by the
-    caller), flat views of the others, and the sizes; launch it over :func:`upsample_launch_dim`.
-    ``depth_is_packed``: read the full-resolution depth alone (no mask)."""
+    caller), flat views of the others, and the sizes; launch it over :func:`upsample_launch_dim`."""
     half_height, half_width = depth_half.shape
     for name, a in (("ao_half", ao_half), ("depth_half", depth_half), ("normal_half", normal_half)):
         if not a.is_contiguous:
             raise ValueError(f"{name} must be a contiguous array")
     width = int(depth.shape[1])
     return [wp.uint64(ao_half.ptr), wp.uint64(depth_half.ptr), wp.uint64(normal_half.ptr), int(half_width),
-            int(half_height), intr_half, depth.flatten(), mask.flatten(), 0 if depth_is_packed else 1, width, intr,
-            float(sharpness), (width + 3) // 4]
+            int(half_height), intr_half, depth.flatten(), mask.flatten(), width, intr, float(sharpness), (width + 3) // 4]
 
 
 _FAST: dict[str, wp.Kernel] = {}
@@ -368,12 +363,10 @@ def _check_sharpness(sharpness) -> float:
 class HalfResAO:
     """Downsample, AO at half resolution (interleaved or deinterleaved, exact or fast math,
     as ``params`` says), upsample into ``out``; every buffer allocated once. ``max_radius_px`` is
-    the cap in full-resolution pixels (``inf`` for none). ``depth_is_packed`` says ``depth`` holds
-    the covered depth (0 = no surface): the downsample and upsample then read it without the mask."""
+    the cap in full-resolution pixels (``inf`` for none)."""
 
     def __init__(self, depth, normal, mask, intrinsics, params: HBAOParams, radius: float, device,
-                 max_radius_px: float = math.inf, out=None, sharpness: float = UPSAMPLE_SHARPNESS,
-                 depth_is_packed: bool = False):
+                 max_radius_px: float = math.inf, out=None, sharpness: float = UPSAMPLE_SHARPNESS):
         from .fast import FullResAO
 
         self.device = dev = resolve_device(device)
@@ -391,9 +384,9 @@ class HalfResAO:
         self.sharpness = _check_sharpness(sharpness)
         # Flat views made once, so that a replay only launches.
         self._upsample_inputs = upsample_inputs(self.half_ao, self.half_depth, self.half_normal, self.half_intr,
-                                                depth, mask, self.intr, self.sharpness, depth_is_packed)
+                                                depth, mask, self.intr, self.sharpness)
         self._out_flat = self.out.flatten()
-        self._downsample_inputs = downsample_inputs(depth, normal, mask, self.intr, depth_is_packed)
+        self._downsample_inputs = downsample_inputs(depth, normal, mask, self.intr)
         self._half_flat = [self.half_depth.flatten(), self.half_normal.flatten(), self.half_mask.flatten()]
         self.kernels = fast_math_kernels() if params.fast_math else (downsample_kernel, upsample_kernel)
         inner_params = params.replace(ao_resolution="full")
@@ -438,7 +431,7 @@ def downsample_gbuffer(gbuffer: GBuffer, device=None) -> GBuffer:
     )
     # Held here: the kernel gets them by address, so copies made for another device must outlive the launch.
     full = [_on_device(gbuffer.depth, dev), _on_device(gbuffer.normal, dev), _on_device(gbuffer.mask, dev)]
-    wp.launch(downsample_kernel, dim=hshape[0] * hshape[1], inputs=downsample_inputs(*full, gbuffer.intrinsics_wp, gbuffer.depth_is_packed),
+    wp.launch(downsample_kernel, dim=hshape[0] * hshape[1], inputs=downsample_inputs(*full, gbuffer.intrinsics_wp),
               outputs=[half.depth.flatten(), half.normal.flatten(), half.mask.flatten()], device=dev)
     return half
 
@@ -462,7 +455,7 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
     # must outlive the launch.
     sources = [_on_device(a, dev) for a in (ao_half, half.depth, half.normal, gbuffer.depth, gbuffer.mask)]
     inputs = upsample_inputs(*sources[:3], half.intrinsics_wp, *sources[3:], gbuffer.intrinsics_wp,
-                             _check_sharpness(sharpness), gbuffer.depth_is_packed)
+                             _check_sharpness(sharpness))
     wp.launch(upsample_kernel, dim=upsample_launch_dim(shape), inputs=inputs, outputs=[out.flatten()], device=dev)
     return out
 
