@@ -76,8 +76,8 @@ def downsample_kernel(
     the compiler then knows, as in :data:`upsample_kernel`.
 
     The four pixels are written out, not looped over: the block's sample is then one of four
-    indices, where a loop carried its column and row, and the kernel needs 48 registers, not 80
-    (more resident warps: its time is the latency of its loads)."""
+    indices, where a loop carried its column and row, and the kernel needs 32 registers, not 80
+    (more resident warps to wait on its loads: on an H100 at 4K, 0.029 ms against 0.050)."""
     t = wp.tid()
     y = t / half_width
     x = t - y * half_width
@@ -185,41 +185,6 @@ def upsample_tap(acc: wp.vec4, zs: float, value: float, n: wp.vec3, x: int, y: i
     return wp.vec4(acc[0] + w * value, acc[1] + w, best_error, best_ao)
 
 
-@wp.func
-def upsample_pixel(i: int, j: int, z: float, intr: wp.vec4, sharpness: float, x0: int, y0: int, in_a: bool,
-                   in_b: bool, in_ya: bool, in_yb: bool, z_aa: float, z_ba: float, z_ab: float, z_bb: float,
-                   v_aa: float, v_ba: float, v_ab: float, v_bb: float, n_aa: wp.vec3, n_ba: wp.vec3, n_ab: wp.vec3,
-                   n_bb: wp.vec3, intr_half: wp.vec4, inv_fx_half: float, inv_fy_half: float) -> float:
-    """The AO of covered pixel (i, j) of depth ``z`` from its four taps, the half-resolution texels
-    (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1): their depths, AO and normals
-    (``_aa, _ba, _ab, _bb``), and whether their columns (``in_a``, ``in_b``) and rows lie in the
-    half-resolution image."""
-    px = float(i) + 0.5
-    py = float(j) + 0.5
-    # What the taps share, computed once: the pixel's view ray and its length (the grazing test of
-    # tangent_plane_depth), the depth error's scale. A tap then costs one division, where
-    # tangent_plane_depth and unproject would cost five.
-    ray = view_ray(px, py, intr)
-    grazing = GRAZING * wp.length(ray)
-    sharpness_over_z = sharpness / z
-    # Bilinear weights from the position in half-resolution texel units, relative to texel centres.
-    fx = 0.5 * px - 0.5 - float(x0)
-    fy = 0.5 * py - 0.5 - float(y0)
-    # (sum of w AO, sum of w, smallest |error|, the AO at it)
-    acc = wp.vec4(0.0, 0.0, 1.0e30, 1.0)
-    acc = upsample_tap(acc, z_aa, v_aa, n_aa, x0, y0, in_a and in_ya, (1.0 - fx) * (1.0 - fy), z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_ba, v_ba, n_ba, x0 + 1, y0, in_b and in_ya, fx * (1.0 - fy), z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_ab, v_ab, n_ab, x0, y0 + 1, in_a and in_yb, (1.0 - fx) * fy, z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and in_yb, fx * fy, z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    if acc[1] > 1.0e-20:
-        return wp.clamp(acc[0] / acc[1], 0.0, 1.0)
-    return wp.clamp(acc[3], 0.0, 1.0)
-
-
 @wp.kernel
 def upsample_kernel(
     ao_half_ptr: wp.uint64,
@@ -233,123 +198,101 @@ def upsample_kernel(
     width: int,
     intr: wp.vec4,
     sharpness: float,
-    quads: int,
     out: wp.array(dtype=float),
 ):
-    """One thread for 4 neighbouring pixels of a row, 4q .. 4q + 3, launched 1-D over the
-    ``height * quads`` of them (``quads = ceil(W / 4)``, :func:`upsample_launch_dim`), on flat views
-    of every buffer (:func:`upsample_inputs`); the half-resolution ones read through arrays built
-    here from their addresses, whose element stride the compiler then knows: a tap's address is one
-    32-bit multiply-add, where 2-D indexing costs a 64-bit one and sign extensions.
-
-    Why 4 pixels: most of the image is background, where the pass is one mask load and one store,
-    and its time is the latency of those loads, not their bytes; 4 pixels a thread put 4 loads in
-    flight where there was one, and the 4 pixels' taps share 8 half-resolution texels (columns
-    2q - 1 .. 2q + 2 of two rows), loaded once, where one pixel a thread loaded 16."""
+    """Launched 1-D over the H W pixels, on flat views of every buffer (:func:`upsample_inputs`),
+    the half-resolution ones read through arrays built here from their addresses, whose element
+    stride the compiler then knows: a tap's address is one 32-bit multiply-add, where 2-D indexing
+    costs a 64-bit one and sign extensions for each of the twelve loads."""
     t = wp.tid()
-    j = t / quads
-    q = t - j * quads
-    i0 = 4 * q
-    row = j * width
-    z0 = float(0.0)  # 0: background, or past the image's last column
-    z1 = float(0.0)
-    z2 = float(0.0)
-    z3 = float(0.0)
-    if i0 < width:
-        z0 = covered_depth_at(depth, mask, row + i0)
-    if i0 + 1 < width:
-        z1 = covered_depth_at(depth, mask, row + i0 + 1)
-    if i0 + 2 < width:
-        z2 = covered_depth_at(depth, mask, row + i0 + 2)
-    if i0 + 3 < width:
-        z3 = covered_depth_at(depth, mask, row + i0 + 3)
-    if z0 == 0.0 and z1 == 0.0 and z2 == 0.0 and z3 == 0.0:
-        for a in range(4):
-            if i0 + a < width:
-                out[row + i0 + a] = 1.0
-        return
     n_half = half_width * half_height
     ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
     depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
     normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
+    j = t / width
+    i = t - j * width
+    z = covered_depth_at(depth, mask, t)
+    if z == 0.0:
+        out[t] = 1.0
+        return
+    px = float(i) + 0.5
+    py = float(j) + 0.5
+    # What every tap shares, computed once: the pixel's view ray and its length (the grazing test
+    # of tangent_plane_depth), the depth error's scale, the half-resolution reciprocals. A tap then
+    # costs one division, where tangent_plane_depth and unproject would cost five.
+    ray = view_ray(px, py, intr)
+    grazing = GRAZING * wp.length(ray)
+    sharpness_over_z = sharpness / z
     inv_fx_half = 1.0 / intr_half[0]
     inv_fy_half = 1.0 / intr_half[1]
-    # Pixel 4q + a has its first tap column at floor(2q + a / 2 - 1 / 4) = 2q - 1 + (0, 1, 1, 2)[a],
-    # and the row's first tap row is floor((j + 1/2) / 2 - 1/2).
-    c0 = 2 * q - 1
-    y0 = int(wp.floor(0.5 * (float(j) + 0.5) - 0.5))
-    # The 8 texels' 40 loads come first, unconditional, from indices clamped into the buffer, and
-    # every test after them: the loads are then in flight together.
-    k0 = wp.clamp(c0, 0, half_width - 1)
-    k1 = wp.clamp(c0 + 1, 0, half_width - 1)
-    k2 = wp.clamp(c0 + 2, 0, half_width - 1)
-    k3 = wp.clamp(c0 + 3, 0, half_width - 1)
-    ra = wp.clamp(y0, 0, half_height - 1) * half_width
-    rb = wp.clamp(y0 + 1, 0, half_height - 1) * half_width
-    za0, za1, za2, za3 = depth_half[ra + k0], depth_half[ra + k1], depth_half[ra + k2], depth_half[ra + k3]
-    zb0, zb1, zb2, zb3 = depth_half[rb + k0], depth_half[rb + k1], depth_half[rb + k2], depth_half[rb + k3]
-    va0, va1, va2, va3 = ao_half[ra + k0], ao_half[ra + k1], ao_half[ra + k2], ao_half[ra + k3]
-    vb0, vb1, vb2, vb3 = ao_half[rb + k0], ao_half[rb + k1], ao_half[rb + k2], ao_half[rb + k3]
-    na0, na1, na2, na3 = normal_half[ra + k0], normal_half[ra + k1], normal_half[ra + k2], normal_half[ra + k3]
-    nb0, nb1, nb2, nb3 = normal_half[rb + k0], normal_half[rb + k1], normal_half[rb + k2], normal_half[rb + k3]
-    in0 = k0 == c0  # the column lies in the half-resolution image
-    in1 = k1 == c0 + 1
-    in2 = k2 == c0 + 2
-    in3 = k3 == c0 + 3
+    # Position in half-resolution texel units, relative to texel centres.
+    hx = 0.5 * px - 0.5
+    hy = 0.5 * py - 0.5
+    x0 = int(wp.floor(hx))
+    y0 = int(wp.floor(hy))
+    fx = hx - float(x0)
+    fy = hy - float(y0)
+    # The four taps' twelve loads come first, unconditional, from indices clamped into the buffer,
+    # and every test after them: the loads are then in flight together, where a test between
+    # them would make each tap's loads wait on the one before.
+    xa = wp.clamp(x0, 0, half_width - 1)
+    xb = wp.clamp(x0 + 1, 0, half_width - 1)
+    row_a = wp.clamp(y0, 0, half_height - 1) * half_width
+    row_b = wp.clamp(y0 + 1, 0, half_height - 1) * half_width
+    aa, ba, ab, bb = row_a + xa, row_a + xb, row_b + xa, row_b + xb
+    z_aa, z_ba, z_ab, z_bb = depth_half[aa], depth_half[ba], depth_half[ab], depth_half[bb]
+    v_aa, v_ba, v_ab, v_bb = ao_half[aa], ao_half[ba], ao_half[ab], ao_half[bb]
+    n_aa, n_ba, n_ab, n_bb = normal_half[aa], normal_half[ba], normal_half[ab], normal_half[bb]
+    in_a = xa == x0
+    in_b = xb == x0 + 1
     in_ya = y0 >= 0 and y0 < half_height
     in_yb = y0 + 1 < half_height and y0 + 1 >= 0
-    if z0 != 0.0:
-        out[row + i0] = upsample_pixel(i0, j, z0, intr, sharpness, c0, y0, in0, in1, in_ya, in_yb, za0, za1, zb0, zb1,
-                                       va0, va1, vb0, vb1, na0, na1, nb0, nb1, intr_half, inv_fx_half, inv_fy_half)
-    elif i0 < width:
-        out[row + i0] = 1.0
-    if z1 != 0.0:
-        out[row + i0 + 1] = upsample_pixel(i0 + 1, j, z1, intr, sharpness, c0 + 1, y0, in1, in2, in_ya, in_yb, za1,
-                                           za2, zb1, zb2, va1, va2, vb1, vb2, na1, na2, nb1, nb2, intr_half,
-                                           inv_fx_half, inv_fy_half)
-    elif i0 + 1 < width:
-        out[row + i0 + 1] = 1.0
-    if z2 != 0.0:
-        out[row + i0 + 2] = upsample_pixel(i0 + 2, j, z2, intr, sharpness, c0 + 1, y0, in1, in2, in_ya, in_yb, za1,
-                                           za2, zb1, zb2, va1, va2, vb1, vb2, na1, na2, nb1, nb2, intr_half,
-                                           inv_fx_half, inv_fy_half)
-    elif i0 + 2 < width:
-        out[row + i0 + 2] = 1.0
-    if z3 != 0.0:
-        out[row + i0 + 3] = upsample_pixel(i0 + 3, j, z3, intr, sharpness, c0 + 2, y0, in2, in3, in_ya, in_yb, za2,
-                                           za3, zb2, zb3, va2, va3, vb2, vb3, na2, na3, nb2, nb3, intr_half,
-                                           inv_fx_half, inv_fy_half)
-    elif i0 + 3 < width:
-        out[row + i0 + 3] = 1.0
-
-
-def upsample_launch_dim(shape) -> int:
-    """Threads of :data:`upsample_kernel` for an (H, W) image: H ceil(W / 4)."""
-    return int(shape[0]) * ((int(shape[1]) + 3) // 4)
+    # (sum of w AO, sum of w, smallest |error|, the AO at it), the taps in the order (x, y) =
+    # (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1).
+    acc = wp.vec4(0.0, 0.0, 1.0e30, 1.0)
+    acc = upsample_tap(acc, z_aa, v_aa, n_aa, x0, y0, in_a and in_ya, (1.0 - fx) * (1.0 - fy), z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, z_ba, v_ba, n_ba, x0 + 1, y0, in_b and in_ya, fx * (1.0 - fy), z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, z_ab, v_ab, n_ab, x0, y0 + 1, in_a and in_yb, (1.0 - fx) * fy, z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and in_yb, fx * fy, z, ray, grazing,
+                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    if acc[1] > 1.0e-20:
+        out[t] = wp.clamp(acc[0] / acc[1], 0.0, 1.0)
+    else:
+        out[t] = wp.clamp(acc[3], 0.0, 1.0)
 
 
 def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float) -> list:
     """The arguments of :data:`upsample_kernel` before ``out`` (``out.flatten()``), from the (H/2,
     W/2) and (H, W) buffers: the addresses of the first three (contiguous, kept alive by the
-    caller), flat views of the others, and the sizes; launch it over :func:`upsample_launch_dim`."""
+    caller), flat views of the others, and the sizes; launch it over H W."""
     half_height, half_width = depth_half.shape
     for name, a in (("ao_half", ao_half), ("depth_half", depth_half), ("normal_half", normal_half)):
         if not a.is_contiguous:
             raise ValueError(f"{name} must be a contiguous array")
-    width = int(depth.shape[1])
     return [wp.uint64(ao_half.ptr), wp.uint64(depth_half.ptr), wp.uint64(normal_half.ptr), int(half_width),
-            int(half_height), intr_half, depth.flatten(), mask.flatten(), width, intr, float(sharpness), (width + 3) // 4]
+            int(half_height), intr_half, depth.flatten(), mask.flatten(), int(depth.shape[1]), intr, float(sharpness)]
 
 
 _FAST: dict[str, wp.Kernel] = {}
+
+# Registers per thread of the fast upsample on CUDA (48 uncapped). Its time is the latency of one
+# pixel's loads, hidden by more resident warps: on an H100 at 4K (the Dragon) 32 registers took
+# 0.050 ms against 0.062 uncapped and 0.055 at 40 (at 800x600 0.0058 against 0.0056). Four pixels
+# a thread sharing their taps' 8 texels (85 registers) was slower: 0.071 ms, 0.061 capped at 64.
+FAST_UPSAMPLE_REGISTERS = 32
 
 
 def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel]:
     """``(downsample, upsample)`` compiled with fast math (approximate division, square root and
     exp on CUDA), each in a module of its own; used when ``HBAOParams.fast_math`` is set."""
     if not _FAST:
-        for name, kernel in (("downsample", downsample_kernel), ("upsample", upsample_kernel)):
-            _FAST[name] = wp.kernel(kernel.func, module="unique", module_options={"fast_math": True, "enable_backward": False})
+        options = {"fast_math": True, "enable_backward": False}
+        _FAST["downsample"] = wp.kernel(downsample_kernel.func, module="unique", module_options=options)
+        _FAST["upsample"] = wp.kernel(upsample_kernel.func, module="unique", module_options=options,
+                                      cuda_max_registers=FAST_UPSAMPLE_REGISTERS)
     return _FAST["downsample"], _FAST["upsample"]
 
 
@@ -404,7 +347,7 @@ class HalfResAO:
                   outputs=self._half_flat, device=self.device)
 
     def upsample(self):
-        wp.launch(self.kernels[1], dim=upsample_launch_dim(self.shape), inputs=self._upsample_inputs,
+        wp.launch(self.kernels[1], dim=self.shape[0] * self.shape[1], inputs=self._upsample_inputs,
                   outputs=[self._out_flat], device=self.device)
 
     def run(self) -> wp.array:
@@ -456,7 +399,7 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
     sources = [_on_device(a, dev) for a in (ao_half, half.depth, half.normal, gbuffer.depth, gbuffer.mask)]
     inputs = upsample_inputs(*sources[:3], half.intrinsics_wp, *sources[3:], gbuffer.intrinsics_wp,
                              _check_sharpness(sharpness))
-    wp.launch(upsample_kernel, dim=upsample_launch_dim(shape), inputs=inputs, outputs=[out.flatten()], device=dev)
+    wp.launch(upsample_kernel, dim=shape[0] * shape[1], inputs=inputs, outputs=[out.flatten()], device=dev)
     return out
 
 
