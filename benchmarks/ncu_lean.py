@@ -104,7 +104,10 @@ def launch_passes(data_dir: Path, sizes) -> None:
         base = HBAOParams(radius=0.25 * scene.width * scale, directions=8, steps=8, fast_math=True)
         layered = AOPlan(g, base.replace(deinterleaved=True), device=dev).inner
         half = AOPlan(g, base.replace(ao_resolution="half"), device=dev).inner
-        half.run()  # the half-resolution AO the upsample reads
+        # The half-resolution AO the upsample reads; ncu profiles these two launches too.
+        print(f"LAUNCH {width}x{height} | (first run) downsample", flush=True)
+        print(f"LAUNCH {width}x{height} | (first run) upsample", flush=True)
+        half.run()
         wp.synchronize_device(dev)
         for name, fn in (("deinterleave", layered.deinterleave), ("downsample", half.downsample),
                          ("upsample", half.upsample)):
