@@ -249,11 +249,11 @@ def main():
                    half.sharpness)
         down_args = (half.depth, half.normal, half.mask, half.intr)
         launches = {
-            # the previous kernels: one pixel a thread; the downsample looping over its block
+            # the previous kernels: the upsample uncapped, the downsample looping over its block
             "before": (upsample_before.fast_math_kernels()[1], half.shape[0] * half.shape[1],
                        upsample_before.upsample_inputs(*up_args), half.out.flatten()),
-            # the current ones: four pixels a thread; the block written out
-            "after": (upsample_after.fast_math_kernels()[1], upsample_after.upsample_launch_dim(half.shape),
+            # the current ones: the upsample capped at 32 registers, the downsample's block written out
+            "after": (upsample_after.fast_math_kernels()[1], half.shape[0] * half.shape[1],
                       upsample_after.upsample_inputs(*up_args), half.out.flatten()),
             "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.size,
                             upsample_before.downsample_inputs(*down_args), [a.flatten() for a in halves]),
