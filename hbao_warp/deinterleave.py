@@ -30,8 +30,8 @@ import math
 import warp as wp
 
 from ._device import resolve_device
-from .lean import (deinterleave_inputs, deinterleave_layers_kernel, depth_inputs, layered_launch_dim, lean_args,
-                   lean_kernels, lean_layered_gather_floor_kernel)
+from .lean import (deinterleave_depth, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
+                   lean_layered_gather_floor_kernel)
 from .params import ATTENUATION_CODE, HBAOParams
 
 wp.set_module_options({"enable_backward": False})
@@ -76,12 +76,9 @@ class DeinterleavedAO:
                        math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
                        params.seed, int(params.jitter)]
         self.out_flat = self.out.flatten()
-        self._deinterleave_inputs = deinterleave_inputs(depth, mask, self.layers, use_mask=bool(self.use_mask))
 
     def deinterleave(self):
-        # One thread per full-resolution row (4 Hq of them) and layer column.
-        wp.launch(deinterleave_layers_kernel, dim=LAYERS * self.layer_h * self.layer_w,
-                  inputs=self._deinterleave_inputs, device=self.device)
+        deinterleave_depth(self.depth, self.mask, self.layers, use_mask=bool(self.use_mask))
 
     def run(self) -> wp.array:
         self.deinterleave()

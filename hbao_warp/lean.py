@@ -679,49 +679,36 @@ def layer_noise(seed: int, layer: int, directions: int, jitter: int) -> wp.vec2:
 
 
 @wp.kernel(enable_backward=False)
-def deinterleave_layers_kernel(depth: wp.array(dtype=float), mask: wp.array(dtype=wp.bool), use_mask: int, width: int,
-                               height: int, layer_w: int, layer_h: int, layers: wp.array(dtype=float)):
+def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), use_mask: int,
+                               layer_w: int, layer_h: int, layers: wp.array(dtype=float)):
     """Layer ``l = 4 b + a`` texel (x, y) = pixel (4x + a, 4y + b): its covered depth, 0 where
     there is none (past the image included). ``use_mask`` 0 reads ``depth`` alone (already packed).
 
     One thread per full-resolution row ``j`` and layer column ``x``, launched 1-D over the
     4 Hq Wq of them: it reads the 4 neighbouring pixels 4x .. 4x + 3 of the row (one cache line
     for 8 threads) and writes one texel in each of its 4 layers, neighbouring threads neighbouring
-    texels, so reads and writes both coalesce. Every buffer is flat (``depth`` and ``mask`` the
-    (H, W) ones, ``layers`` the (16, Hq, Wq) one): an address is one 32-bit multiply-add, where
-    2-D indexing costs 64-bit ones (the pass issues instructions most of its time)."""
+    texels, so reads and writes both coalesce. ``layers`` is the (16, Hq, Wq) array flattened."""
     t = wp.tid()
     j = t / layer_w
     x = t - j * layer_w
+    b = j % 4
+    y = j / 4
     layer_size = layer_w * layer_h
-    texel = (4 * (j % 4)) * layer_size + (j / 4) * layer_w + x
-    row = j * width
+    texel = (4 * b) * layer_size + y * layer_w + x
     for a in range(4):
         i = 4 * x + a
         z = float(0.0)
-        if i < width and j < height:
-            if use_mask == 0 or mask[row + i]:
-                z = depth[row + i]
+        if i < depth.shape[1] and j < depth.shape[0]:
+            if use_mask == 0 or mask[j, i]:
+                z = depth[j, i]
                 if not (wp.isfinite(z) and z > 0.0):
                     z = 0.0
         layers[texel + a * layer_size] = z
-
-
-def deinterleave_inputs(depth, mask, layers, use_mask: bool = True) -> list:
-    """The arguments of :data:`deinterleave_layers_kernel`, outputs included, for the (H, W)
-    ``depth`` and ``mask`` (contiguous) and the (16, Hq, Wq) ``layers``: flat views and sizes;
-    launch it over ``4 Hq Wq`` threads."""
-    _, layer_h, layer_w = layers.shape
-    height, width = depth.shape
-    for name, a in (("depth", depth), ("mask", mask)):
-        if not a.is_contiguous:
-            raise ValueError(f"{name} must be a contiguous array")
-    return [depth.flatten(), mask.flatten(), int(bool(use_mask)), int(width), int(height), int(layer_w), int(layer_h),
-            layers.flatten()]
 
 
 def deinterleave_depth(depth, mask, layers, use_mask: bool = True) -> None:
     """Fill ``layers`` (16, Hq, Wq) from the (H, W) ``depth`` (and ``mask`` where ``use_mask``)."""
     _, layer_h, layer_w = layers.shape
     wp.launch(deinterleave_layers_kernel, dim=4 * layer_h * layer_w,
-              inputs=deinterleave_inputs(depth, mask, layers, use_mask), device=layers.device)
+              inputs=[depth, mask, int(bool(use_mask)), int(layer_w), int(layer_h)], outputs=[layers.flatten()],
+              device=layers.device)
