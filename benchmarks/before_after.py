@@ -11,12 +11,17 @@ kernels (interleaved and layered, fast math and IEEE) as they were, and as they 
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
 with register caps (EXACT_CAPS), the blur reading the packed depth against reading the mask, and
-the half-resolution downsample and upsample (flat against 2-D: 1.13x and 1.71x at 4K on an H100,
-kept). Medians of CUDA-graph replays (benchmarks/perf.py's clock). ``--small`` runs tiny images
-(a CPU check of the script). The table prints last.
+the half-resolution downsample and upsample against those of 2453d08 (on an H100 at 4K: the
+downsample's 2x2 block written out, 32 registers where its loop took 80, 0.029 ms against 0.050;
+the upsample capped at 32 registers, 0.050 ms against 0.062; both kept, bit-identical). Medians
+of CUDA-graph replays (benchmarks/perf.py's clock). ``--small`` runs tiny images (a CPU check of
+the script). The table prints last.
 
-Timed here and dropped, on an H100: register caps of 64, 80 or 96 on the raster cover pass
-(0.0734-0.0772 ms against 0.0738 uncapped at 800x600); a one-step-ahead prefetch of the lean
+Timed and dropped, on an H100: an upsample of four pixels a thread sharing their taps' 8 texels
+(85 registers: 0.071 ms at 4K, 0.061 capped at 64, against 0.062); reading a packed depth without
+the mask (the downsample 0.031 ms against 0.029 at 4K, the four-pixel upsample 0.077 against
+0.075); register caps of 64, 80 or 96 on the raster cover pass (0.0734-0.0772 ms
+against 0.0738 uncapped at 800x600); a one-step-ahead prefetch of the lean
 kernels' texels (0.71-0.98x); a downsample with unconditional loads (0.81x at 4K); lean kernels
 marching two directions per loop (0.92-1.08x, best cap against best cap, case by case); launch
 blocks of 64 or 128 threads for the lean kernels (0.95-1.13x, none faster everywhere); a lean
