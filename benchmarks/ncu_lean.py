@@ -54,21 +54,31 @@ STALL_PREFIX = "smsp__average_warps_issue_stalled_"
 STALL_SUFFIX = "_per_issue_active.ratio"
 
 
-def launch_all(data_dir: Path, sizes) -> None:
-    """The inner run: every kernel once, its label printed before it (ncu keeps launch order)."""
+def rasterised(data_dir: Path, sizes):
+    """Yields ``(dev, scene, width, height, scale, gbuffer)``: the full Dragon rasterised at each
+    size, as both inner runs begin."""
     import warp as wp
 
     wp.config.enable_backward = False
     from common import pick_device
-    from hbao_warp import Camera, HBAOParams
-    from hbao_warp.fast import AOPlan
+    from hbao_warp import Camera
     from hbao_warp.raster import Rasterizer
     from hbao_warp.scene import load_scene
 
     dev = pick_device(None)
     scene = load_scene(data_dir / "stanford/dragon_vrip.ply.gz")
     for width, height, scale in sizes:
-        g = Rasterizer(scene, Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0)), device=dev).run()
+        camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+        yield dev, scene, width, height, scale, Rasterizer(scene, camera, device=dev).run()
+
+
+def launch_all(data_dir: Path, sizes) -> None:
+    """The inner run: every kernel once, its label printed before it (ncu keeps launch order)."""
+    import warp as wp
+    from hbao_warp import HBAOParams
+    from hbao_warp.fast import AOPlan
+
+    for dev, scene, width, height, scale, g in rasterised(data_dir, sizes):
         floor_out = wp.empty((height, width), dtype=float, device=dev)
         for d, s in ((8, 8), (16, 16)):
             base = HBAOParams(radius=0.25 * scene.width * scale, directions=d, steps=s)
@@ -89,18 +99,10 @@ def launch_all(data_dir: Path, sizes) -> None:
 def launch_passes(data_dir: Path, sizes) -> None:
     """The inner run of ``--passes``: each full-resolution pass once, its label printed before it."""
     import warp as wp
-
-    wp.config.enable_backward = False
-    from common import pick_device
-    from hbao_warp import Camera, HBAOParams
+    from hbao_warp import HBAOParams
     from hbao_warp.fast import AOPlan
-    from hbao_warp.raster import Rasterizer
-    from hbao_warp.scene import load_scene
 
-    dev = pick_device(None)
-    scene = load_scene(data_dir / "stanford/dragon_vrip.ply.gz")
-    for width, height, scale in sizes:
-        g = Rasterizer(scene, Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0)), device=dev).run()
+    for dev, scene, width, height, scale, g in rasterised(data_dir, sizes):
         base = HBAOParams(radius=0.25 * scene.width * scale, directions=8, steps=8, fast_math=True)
         layered = AOPlan(g, base.replace(deinterleaved=True), device=dev).inner
         half = AOPlan(g, base.replace(ao_resolution="half"), device=dev).inner
