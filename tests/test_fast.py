@@ -184,6 +184,33 @@ def test_upsample_does_not_cross_depth_edges():
     assert (half_depth > 4.0).sum() > 0 and ((half_depth > 0) & (half_depth < 4.0)).sum() > 0
 
 
+def test_downsample_matches_its_rule_in_numpy():
+    """Each half-resolution texel of an odd-sized image against the module docstring's rule in
+    float64: the nearest covered pixel of its block on even x + y, the farthest on odd, moved along
+    its tangent plane onto the centre's ray and clamped to the block's covered depth range."""
+    gb = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 67, 45), device=DEVICE)
+    half = downsample_gbuffer(gb)
+    depth, normal, mask = gb.depth.numpy().astype(np.float64), gb.normal.numpy().astype(np.float64), covered(gb)
+    fx, fy, cx, cy = gb.intrinsics
+    expected = np.zeros(half.depth.shape)
+    for y, x in np.ndindex(*expected.shape):
+        block = [(2 * x + a, 2 * y + b) for b in (0, 1) for a in (0, 1)]
+        zs = [(depth[j, i], i, j) for i, j in block if i < depth.shape[1] and j < depth.shape[0] and mask[j, i]]
+        if not zs:
+            continue
+        z, i, j = (max if (x + y) % 2 else min)(zs)
+        p = z * np.array([(i + 0.5 - cx) / fx, (cy - j - 0.5) / fy, -1.0])
+        n = normal[j, i] / np.linalg.norm(normal[j, i])
+        ray = np.array([(2 * x + 1 - cx) / fx, (cy - 2 * y - 1) / fy, -1.0])
+        centre = z
+        if n @ p < 0 and n @ ray < -1e-3 * np.linalg.norm(ray):
+            centre = np.clip((n @ p) / (n @ ray), min(zs)[0], max(zs)[0])
+        expected[y, x] = centre
+    assert (expected == 0).sum() > 20 and (expected > 0).sum() > 400
+    np.testing.assert_allclose(half.depth.numpy(), expected, rtol=1e-5)
+    np.testing.assert_array_equal(half.mask.numpy(), expected > 0)
+
+
 def upsample_in_numpy(ao_half, half, gb, sharpness):
     """The upsample of the upsample module's docstring, written again in float64 numpy."""
     depth, mask = gb.depth.numpy().astype(np.float64), covered(gb)
