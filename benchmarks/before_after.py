@@ -4,9 +4,10 @@
     git show 2453d08:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
 
-(the baseline files are git-ignored: the lean kernels as shipped at that commit, the last 2-D
-upsample; any ``hbao_warp/_lean_alt*.py``, a variant under trial with the current
-arguments, is timed too, with the same register caps). On the full Dragon: the lean "horizon"
+(the baseline files are git-ignored: the lean kernels as shipped at that commit, the
+half-resolution downsample and upsample before their register changes; any
+``hbao_warp/_lean_alt*.py``, a variant under trial with the current arguments, is timed too, with
+the same register caps). On the full Dragon: the lean "horizon"
 kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
