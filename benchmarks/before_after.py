@@ -9,7 +9,7 @@ half-resolution downsample and upsample before their register changes; any
 ``hbao_warp/_lean_alt*.py``, a variant under trial with the current arguments, is timed too, with
 the same register caps). On the full Dragon: the lean "horizon"
 kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
-caps and launch block sizes of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
+caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
 with register caps (EXACT_CAPS), the blur reading the packed depth against reading the mask, and
 the half-resolution downsample and upsample against those of 2453d08 (on an H100 at 4K: the
@@ -84,21 +84,20 @@ def alternatives() -> dict:
     return found
 
 
-# (fast_math, max_registers, block_dim) of the current lean kernels timed against the previous
-# ones; block_dim None is the library's launch (256 threads interleaved, 128 layered).
-LEAN_VARIANTS = [(True, None, None), (True, 64, None), (True, 56, None), (True, 48, None), (True, 40, None),
-                 (False, None, None), (False, 64, None), (False, 56, None), (False, 48, None), (False, 40, None)]
+# (fast_math, max_registers) of the current lean kernels timed against the previous ones.
+LEAN_VARIANTS = [(True, None), (True, 64), (True, 56), (True, 48), (True, 40),
+                 (False, None), (False, 64), (False, 56), (False, 48), (False, 40)]
 
 # Register caps tried on the exact kernels (hbao_warp.ao), against the compiler's own choice.
 EXACT_CAPS = (64, 56, 48)
 
 
-def lean_tag(fast, regs, block) -> str:
-    return f"regs<={regs}" + (f", block {block}" if block else "")
+def lean_tag(fast, regs) -> str:
+    return f"regs<={regs}"
 
 
 def best_settings(rows) -> dict:
-    """Per "<precision> <layout>" (e.g. "fast layered"): the (max_registers, block_dim) of the
+    """Per "<precision> <layout>" (e.g. "fast layered"): the max_registers of the
     current lean kernel with the smallest geometric mean time over every case timed, as
     lean.DEFAULTS takes them, with the geometric mean time of the library's current default."""
     best = {}
@@ -106,15 +105,15 @@ def best_settings(rows) -> dict:
         for layout in lean.LAYOUTS:
             name = f"{'fast' if fast else 'IEEE'} {layout}"
             means = {}
-            for regs, block in {(r, b) for f, r, b in LEAN_VARIANTS if f == fast}:
-                times = [r["ms"] for r in rows if r.get("lean") == [name, regs, block]]
+            for regs in {r for f, r in LEAN_VARIANTS if f == fast}:
+                times = [r["ms"] for r in rows if r.get("lean") == [name, regs]]
                 if times:
-                    means[(regs, block)] = float(np.exp(np.mean(np.log(times))))
+                    means[regs] = float(np.exp(np.mean(np.log(times))))
             if means:
                 choice = min(means, key=means.get)
                 default = lean.DEFAULTS[(fast, layout)]
-                best[name] = {"max_registers": choice[0], "block_dim": choice[1], "geomean_ms": means[choice],
-                              "default": default, "default_geomean_ms": means.get((default, None))}
+                best[name] = {"max_registers": choice, "geomean_ms": means[choice], "default": default,
+                              "default_geomean_ms": means.get(default)}
     return best
 
 
@@ -153,9 +152,9 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
     normal, out_flat = g.normal.flatten(), out.flatten()
     depth_in, layers_in = lean.depth_inputs(g.depth), lean.depth_inputs(layers)
     variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
-    variants += [(lean_tag(*v), lean.lean_kernels(*v[:2]), v[0], v) for v in LEAN_VARIANTS]
+    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0], v) for v in LEAN_VARIANTS]
     for name, module in alts.items():
-        variants += [(f"{name}, {lean_tag(*v)}", module.lean_kernels(*v[:2]), v[0], None) for v in LEAN_VARIANTS]
+        variants += [(f"{name}, {lean_tag(*v)}", module.lean_kernels(*v), v[0], None) for v in LEAN_VARIANTS]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -166,14 +165,13 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
             module = before if tag == "before" else alts.get(tag.split(",")[0], lean)
             inter_dim = getattr(module, "packed_launch_dim", lambda w, h: w * h)(width, height)
             layered_dim = module.layered_launch_dim(layers)
-            block = setting[2] if setting else None
             launches = {
                 "interleaved": lambda: wp.launch(inter, dim=inter_dim, inputs=[
                     *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
-                    outputs=[out_flat], device=dev, block_dim=block or 256),
+                    outputs=[out_flat], device=dev),
                 "layered": lambda: wp.launch(layered, dim=layered_dim, inputs=[
                     *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
-                    *tail], outputs=[out_flat], device=dev, block_dim=block or 128),
+                    *tail], outputs=[out_flat], device=dev, block_dim=128),
             }
             for layout, launch in launches.items():
                 name = f"{layout} {'fast' if fast else 'IEEE'}"
@@ -189,7 +187,7 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
                     diff = np.abs(image - images[name])[mask]
                     row.update(max_diff=float(diff.max()), mean_diff=float(diff.mean()), speedup=times[name] / row["ms"])
                     if setting is not None:
-                        row["lean"] = [f"{'fast' if fast else 'IEEE'} {layout}", setting[1], setting[2]]
+                        row["lean"] = [f"{'fast' if fast else 'IEEE'} {layout}", setting[1]]
                 add(row)
 
 
@@ -215,9 +213,9 @@ def main():
                     for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
     kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
-               *[k for module in alts.values() for v in LEAN_VARIANTS for k in module.lean_kernels(*v[:2])],
-               *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v[:2])], *capped_exact.values(),
-               upsample_before.fast_math_kernels()[1], *upsample_after.fast_math_kernels(), blur_kernel(True),
+               *[k for module in alts.values() for v in LEAN_VARIANTS for k in module.lean_kernels(*v)],
+               *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v)], *capped_exact.values(),
+               *upsample_before.fast_math_kernels(), *upsample_after.fast_math_kernels(), blur_kernel(True),
                lean.deinterleave_layers_kernel]
     t0 = time.perf_counter()
     if dev.is_cuda:
@@ -251,24 +249,25 @@ def main():
         half.run()
         images = {}
         halves = [half.half_depth, half.half_normal, half.half_mask]
+        halves_flat = [a.flatten() for a in halves]
         up_args = (half.half_ao, half.half_depth, half.half_normal, half.half_intr, half.depth, half.mask, half.intr,
                    half.sharpness)
         down_args = (half.depth, half.normal, half.mask, half.intr)
         launches = {
             # the previous kernels: the upsample uncapped, the downsample looping over its block
             "before": (upsample_before.fast_math_kernels()[1], half.shape[0] * half.shape[1],
-                       upsample_before.upsample_inputs(*up_args), half.out.flatten()),
+                       upsample_before.upsample_inputs(*up_args), [half.out.flatten()]),
             # the current ones: the upsample capped at 32 registers, the downsample's block written out
             "after": (upsample_after.fast_math_kernels()[1], half.shape[0] * half.shape[1],
-                      upsample_after.upsample_inputs(*up_args), half.out.flatten()),
+                      upsample_after.upsample_inputs(*up_args), [half.out.flatten()]),
             "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.size,
-                            upsample_before.downsample_inputs(*down_args), [a.flatten() for a in halves]),
+                            upsample_before.downsample_inputs(*down_args), halves_flat),
             "down after": (upsample_after.fast_math_kernels()[0], half.half_depth.size,
-                           upsample_after.downsample_inputs(*down_args), [a.flatten() for a in halves]),
+                           upsample_after.downsample_inputs(*down_args), halves_flat),
         }
         for tag, (kernel, dim, inputs, out) in launches.items():
             def launch(kernel=kernel, dim=dim, inputs=inputs, out=out):
-                wp.launch(kernel, dim=dim, inputs=inputs, outputs=out if isinstance(out, list) else [out], device=dev)
+                wp.launch(kernel, dim=dim, inputs=inputs, outputs=out, device=dev)
             launch()
             images[tag] = np.concatenate([a.numpy().reshape(-1).astype(np.float64) for a in halves]) \
                 if tag.startswith("down") else half.out.numpy()
@@ -291,7 +290,7 @@ def main():
                 ["case", "kernel", "ms", "speedup", "max_diff", "mean_diff", "register_count", "local_memory_size"])
     print_table("best setting of each lean kernel (geometric mean over the cases above) against lean.DEFAULTS",
                 [{"kernel": k, **v} for k, v in best.items()],
-                ["kernel", "max_registers", "block_dim", "geomean_ms", "default", "default_geomean_ms"])
+                ["kernel", "max_registers", "geomean_ms", "default", "default_geomean_ms"])
 
 
 if __name__ == "__main__":

@@ -49,7 +49,10 @@ COLUMNS = {  # table column: ncu metric
     "dram rd MB": "dram__bytes_read.sum",
     "dram wr MB": "dram__bytes_write.sum",
 }
-BYTE_UNITS = {"byte": 1e-6, "Kbyte": 1e-3, "Mbyte": 1.0, "Gbyte": 1e3, "KB": 1e-3, "MB": 1.0, "GB": 1e3}
+# ncu's units of the scaled columns, to the table's (ms and MB).
+TO_TABLE_UNITS = {"nsecond": 1e-6, "ns": 1e-6, "usecond": 1e-3, "us": 1e-3, "msecond": 1.0, "ms": 1.0, "second": 1e3,
+                  "s": 1e3, "byte": 1e-6, "Kbyte": 1e-3, "Mbyte": 1.0, "Gbyte": 1e3, "KB": 1e-3, "MB": 1.0, "GB": 1e3}
+SCALED = ("ms", "dram rd MB", "dram wr MB")
 STALL_PREFIX = "smsp__average_warps_issue_stalled_"
 STALL_SUFFIX = "_per_issue_active.ratio"
 
@@ -135,16 +138,13 @@ def number(value: str) -> float:
 
 
 def summarise(raw_rows: list[dict], units: dict, labels: list[str]) -> list[dict]:
-    to_ms = {"nsecond": 1e-6, "ns": 1e-6, "usecond": 1e-3, "us": 1e-3, "msecond": 1.0, "ms": 1.0, "second": 1e3,
-             "s": 1e3}.get(units.get(COLUMNS["ms"]), math.nan)
     table = []
     for k, r in enumerate(raw_rows):
         row = {"launch": labels[k] if k < len(labels) else r.get("Kernel Name", "?")[:40]}
         for column, metric in COLUMNS.items():
             row[column] = number(r.get(metric, ""))
-        row["ms"] *= to_ms
-        for column in ("dram rd MB", "dram wr MB"):
-            row[column] *= BYTE_UNITS.get(units.get(COLUMNS[column]), math.nan)
+        for column in SCALED:
+            row[column] *= TO_TABLE_UNITS.get(units.get(COLUMNS[column]), math.nan)
         stalls = {m[len(STALL_PREFIX):-len(STALL_SUFFIX)]: number(v) for m, v in r.items()
                   if m.startswith(STALL_PREFIX) and m.endswith(STALL_SUFFIX) and "not_issued" not in m}
         top = sorted(((v, name) for name, v in stalls.items() if not math.isnan(v)), reverse=True)[:3]
@@ -187,8 +187,9 @@ def main():
     table = summarise(*parse_raw(raw), labels)
     from common import print_table
 
-    print_table(("full-resolution passes" if args.passes else "lean kernels") + " under Nsight Compute (clocks locked to base, caches flushed: compare rows, not with "
-                "the benchmarks' times)", table, ["launch", *COLUMNS, "top stalls (cycles per issue)"])
+    what = "full-resolution passes" if args.passes else "lean kernels"
+    print_table(f"{what} under Nsight Compute (clocks locked to base, caches flushed: compare rows, not with the "
+                "benchmarks' times)", table, ["launch", *COLUMNS, "top stalls (cycles per issue)"])
 
 
 if __name__ == "__main__":

@@ -184,11 +184,17 @@ def test_upsample_does_not_cross_depth_edges():
     assert (half_depth > 4.0).sum() > 0 and ((half_depth > 0) & (half_depth < 4.0)).sum() > 0
 
 
-def test_downsample_matches_its_rule_in_numpy():
+@pytest.fixture(scope="module")
+def odd_courtyard():
+    """The courtyard at 67x45: the last column and row of 2x2 blocks cut in half."""
+    return rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 67, 45), device=DEVICE)
+
+
+def test_downsample_matches_its_rule_in_numpy(odd_courtyard):
     """Each half-resolution texel of an odd-sized image against the module docstring's rule in
     float64: the nearest covered pixel of its block on even x + y, the farthest on odd, moved along
     its tangent plane onto the centre's ray and clamped to the block's covered depth range."""
-    gb = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 67, 45), device=DEVICE)
+    gb = odd_courtyard
     half = downsample_gbuffer(gb)
     depth, normal, mask = gb.depth.numpy().astype(np.float64), gb.normal.numpy().astype(np.float64), covered(gb)
     fx, fy, cx, cy = gb.intrinsics
@@ -246,10 +252,10 @@ def upsample_in_numpy(ao_half, half, gb, sharpness):
     return out
 
 
-def test_upsample_matches_its_formula_in_numpy():
-    """Every pixel of an odd-sized image (the last column and row of 2x2 blocks cut in half) against
-    the formula in float64, for random half-resolution AO with a NaN texel."""
-    gb = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 67, 45), device=DEVICE)
+def test_upsample_matches_its_formula_in_numpy(odd_courtyard):
+    """Every pixel of an odd-sized image against the formula in float64, for random
+    half-resolution AO with a NaN texel."""
+    gb = odd_courtyard
     half = downsample_gbuffer(gb)
     rng = np.random.default_rng(3)
     ao_half = rng.uniform(0.0, 1.0, half.depth.shape).astype(np.float32)
