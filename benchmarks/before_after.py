@@ -216,7 +216,7 @@ def main():
                *[k for module in alts.values() for v in LEAN_VARIANTS for k in module.lean_kernels(*v)],
                *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v)], *capped_exact.values(),
                *upsample_before.fast_math_kernels(), *upsample_after.fast_math_kernels(), blur_kernel(True),
-               lean.deinterleave_layers_kernel]
+               lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel]
     t0 = time.perf_counter()
     if dev.is_cuda:
         wp.force_load(device=dev, modules=list({id(k.module): k.module for k in kernels}.values()), max_workers=16)

@@ -129,7 +129,7 @@ def main():
                 ("floor: lean interleaved", lambda: plans["fast_math plan"].inner.floor(floor_out), None, None),
                 ("floor: layered", lambda: plans["deinterleaved plan (IEEE)"].inner.floor(floor_out), None, None),
                 ("pack pass", pack, pack_depth_kernel, None),
-                ("deinterleave pass", deinterleave, lean.deinterleave_layers_kernel, None),
+                ("deinterleave pass", deinterleave, lean.Deinterleave(g.depth, g.mask, layers).kernel, None),
                 ("half: downsample (fast)", plans["half fast_math plan"].inner.downsample, None, None),
                 ("half: AO (fast)", plans["half fast_math plan"].inner.inner.run, None, None),
                 ("half: upsample (fast)", plans["half fast_math plan"].inner.upsample, None, None),

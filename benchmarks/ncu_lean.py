@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 KERNELS = r"regex:horizon_lean|gather_floor"
-PASS_KERNELS = r"regex:deinterleave_layers|downsample|upsample"
+PASS_KERNELS = r"regex:deinterleave_|downsample|upsample"
 SECTIONS = ("SpeedOfLight", "Occupancy", "LaunchStats", "SchedulerStats", "WarpStateStats", "MemoryWorkloadAnalysis",
             "ComputeWorkloadAnalysis")
 COLUMNS = {  # table column: ncu metric

@@ -30,7 +30,7 @@ import math
 import warp as wp
 
 from ._device import resolve_device
-from .lean import (deinterleave_depth, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
+from .lean import (Deinterleave, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
                    lean_layered_gather_floor_kernel)
 from .params import ATTENUATION_CODE, HBAOParams
 
@@ -49,7 +49,8 @@ class DeinterleavedAO:
 
     ``max_radius_px`` is the cap in this buffer's pixels (``inf`` for none); the diagonal caps it
     too. ``depth_is_packed`` says ``depth`` already holds the covered depth (0 = no surface), so the
-    mask is not read.
+    mask need not be read (:class:`~hbao_warp.lean.Deinterleave` reads it all the same where the
+    width is a multiple of 4: one mask word there stands for four depths).
     """
 
     def __init__(self, depth, normal, mask, intrinsics, params: HBAOParams, radius: float, device,
@@ -76,9 +77,10 @@ class DeinterleavedAO:
                        math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
                        params.seed, int(params.jitter)]
         self.out_flat = self.out.flatten()
+        self._deinterleave = Deinterleave(depth, mask, self.layers, use_mask=bool(self.use_mask))
 
     def deinterleave(self):
-        deinterleave_depth(self.depth, self.mask, self.layers, use_mask=bool(self.use_mask))
+        self._deinterleave.run()
 
     def run(self) -> wp.array:
         self.deinterleave()

@@ -687,7 +687,8 @@ def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(
     One thread per full-resolution row ``j`` and layer column ``x``, launched 1-D over the
     4 Hq Wq of them: it reads the 4 neighbouring pixels 4x .. 4x + 3 of the row (one cache line
     for 8 threads) and writes one texel in each of its 4 layers, neighbouring threads neighbouring
-    texels, so reads and writes both coalesce. ``layers`` is the (16, Hq, Wq) array flattened."""
+    texels, so reads and writes both coalesce. ``layers`` is the (16, Hq, Wq) array flattened.
+    Any width; :data:`deinterleave_words_kernel` is the faster one where the width allows."""
     t = wp.tid()
     j = t / layer_w
     x = t - j * layer_w
@@ -706,9 +707,79 @@ def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(
         layers[texel + a * layer_size] = z
 
 
+@wp.func
+def word_depth(word: int, byte: int, z: float) -> float:
+    """Depth ``z`` if byte ``byte`` of the mask word is set and ``z`` is a usable depth, else 0."""
+    if ((word >> (8 * byte)) & 255) != 0 and wp.isfinite(z) and z > 0.0:
+        return z
+    return 0.0
+
+
+@wp.kernel(enable_backward=False)
+def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height: int, layer_w: int, layer_h: int,
+                              layers: wp.array(dtype=float)):
+    """:data:`deinterleave_layers_kernel` for a width ``W = 4 Wq`` and a mask whose address is a
+    multiple of 4, launched the same way (one thread per row ``j`` and layer column ``x``). The
+    row's 4 pixels ``4x .. 4x + 3`` are then one 32-bit word of the mask (a ``wp.bool`` is one
+    byte, 0 or 1), so a thread reads one word and, where it is 0 (all four pixels background),
+    writes its four zeros without reading the depth. Where the Dragon covers 11% of a 4K frame
+    nearly 9 in 10 words are 0: on an H200, 0.0150 ms against 0.0237 for the 2-D kernel (0.0238
+    reading the packed depth alone), 0.0024 against 0.0031 at 800x600; a thread per 4x4 block
+    (four words, 16 layers written) took 0.0168."""
+    t = wp.tid()
+    j = t / layer_w
+    x = t - j * layer_w
+    layer_size = layer_w * layer_h
+    texel = (4 * (j % 4)) * layer_size + (j / 4) * layer_w + x
+    z0 = float(0.0)
+    z1 = float(0.0)
+    z2 = float(0.0)
+    z3 = float(0.0)
+    if j < height:  # rows past the image (the last layer row's padding) stay 0
+        n_words = height * layer_w
+        words = wp.array(ptr=mask_ptr, shape=(n_words,), dtype=wp.int32)
+        m = words[t]  # thread t's word is word t of the mask: t = j Wq + x
+        if m != 0:
+            depth = wp.array(ptr=depth_ptr, shape=(4 * n_words,), dtype=float)
+            k = 4 * t
+            z0 = word_depth(m, 0, depth[k])
+            z1 = word_depth(m, 1, depth[k + 1])
+            z2 = word_depth(m, 2, depth[k + 2])
+            z3 = word_depth(m, 3, depth[k + 3])
+    layers[texel] = z0
+    layers[texel + layer_size] = z1
+    layers[texel + 2 * layer_size] = z2
+    layers[texel + 3 * layer_size] = z3
+
+
+class Deinterleave:
+    """The deinterleave pass from the (H, W) ``depth`` and ``mask`` into the (16, Hq, Wq)
+    ``layers``, its arguments made once. It takes :data:`deinterleave_words_kernel` where the
+    width is a multiple of 4 and both buffers are contiguous with the mask 4-byte aligned (the
+    mask is then always read, which is right for any G-buffer: the mask is the coverage), and
+    :data:`deinterleave_layers_kernel` otherwise (``use_mask`` False: ``depth`` alone, packed).
+    The depth and mask must outlive it (the fast kernel holds their addresses)."""
+
+    def __init__(self, depth, mask, layers, use_mask: bool = True):
+        _, layer_h, layer_w = layers.shape
+        height, width = depth.shape
+        self.device = layers.device
+        self.dim = 4 * layer_h * layer_w
+        self.words = (width % 4 == 0 and depth.is_contiguous and mask.is_contiguous and mask.ptr is not None
+                      and mask.ptr % 4 == 0)
+        if self.words:
+            self.kernel = deinterleave_words_kernel
+            self.inputs = [wp.uint64(depth.ptr), wp.uint64(mask.ptr), int(height), int(layer_w), int(layer_h),
+                           layers.flatten()]
+        else:
+            self.kernel = deinterleave_layers_kernel
+            self.inputs = [depth, mask, int(bool(use_mask)), int(layer_w), int(layer_h), layers.flatten()]
+
+    def run(self) -> None:
+        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, device=self.device)
+
+
 def deinterleave_depth(depth, mask, layers, use_mask: bool = True) -> None:
-    """Fill ``layers`` (16, Hq, Wq) from the (H, W) ``depth`` (and ``mask`` where ``use_mask``)."""
-    _, layer_h, layer_w = layers.shape
-    wp.launch(deinterleave_layers_kernel, dim=4 * layer_h * layer_w,
-              inputs=[depth, mask, int(bool(use_mask)), int(layer_w), int(layer_h)], outputs=[layers.flatten()],
-              device=layers.device)
+    """Fill ``layers`` (16, Hq, Wq) from the (H, W) ``depth`` (and ``mask`` where ``use_mask``,
+    always with the fast kernel: see :class:`Deinterleave`)."""
+    Deinterleave(depth, mask, layers, use_mask).run()

@@ -11,7 +11,7 @@ from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
-from hbao_warp.lean import deinterleave_depth
+from hbao_warp.lean import Deinterleave, deinterleave_depth
 from hbao_warp.fast import (
     FMA_CHAINS,
     AOPlan,
@@ -166,6 +166,27 @@ def test_half_resolution_is_close_to_full_resolution(courtyard):
     assert a[covered(odd)].min() < 0.9
 
 
+def test_half_pass_ignores_what_background_half_normals_hold(odd_courtyard):
+    """The half pass leaves background half-resolution normals unwritten: the AO must be the same
+    bit for bit whatever they hold (NaN here), for every half-resolution kernel, while
+    downsample_gbuffer still writes 0 there."""
+    gb = odd_courtyard
+    half_gb = downsample_gbuffer(gb)
+    background = ~half_gb.mask.numpy()
+    assert background.sum() > 50 and np.all(half_gb.normal.numpy()[background] == 0.0)
+    radius = 0.2 * gb.scene_width
+    for changes in ({}, {"fast_math": True}, {"fast_math": True, "deinterleaved": True}, {"formulation": "split"}):
+        params = HBAOParams(ao_resolution="half", **changes)
+        plan = AOPlan(gb, params, radius=radius, device=DEVICE)
+        clean = plan.run().numpy().copy()
+        assert np.array_equal(plan.inner.half_normal.numpy()[background], np.zeros((background.sum(), 3)))
+        poisoned = plan.inner.half_normal.numpy()
+        poisoned[background] = np.nan
+        plan.inner.half_normal.assign(poisoned)
+        assert np.array_equal(plan.run().numpy(), clean), changes
+        assert np.isnan(plan.inner.half_normal.numpy()[background]).all()  # left as it was
+
+
 def test_upsample_does_not_cross_depth_edges():
     """A plate at depth 2 in front of a wall at depth 6: half-resolution AO 0.3 on the plate and
     0.9 on the wall must come back as exactly that on each side of the silhouette."""
@@ -270,21 +291,34 @@ def test_upsample_matches_its_formula_in_numpy(odd_courtyard):
 # ---------------------------------------------------------------------------------------------
 # Deinterleaved layers
 # ---------------------------------------------------------------------------------------------
-def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b():
-    h, w = 10, 13
+@pytest.mark.parametrize("w", [13, 12], ids=["any-width kernel", "mask-word kernel"])
+@pytest.mark.parametrize("use_mask", [True, False])
+def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b(w, use_mask):
+    h = 10
     depth = (1.0 + np.arange(h * w, dtype=np.float32)).reshape(h, w)
     depth[7, 2] = np.nan  # covered but unusable: no surface
+    depth[9, 5] = -2.0  # covered behind the camera: no surface
     mask = np.ones((h, w), bool)
     mask[2, 3] = False
+    mask[4, 4:8] = False  # one whole mask word of background
+    mask[6, 9] = False
+    mask[5, 2] = False  # one byte of a word
+    if not use_mask:  # packed: 0 wherever the mask is False
+        depth[~mask] = 0.0
+    else:
+        depth[1, 8:12] = np.nan  # background with anything underneath: never read
+        mask[1, 8:12] = False
     lh, lw = layer_shape((h, w))
-    assert (lh, lw) == (3, 4)
+    assert (lh, lw) == (3, (w + 3) // 4)
+    depth_wp, mask_wp = wp.array(depth, dtype=float, device=DEVICE), wp.array(mask, dtype=wp.bool, device=DEVICE)
+    assert Deinterleave(depth_wp, mask_wp, wp.zeros((16, lh, lw), dtype=float, device=DEVICE)).words == (w % 4 == 0)
     layers = wp.full((16, lh, lw), 7.0, dtype=float, device=DEVICE)  # the padding must be overwritten too
-    deinterleave_depth(wp.array(depth, dtype=float, device=DEVICE), wp.array(mask, dtype=wp.bool, device=DEVICE), layers)
+    deinterleave_depth(depth_wp, mask_wp, layers, use_mask=use_mask)
     got = layers.numpy()
     expected = np.zeros_like(got)
     for j in range(h):
         for i in range(w):
-            if mask[j, i] and np.isfinite(depth[j, i]):
+            if mask[j, i] and np.isfinite(depth[j, i]) and depth[j, i] > 0:
                 expected[4 * (j % 4) + i % 4, j // 4, i // 4] = depth[j, i]
     np.testing.assert_array_equal(got, expected)
 
