@@ -311,7 +311,9 @@ _KERNELS: dict[tuple, tuple] = {}
 # better, until the spills cost more than that buys. Against the compiler's own choice: fast
 # interleaved is fastest uncapped (56 registers: 0.84-0.97x); fast layered at 48, 1.14-1.15x at
 # 4K, 0.85-0.95x at 800x600 (64 ties it on the geometric mean, 0.94x at 4K); IEEE interleaved
-# at 64, 1.32-1.41x; IEEE layered at 64, 1.25-1.31x.
+# at 64, 1.32-1.41x; IEEE layered at 64, 1.25-1.31x. Fast layered at 4K, H100, with twice the
+# default radius too: 48 registers 0.311 ms (8x8) and 0.785 (16x16), against 0.318 / 0.813 at 56,
+# 0.326 / 0.787 at 40, 0.328 / 0.857 at 64 (deinterleave pass included).
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
