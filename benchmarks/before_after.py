@@ -257,13 +257,13 @@ def main():
             # the previous kernels: the upsample uncapped, the downsample looping over its block
             "before": (upsample_before.fast_math_kernels()[1], half.shape[0] * half.shape[1],
                        upsample_before.upsample_inputs(*up_args), [half.out.flatten()]),
-            # the current ones: the upsample capped at 32 registers, the downsample's block written out
-            "after": (upsample_after.fast_math_kernels()[1], half.shape[0] * half.shape[1],
-                      upsample_after.upsample_inputs(*up_args), [half.out.flatten()]),
+            # the current ones: the upsample a mask word a thread (or a pixel, capped at 32 registers),
+            # the downsample's block written out, background normals not written
+            "after": (half._upsample.kernel, half._upsample.dim, half._upsample.inputs, half._upsample.outputs),
             "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.size,
                             upsample_before.downsample_inputs(*down_args), halves_flat),
-            "down after": (upsample_after.fast_math_kernels()[0], half.half_depth.size,
-                           upsample_after.downsample_inputs(*down_args), halves_flat),
+            "down after": (upsample_after.fast_math_kernels()[0], half.half_depth.size, half._downsample_inputs,
+                           halves_flat),
         }
         for tag, (kernel, dim, inputs, out) in launches.items():
             def launch(kernel=kernel, dim=dim, inputs=inputs, out=out):

@@ -217,7 +217,7 @@ def precompile(dev) -> dict:
     lean = importlib.import_module("hbao_warp.lean")
     importlib.import_module("hbao_warp.reference")  # defines the ray tracer's kernels (its module below)
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
-               raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel,
+               raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel, upsample.upsample_words_kernel,
                *upsample.fast_math_kernels(), blur_kernel(True), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel, lean.lean_gather_floor_kernel, lean.lean_layered_gather_floor_kernel,
                *lean.lean_kernels(True), *lean.lean_kernels(False)]
     modules = list({id(m): m for m in [*(k.module for k in kernels), wp.get_module("hbao_warp.reference")]}.values())

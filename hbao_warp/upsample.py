@@ -192,36 +192,14 @@ def upsample_tap(acc: wp.vec4, zs: float, value: float, n: wp.vec3, x: int, y: i
     return wp.vec4(acc[0] + w * value, acc[1] + w, best_error, best_ao)
 
 
-@wp.kernel
-def upsample_kernel(
-    ao_half_ptr: wp.uint64,
-    depth_half_ptr: wp.uint64,
-    normal_half_ptr: wp.uint64,
-    half_width: int,
-    half_height: int,
-    intr_half: wp.vec4,
-    depth: wp.array(dtype=float),
-    mask: wp.array(dtype=wp.bool),
-    width: int,
-    intr: wp.vec4,
-    sharpness: float,
-    out: wp.array(dtype=float),
-):
-    """Launched 1-D over the H W pixels, on flat views of every buffer (:func:`upsample_inputs`),
-    the half-resolution ones read through arrays built here from their addresses, whose element
-    stride the compiler then knows: a tap's address is one 32-bit multiply-add, where 2-D indexing
-    costs a 64-bit one and sign extensions for each of the twelve loads."""
-    t = wp.tid()
-    n_half = half_width * half_height
-    ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
-    depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
-    normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
+@wp.func
+def upsample_pixel(t: int, z: float, ao_half: wp.array(dtype=float), depth_half: wp.array(dtype=float),
+                   normal_half: wp.array(dtype=wp.vec3), half_width: int, half_height: int, intr_half: wp.vec4,
+                   width: int, intr: wp.vec4, sharpness: float) -> float:
+    """The upsampled AO of covered pixel ``t`` (flat index, depth ``z``) from the flat
+    half-resolution buffers."""
     j = t / width
     i = t - j * width
-    z = covered_depth_at(depth, mask, t)
-    if z == 0.0:
-        out[t] = 1.0
-        return
     px = float(i) + 0.5
     py = float(j) + 0.5
     # What every tap shares, computed once: the pixel's view ray and its length (the grazing test
@@ -266,9 +244,90 @@ def upsample_kernel(
     acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and in_yb, fx * fy, z, ray, grazing,
                        sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
     if acc[1] > 1.0e-20:
-        out[t] = wp.clamp(acc[0] / acc[1], 0.0, 1.0)
-    else:
-        out[t] = wp.clamp(acc[3], 0.0, 1.0)
+        return wp.clamp(acc[0] / acc[1], 0.0, 1.0)
+    return wp.clamp(acc[3], 0.0, 1.0)
+
+
+@wp.kernel
+def upsample_kernel(
+    ao_half_ptr: wp.uint64,
+    depth_half_ptr: wp.uint64,
+    normal_half_ptr: wp.uint64,
+    half_width: int,
+    half_height: int,
+    intr_half: wp.vec4,
+    depth: wp.array(dtype=float),
+    mask: wp.array(dtype=wp.bool),
+    width: int,
+    intr: wp.vec4,
+    sharpness: float,
+    out: wp.array(dtype=float),
+):
+    """Launched 1-D over the H W pixels, on flat views of every buffer (:func:`upsample_inputs`),
+    the half-resolution ones read through arrays built here from their addresses, whose element
+    stride the compiler then knows: a tap's address is one 32-bit multiply-add, where 2-D indexing
+    costs a 64-bit one and sign extensions for each of the twelve loads. Any width;
+    :data:`upsample_words_kernel` is the faster one where the width allows."""
+    t = wp.tid()
+    z = covered_depth_at(depth, mask, t)
+    if z == 0.0:
+        out[t] = 1.0
+        return
+    n_half = half_width * half_height
+    ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
+    depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
+    normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
+    out[t] = upsample_pixel(t, z, ao_half, depth_half, normal_half, half_width, half_height, intr_half, width, intr,
+                            sharpness)
+
+
+@wp.kernel
+def upsample_words_kernel(
+    ao_half_ptr: wp.uint64,
+    depth_half_ptr: wp.uint64,
+    normal_half_ptr: wp.uint64,
+    half_width: int,
+    half_height: int,
+    intr_half: wp.vec4,
+    depth: wp.array(dtype=float),
+    mask_ptr: wp.uint64,
+    width: int,
+    intr: wp.vec4,
+    sharpness: float,
+    pixels_per_word: int,
+    out: wp.array(dtype=float),
+):
+    """:data:`upsample_kernel` for a width ``W`` that is a multiple of 4 and a mask whose address
+    is a multiple of 4 (:class:`Upsample` checks): one thread per 32-bit word of the mask, four
+    pixels of a row (a ``wp.bool`` is one byte, 0 or 1), launched over ``H W / 4``. A word of
+    four background pixels writes its four 1s and stops, so the background (89% of a 4K frame
+    of the Dragon) costs a quarter of the threads; the covered pixels of a word are upsampled one
+    after the other. ``pixels_per_word`` is 4, passed at run time so that the loop stays a loop
+    (unrolled, four copies of the pixel would need more registers). On an H100 at 4K 0.034 ms
+    against 0.050 for the per-pixel kernel; at 800x600 0.0062 against 0.0058."""
+    w = wp.tid()
+    words = wp.array(ptr=mask_ptr, shape=(out.shape[0] / 4,), dtype=wp.int32)
+    m = words[w]
+    t0 = 4 * w
+    if m == 0:
+        out[t0] = 1.0
+        out[t0 + 1] = 1.0
+        out[t0 + 2] = 1.0
+        out[t0 + 3] = 1.0
+        return
+    n_half = half_width * half_height
+    ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
+    depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
+    normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
+    for a in range(pixels_per_word):
+        t = t0 + a
+        value = float(1.0)
+        if ((m >> (8 * a)) & 255) != 0:
+            z = depth[t]
+            if wp.isfinite(z) and z > 0.0:
+                value = upsample_pixel(t, z, ao_half, depth_half, normal_half, half_width, half_height, intr_half,
+                                       width, intr, sharpness)
+        out[t] = value
 
 
 def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float) -> list:
@@ -283,24 +342,55 @@ def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, in
             int(half_height), intr_half, depth.flatten(), mask.flatten(), int(depth.shape[1]), intr, float(sharpness)]
 
 
+class Upsample:
+    """The upsample from the half-resolution AO, depth and normals into ``out`` (H, W), its
+    launch made once: :data:`upsample_words_kernel` where the width is a multiple of 4 and the
+    mask is contiguous with a 4-byte aligned address, :data:`upsample_kernel` otherwise; fast
+    math or IEEE as ``fast_math`` says. The buffers must outlive it (it holds addresses)."""
+
+    def __init__(self, ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float, out,
+                 fast_math: bool, device):
+        self.device = device
+        height, width = depth.shape
+        self.inputs = upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness)
+        self.outputs = [out.flatten()]
+        self.words = width % 4 == 0 and mask.is_contiguous and mask.ptr is not None and mask.ptr % 4 == 0
+        kernels = fast_math_kernels() if fast_math else (downsample_kernel, upsample_kernel, upsample_words_kernel)
+        if self.words:
+            self.kernel, self.dim = kernels[2], height * width // 4
+            self.inputs[7] = wp.uint64(mask.ptr)
+            self.inputs.append(4)
+        else:
+            self.kernel, self.dim = kernels[1], height * width
+
+    def run(self) -> None:
+        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, outputs=self.outputs, device=self.device)
+
+
 _FAST: dict[str, wp.Kernel] = {}
 
-# Registers per thread of the fast upsample on CUDA (48 uncapped). Its time is the latency of one
-# pixel's loads, hidden by more resident warps: on an H100 at 4K (the Dragon) 32 registers took
-# 0.050 ms against 0.062 uncapped and 0.055 at 40 (at 800x600 0.0058 against 0.0056). Four pixels
-# a thread sharing their taps' 8 texels (85 registers) was slower: 0.071 ms, 0.061 capped at 64.
+# Registers per thread of the fast upsamples on CUDA. Their time is the latency of one pixel's
+# loads, hidden by more resident warps. The per-pixel kernel (48 uncapped): on an H100 at 4K (the
+# Dragon) 32 registers took 0.050 ms against 0.062 uncapped and 0.055 at 40 (at 800x600 0.0058
+# against 0.0056); four pixels a thread sharing their taps' 8 texels (85 registers) was slower:
+# 0.071 ms, 0.061 capped at 64. The word kernel: 48 registers 0.0336 ms, uncapped 0.0337, 40
+# 0.0359, 32 0.0498.
 FAST_UPSAMPLE_REGISTERS = 32
+FAST_UPSAMPLE_WORDS_REGISTERS = 48
 
 
-def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel]:
-    """``(downsample, upsample)`` compiled with fast math (approximate division, square root and
-    exp on CUDA), each in a module of its own; used when ``HBAOParams.fast_math`` is set."""
+def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:
+    """``(downsample, upsample, upsample_words)`` compiled with fast math (approximate division,
+    square root and exp on CUDA), each in a module of its own; used when ``HBAOParams.fast_math``
+    is set."""
     if not _FAST:
         options = {"fast_math": True, "enable_backward": False}
         _FAST["downsample"] = wp.kernel(downsample_kernel.func, module="unique", module_options=options)
         _FAST["upsample"] = wp.kernel(upsample_kernel.func, module="unique", module_options=options,
                                       cuda_max_registers=FAST_UPSAMPLE_REGISTERS)
-    return _FAST["downsample"], _FAST["upsample"]
+        _FAST["upsample_words"] = wp.kernel(upsample_words_kernel.func, module="unique", module_options=options,
+                                            cuda_max_registers=FAST_UPSAMPLE_WORDS_REGISTERS)
+    return _FAST["downsample"], _FAST["upsample"], _FAST["upsample_words"]
 
 
 def _check_sharpness(sharpness) -> float:
@@ -332,15 +422,14 @@ class HalfResAO:
         self.half_ao = wp.empty(hshape, dtype=float, device=dev)
         self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
         self.sharpness = _check_sharpness(sharpness)
-        # Flat views made once, so that a replay only launches.
-        self._upsample_inputs = upsample_inputs(self.half_ao, self.half_depth, self.half_normal, self.half_intr,
-                                                depth, mask, self.intr, self.sharpness)
-        self._out_flat = self.out.flatten()
+        # Flat views and launches made once, so that a replay only launches.
+        self._upsample = Upsample(self.half_ao, self.half_depth, self.half_normal, self.half_intr, depth, mask, self.intr,
+                                  self.sharpness, self.out, params.fast_math, dev)
         # Background normals are not written (see downsample_kernel): self.half_normal starts at 0
         # and later holds finite normals only.
         self._downsample_inputs = downsample_inputs(depth, normal, mask, self.intr, background_normals=False)
         self._half_flat = [self.half_depth.flatten(), self.half_normal.flatten(), self.half_mask.flatten()]
-        self.kernels = fast_math_kernels() if params.fast_math else (downsample_kernel, upsample_kernel)
+        self.kernels = fast_math_kernels() if params.fast_math else (downsample_kernel, upsample_kernel, upsample_words_kernel)
         inner_params = params.replace(ao_resolution="full")
         args = (self.half_depth, self.half_normal, self.half_mask, self.half_intrinsics, inner_params, radius, dev)
         if params.deinterleaved:
@@ -356,8 +445,7 @@ class HalfResAO:
                   outputs=self._half_flat, device=self.device)
 
     def upsample(self):
-        wp.launch(self.kernels[1], dim=self.shape[0] * self.shape[1], inputs=self._upsample_inputs,
-                  outputs=[self._out_flat], device=self.device)
+        self._upsample.run()
 
     def run(self) -> wp.array:
         self.downsample()
@@ -406,9 +494,8 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
     # Held here: the kernel gets the first three by address, so copies made for another device
     # must outlive the launch.
     sources = [_on_device(a, dev) for a in (ao_half, half.depth, half.normal, gbuffer.depth, gbuffer.mask)]
-    inputs = upsample_inputs(*sources[:3], half.intrinsics_wp, *sources[3:], gbuffer.intrinsics_wp,
-                             _check_sharpness(sharpness))
-    wp.launch(upsample_kernel, dim=shape[0] * shape[1], inputs=inputs, outputs=[out.flatten()], device=dev)
+    Upsample(*sources[:3], half.intrinsics_wp, *sources[3:], gbuffer.intrinsics_wp, _check_sharpness(sharpness), out,
+             fast_math=False, device=dev).run()
     return out
 
 

@@ -1,6 +1,7 @@
 """Performance variants against the estimator they speed up: fast-math kernels, half resolution
 with its depth-aware upsample, deinterleaved layers, and the gather floors."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -20,7 +21,8 @@ from hbao_warp.fast import (
     horizon_noise,
 )
 from hbao_warp.pipeline import Frame
-from hbao_warp.upsample import depth_aware_upsample, downsample_gbuffer, hbao_half
+from hbao_warp.upsample import (Upsample, depth_aware_upsample, downsample_gbuffer, hbao_half, upsample_inputs,
+                               upsample_kernel)
 
 from test_ao import DEVICE, height_field_scene, plate_scene, planes_gbuffer
 
@@ -283,9 +285,42 @@ def test_upsample_matches_its_formula_in_numpy(odd_courtyard):
     ao_half[10, 12] = np.nan
     expected = upsample_in_numpy(ao_half, half, gb, 40.0)
     got = depth_aware_upsample(ao_half, half, gb, sharpness=40.0).numpy()
+    ao_half_wp = wp.array(ao_half, dtype=float, device=DEVICE)
+    assert not Upsample(ao_half_wp, half.depth, half.normal, half.intrinsics_wp, gb.depth, gb.mask, gb.intrinsics_wp,
+                        40.0, wp.empty(gb.depth.shape, dtype=float, device=DEVICE), False, DEVICE).words  # 67 wide
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, expected, atol=2e-5)
     assert np.all(got[~covered(gb)] == 1.0) and (expected[covered(gb)] < 0.99).mean() > 0.5
+
+
+def test_upsample_word_kernel_matches_its_formula_and_the_pixel_kernel():
+    """A width that is a multiple of 4 takes the kernel of a mask word a thread: the formula in
+    float64 again, and bit for bit the per-pixel kernel's image, with a covered pixel of unusable
+    depth (NaN: background) and words of every mix of covered and background pixels."""
+    gb = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 68, 45), device=DEVICE)
+    depth = gb.depth.numpy()
+    mask = covered(gb)
+    j, i = np.argwhere(mask)[len(np.argwhere(mask)) // 2]
+    depth[j, i] = np.nan
+    gb = dataclasses.replace(gb, depth=wp.array(depth, dtype=float, device=DEVICE), depth_is_packed=False)
+    words = mask.reshape(45, 17, 4).sum(-1)
+    assert {0, 1, 2, 3, 4} <= set(np.unique(words))
+    half = downsample_gbuffer(gb)
+    rng = np.random.default_rng(5)
+    ao_half = rng.uniform(0.0, 1.0, half.depth.shape).astype(np.float32)
+    expected = upsample_in_numpy(ao_half, half, gb, 40.0)
+    got = depth_aware_upsample(ao_half, half, gb, sharpness=40.0).numpy()
+    np.testing.assert_allclose(got, expected, atol=2e-5)
+    assert got[j, i] == 1.0
+    ao_half_wp = wp.array(ao_half, dtype=float, device=DEVICE)
+    per_pixel = wp.empty(gb.depth.shape, dtype=float, device=DEVICE)
+    up = Upsample(ao_half_wp, half.depth, half.normal, half.intrinsics_wp, gb.depth, gb.mask, gb.intrinsics_wp, 40.0,
+                  per_pixel, fast_math=False, device=DEVICE)
+    assert up.words
+    inputs = upsample_inputs(ao_half_wp, half.depth, half.normal, half.intrinsics_wp, gb.depth, gb.mask,
+                             gb.intrinsics_wp, 40.0)
+    wp.launch(upsample_kernel, dim=gb.depth.size, inputs=inputs, outputs=[per_pixel.flatten()], device=DEVICE)
+    np.testing.assert_array_equal(got, per_pixel.numpy())
 
 
 # ---------------------------------------------------------------------------------------------
