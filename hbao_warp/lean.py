@@ -725,9 +725,9 @@ def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height:
     row's 4 pixels ``4x .. 4x + 3`` are then one 32-bit word of the mask (a ``wp.bool`` is one
     byte, 0 or 1), so a thread reads one word and, where it is 0 (all four pixels background),
     writes its four zeros without reading the depth. Where the Dragon covers 11% of a 4K frame
-    nearly 9 in 10 words are 0: on an H200, 0.0150 ms against 0.0237 for the 2-D kernel (0.0238
-    reading the packed depth alone), 0.0024 against 0.0031 at 800x600; a thread per 4x4 block
-    (four words, 16 layers written) took 0.0168."""
+    nearly 9 in 10 words are 0: on an H100, 0.0182 ms against 0.0264 for the 2-D kernel, 0.0025
+    against 0.0031 at 800x600 (H200: 0.0150 against 0.0237, 0.0238 reading the packed depth alone);
+    a thread per 4x4 block (four words, 16 layers written) took 0.0168 on the H200."""
     t = wp.tid()
     j = t / layer_w
     x = t - j * layer_w
