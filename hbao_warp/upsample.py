@@ -303,8 +303,10 @@ def upsample_words_kernel(
     four background pixels writes its four 1s and stops, so the background (89% of a 4K frame
     of the Dragon) costs a quarter of the threads; the covered pixels of a word are upsampled one
     after the other. ``pixels_per_word`` is 4, passed at run time so that the loop stays a loop
-    (unrolled, four copies of the pixel would need more registers). On an H100 at 4K 0.034 ms
-    against 0.050 for the per-pixel kernel; at 800x600 0.0062 against 0.0058."""
+    (unrolled, four copies of the pixel would need more registers). The image is bit for bit the
+    per-pixel kernel's. Fast math, on an H100 at 4K: 0.034 ms against 0.050 for the per-pixel
+    kernel, at 800x600 0.0062 against 0.0058; IEEE, on an H200: 0.040 against 0.070 at 4K,
+    0.0088 against 0.0073 at 800x600."""
     w = wp.tid()
     words = wp.array(ptr=mask_ptr, shape=(out.shape[0] / 4,), dtype=wp.int32)
     m = words[w]
