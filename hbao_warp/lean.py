@@ -754,6 +754,12 @@ def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height:
     layers[texel + 3 * layer_size] = z3
 
 
+def mask_words_fit(width: int, mask) -> bool:
+    """Whether the (H, ``width``) ``mask`` can be read a 32-bit word, four pixels of a row, at a
+    time: the width a multiple of 4, the mask contiguous and its address a multiple of 4."""
+    return width % 4 == 0 and mask.is_contiguous and mask.ptr is not None and mask.ptr % 4 == 0
+
+
 class Deinterleave:
     """The deinterleave pass from the (H, W) ``depth`` and ``mask`` into the (16, Hq, Wq)
     ``layers``, its arguments made once. It takes :data:`deinterleave_words_kernel` where the
@@ -767,8 +773,7 @@ class Deinterleave:
         height, width = depth.shape
         self.device = layers.device
         self.dim = 4 * layer_h * layer_w
-        self.words = (width % 4 == 0 and depth.is_contiguous and mask.is_contiguous and mask.ptr is not None
-                      and mask.ptr % 4 == 0)
+        self.words = depth.is_contiguous and mask_words_fit(width, mask)
         if self.words:
             self.kernel = deinterleave_words_kernel
             self.inputs = [wp.uint64(depth.ptr), wp.uint64(mask.ptr), int(height), int(layer_w), int(layer_h),

@@ -32,6 +32,7 @@ from ._device import resolve_device
 from .ao import (GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth_at, facing_normal,
                  tangent_plane_depth)
 from .camera import unproject, view_ray
+from .lean import mask_words_fit
 from .params import HBAOParams
 from .raster import GBuffer
 
@@ -356,8 +357,8 @@ class Upsample:
         height, width = depth.shape
         self.inputs = upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness)
         self.outputs = [out.flatten()]
-        self.words = width % 4 == 0 and mask.is_contiguous and mask.ptr is not None and mask.ptr % 4 == 0
-        kernels = fast_math_kernels() if fast_math else (downsample_kernel, upsample_kernel, upsample_words_kernel)
+        self.words = mask_words_fit(width, mask)
+        kernels = half_res_kernels(fast_math)
         if self.words:
             self.kernel, self.dim = kernels[2], height * width // 4
             self.inputs[7] = wp.uint64(mask.ptr)
@@ -393,6 +394,11 @@ def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:
         _FAST["upsample_words"] = wp.kernel(upsample_words_kernel.func, module="unique", module_options=options,
                                             cuda_max_registers=FAST_UPSAMPLE_WORDS_REGISTERS)
     return _FAST["downsample"], _FAST["upsample"], _FAST["upsample_words"]
+
+
+def half_res_kernels(fast_math: bool) -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:
+    """``(downsample, upsample, upsample_words)``: :func:`fast_math_kernels` or the IEEE ones."""
+    return fast_math_kernels() if fast_math else (downsample_kernel, upsample_kernel, upsample_words_kernel)
 
 
 def _check_sharpness(sharpness) -> float:
@@ -431,7 +437,7 @@ class HalfResAO:
         # and later holds finite normals only.
         self._downsample_inputs = downsample_inputs(depth, normal, mask, self.intr, background_normals=False)
         self._half_flat = [self.half_depth.flatten(), self.half_normal.flatten(), self.half_mask.flatten()]
-        self.kernels = fast_math_kernels() if params.fast_math else (downsample_kernel, upsample_kernel, upsample_words_kernel)
+        self.kernels = half_res_kernels(params.fast_math)
         inner_params = params.replace(ao_resolution="full")
         args = (self.half_depth, self.half_normal, self.half_mask, self.half_intrinsics, inner_params, radius, dev)
         if params.deinterleaved:
