@@ -58,6 +58,15 @@ def prefer(z: float, best_z: float, farthest: bool) -> bool:
     return z > 0.0 and (best_z == 0.0 or (farthest and z > best_z) or ((not farthest) and z < best_z))
 
 
+@wp.func
+def mask_depth(covered: bool, z: float) -> float:
+    """Depth ``z`` where ``covered`` and ``z`` is a usable depth (finite, > 0), else 0: the value
+    :func:`~hbao_warp.ao.covered_depth_at` gives, from a mask byte and a depth already loaded."""
+    if covered and wp.isfinite(z) and z > 0.0:
+        return z
+    return 0.0
+
+
 @wp.kernel
 def downsample_kernel(
     depth_ptr: wp.uint64,
@@ -83,8 +92,11 @@ def downsample_kernel(
     the compiler then knows, as in :data:`upsample_kernel`.
 
     The four pixels are written out, not looped over: the block's sample is then one of four
-    indices, where a loop carried its column and row, and the kernel needs 32 registers, not 80
-    (more resident warps to wait on its loads: on an H100 at 4K, 0.029 ms against 0.050)."""
+    indices, where a loop carried its column and row, and the kernel needs 28 registers, not 80
+    (more resident warps to wait on its loads: on an H100 at 4K, 0.029 ms against 0.050). Their
+    mask bytes, then their depths, are loaded together: on an H100 at 4K 0.0165 ms against 0.0201
+    with one load after the other's test, at 800x600 0.0030 against 0.0037 (IEEE: 0.0190 against
+    0.0242 at 4K), the image the same bit for bit."""
     t = wp.tid()
     y = t / half_width
     x = t - y * half_width
@@ -97,17 +109,42 @@ def downsample_kernel(
     k0 = j0 * width + i0
     right = i0 + 1 < width
     down = j0 + 1 < height
-    # The block's covered depths (0 outside the image too), in the order (0, 0), (1, 0), (0, 1), (1, 1).
-    z00 = covered_depth_at(depth, mask, k0)
-    z10 = float(0.0)
-    z01 = float(0.0)
-    z11 = float(0.0)
+    # The block's four mask bytes are loaded before any test, so that they are in flight together
+    # (a test after each load made the next wait on it: four trips to memory, not one). A pixel
+    # past the image's edge reads pixel k0 instead and is masked off after the load.
+    k10 = k0
     if right:
-        z10 = covered_depth_at(depth, mask, k0 + 1)
+        k10 = k0 + 1
+    k01 = k0
     if down:
-        z01 = covered_depth_at(depth, mask, k0 + width)
-        if right:
-            z11 = covered_depth_at(depth, mask, k0 + width + 1)
+        k01 = k0 + width
+    k11 = k01
+    if right:
+        k11 = k01 + 1
+    m00 = mask[k0]
+    m10 = mask[k10]
+    m01 = mask[k01]
+    m11 = mask[k11]
+    m10 = m10 and right
+    m01 = m01 and down
+    m11 = m11 and right and down
+    if not (m00 or m10 or m01 or m11):
+        out_depth[t] = 0.0
+        out_mask[t] = False
+        if background_normals != 0:
+            out_normal[t] = wp.vec3(0.0)
+        return
+    # Then the four depths together; a background pixel's is read and dropped by mask_depth
+    # (it may be anything, NaN included, and never reaches the arithmetic).
+    d00 = depth[k0]
+    d10 = depth[k10]
+    d01 = depth[k01]
+    d11 = depth[k11]
+    # The block's covered depths (0 outside the image too), in the order (0, 0), (1, 0), (0, 1), (1, 1).
+    z00 = mask_depth(m00, d00)
+    z10 = mask_depth(m10, d10)
+    z01 = mask_depth(m01, d01)
+    z11 = mask_depth(m11, d11)
     farthest = (x + y) % 2 == 1
     best_z = float(0.0)
     best = int(0)  # a + 2 b of the sample (a, b)
@@ -194,13 +231,11 @@ def upsample_tap(acc: wp.vec4, zs: float, value: float, n: wp.vec3, x: int, y: i
 
 
 @wp.func
-def upsample_pixel(t: int, z: float, ao_half: wp.array(dtype=float), depth_half: wp.array(dtype=float),
+def upsample_pixel(i: int, j: int, z: float, ao_half: wp.array(dtype=float), depth_half: wp.array(dtype=float),
                    normal_half: wp.array(dtype=wp.vec3), half_width: int, half_height: int, intr_half: wp.vec4,
-                   width: int, intr: wp.vec4, sharpness: float) -> float:
-    """The upsampled AO of covered pixel ``t`` (flat index, depth ``z``) from the flat
+                   intr: wp.vec4, sharpness: float) -> float:
+    """The upsampled AO of covered pixel (column ``i``, row ``j``, depth ``z``) from the flat
     half-resolution buffers."""
-    j = t / width
-    i = t - j * width
     px = float(i) + 0.5
     py = float(j) + 0.5
     # What every tap shares, computed once: the pixel's view ray and its length (the grazing test
@@ -278,8 +313,23 @@ def upsample_kernel(
     ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
     depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
     normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
-    out[t] = upsample_pixel(t, z, ao_half, depth_half, normal_half, half_width, half_height, intr_half, width, intr,
-                            sharpness)
+    j = t / width
+    out[t] = upsample_pixel(t - j * width, j, z, ao_half, depth_half, normal_half, half_width, half_height, intr_half,
+                            intr, sharpness)
+
+
+@wp.func
+def word_pick(a: int, z0: float, z1: float, z2: float, z3: float) -> float:
+    """``z_a`` of four values held in registers (selects: a runtime index into a vector would go
+    through local memory)."""
+    z = z3
+    if a == 0:
+        z = z0
+    elif a == 1:
+        z = z1
+    elif a == 2:
+        z = z2
+    return z
 
 
 @wp.kernel
@@ -304,10 +354,12 @@ def upsample_words_kernel(
     four background pixels writes its four 1s and stops, so the background (89% of a 4K frame
     of the Dragon) costs a quarter of the threads; the covered pixels of a word are upsampled one
     after the other. ``pixels_per_word`` is 4, passed at run time so that the loop stays a loop
-    (unrolled, four copies of the pixel would need more registers). The image is bit for bit the
-    per-pixel kernel's. Fast math, on an H100 at 4K: 0.034 ms against 0.050 for the per-pixel
-    kernel, at 800x600 0.0062 against 0.0058; IEEE, on an H200: 0.040 against 0.070 at 4K,
-    0.0088 against 0.0073 at 800x600."""
+    (unrolled, four copies of the pixel would need more registers; two pixels an iteration, both
+    computed so that their loads overlap, were no faster: 0.0334 ms at 4K). The four depths are
+    loaded before the loop. The image is bit for bit the per-pixel kernel's. Fast math, on an H100
+    at 4K: 0.0328 ms against 0.050 for the per-pixel kernel (0.0336 with a depth load in each
+    iteration), at 800x600 0.0054-0.0057 against 0.0058; IEEE, on an H100 at 4K, 0.040 (on an
+    H200 against 0.070 for the per-pixel kernel, at 800x600 0.0088 against 0.0073)."""
     w = wp.tid()
     words = wp.array(ptr=mask_ptr, shape=(out.shape[0] / 4,), dtype=wp.int32)
     m = words[w]
@@ -318,19 +370,26 @@ def upsample_words_kernel(
         out[t0 + 2] = 1.0
         out[t0 + 3] = 1.0
         return
+    # The word's four depths are loaded together before the loop (one trip to memory, where a
+    # load in each iteration made four), and its row found once: the four pixels share it.
+    z0 = depth[t0]
+    z1 = depth[t0 + 1]
+    z2 = depth[t0 + 2]
+    z3 = depth[t0 + 3]
+    j = t0 / width
+    i0 = t0 - j * width
     n_half = half_width * half_height
     ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
     depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
     normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
     for a in range(pixels_per_word):
-        t = t0 + a
         value = float(1.0)
+        z = word_pick(a, z0, z1, z2, z3)
         if ((m >> (8 * a)) & 255) != 0:
-            z = depth[t]
             if wp.isfinite(z) and z > 0.0:
-                value = upsample_pixel(t, z, ao_half, depth_half, normal_half, half_width, half_height, intr_half,
-                                       width, intr, sharpness)
-        out[t] = value
+                value = upsample_pixel(i0 + a, j, z, ao_half, depth_half, normal_half, half_width, half_height,
+                                       intr_half, intr, sharpness)
+        out[t0 + a] = value
 
 
 def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float) -> list:
@@ -376,10 +435,11 @@ _FAST: dict[str, wp.Kernel] = {}
 # loads, hidden by more resident warps. The per-pixel kernel (48 uncapped): on an H100 at 4K (the
 # Dragon) 32 registers took 0.050 ms against 0.062 uncapped and 0.055 at 40 (at 800x600 0.0058
 # against 0.0056); four pixels a thread sharing their taps' 8 texels (85 registers) was slower:
-# 0.071 ms, 0.061 capped at 64. The word kernel: 48 registers 0.0336 ms, uncapped 0.0337, 40
-# 0.0359, 32 0.0498.
+# 0.071 ms, 0.061 capped at 64. The word kernel (its four depths loaded before its loop) takes 56
+# uncapped: 0.0328 ms at 4K and 0.0057 at 800x600, against 0.0330 / 0.0057 at 56, 0.0335 / 0.0059
+# at 48 and 0.0378 / 0.0062 at 40.
 FAST_UPSAMPLE_REGISTERS = 32
-FAST_UPSAMPLE_WORDS_REGISTERS = 48
+FAST_UPSAMPLE_WORDS_REGISTERS = None
 
 
 def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:

@@ -240,6 +240,33 @@ def test_downsample_matches_its_rule_in_numpy(odd_courtyard):
     np.testing.assert_array_equal(half.mask.numpy(), expected > 0)
 
 
+def test_downsample_ignores_background_depth(odd_courtyard):
+    """The downsample loads a block's four depths together and drops the background ones after
+    the load: NaN, negative or huge values there change nothing, at the image's cut-off edges
+    too, and a covered pixel of unusable depth counts as background."""
+    gb = odd_courtyard
+    half = downsample_gbuffer(gb)
+    depth, mask = gb.depth.numpy().copy(), covered(gb)
+    background = np.argwhere(~mask)
+    assert len(background) > 100
+    junk = np.array([np.nan, -1.0, 1.0e30, np.inf], dtype=np.float32)
+    depth[~mask] = junk[np.arange(len(background)) % 4]
+    noisy = downsample_gbuffer(dataclasses.replace(gb, depth=wp.array(depth, dtype=float, device=DEVICE),
+                                                   depth_is_packed=False))
+    np.testing.assert_array_equal(noisy.depth.numpy(), half.depth.numpy())
+    np.testing.assert_array_equal(noisy.mask.numpy(), half.mask.numpy())
+    np.testing.assert_array_equal(noisy.normal.numpy(), half.normal.numpy())
+    # A block whose only covered pixel has a NaN depth is background at half resolution.
+    hm = half.mask.numpy()
+    y, x = np.argwhere(hm)[len(np.argwhere(hm)) // 3]
+    block = depth[2 * y:2 * y + 2, 2 * x:2 * x + 2]
+    block[mask[2 * y:2 * y + 2, 2 * x:2 * x + 2]] = np.nan
+    lost = downsample_gbuffer(dataclasses.replace(gb, depth=wp.array(depth, dtype=float, device=DEVICE),
+                                                  depth_is_packed=False))
+    assert not lost.mask.numpy()[y, x] and lost.depth.numpy()[y, x] == 0.0
+    assert lost.mask.numpy().sum() == hm.sum() - 1
+
+
 def upsample_in_numpy(ao_half, half, gb, sharpness):
     """The upsample of the upsample module's docstring, written again in float64 numpy."""
     depth, mask = gb.depth.numpy().astype(np.float64), covered(gb)
