@@ -337,7 +337,12 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     depth is read through an array built in the kernel from its address (``ptr``), whose element
     stride the compiler then knows. Each warp takes an 8 x 4 tile of pixels (or of one layer's
     texels): at a silhouette fewer warps are part covered than with 32 pixels of a row, and a
-    warp's loads still touch four 32-byte sectors.
+    warp's loads still touch four 32-byte sectors. They are compiled without Warp's grid-stride
+    loop (``grid_stride=False``: a thread per launch index, no 64-bit loop counter in the prologue;
+    the fast interleaved kernel keeps 68 registers, not 76): on an H100, 1.02x at 4K (8x8, both
+    layouts, at twice the radius 1.015x) and 1.06x (interleaved) and 1.02x (layered) at 800x600,
+    the image the same bit for bit. Their gather floors and the deinterleave pass are launched the
+    same way (the deinterleave 0.0176 ms against 0.0181 at 4K), so a floor is timed as its kernel.
 
     interleaved, over :func:`packed_launch_dim` threads: ``(packed, packed.ptr, normal, intr,
     inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
@@ -390,7 +395,7 @@ def _build(fast_math: bool, max_registers: int | None):
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
 
-    @wp.kernel(module_options=options, module="unique", **extra)
+    @wp.kernel(module_options=options, module="unique", grid_stride=False, **extra)
     def horizon_lean(
         packed: wp.array(dtype=float),
         packed_ptr: wp.uint64,
@@ -464,7 +469,7 @@ def _build(fast_math: bool, max_registers: int | None):
         occlusion = total / (float(directions) * (1.0 - sin_bias))
         out[t] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
 
-    @wp.kernel(module_options=options, module="unique", **extra)
+    @wp.kernel(module_options=options, module="unique", grid_stride=False, **extra)
     def horizon_lean_layered(
         layers: wp.array(dtype=float),
         layers_ptr: wp.uint64,
@@ -554,7 +559,7 @@ def _build(fast_math: bool, max_registers: int | None):
 # ---------------------------------------------------------------------------------------------
 # Gather floors: the lean kernels' loads and loop, no AO math
 # ---------------------------------------------------------------------------------------------
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, grid_stride=False)
 def lean_gather_floor_kernel(
     packed: wp.array(dtype=float),
     packed_ptr: wp.uint64,
@@ -608,7 +613,7 @@ def lean_gather_floor_kernel(
     out[t] = total
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, grid_stride=False)
 def lean_layered_gather_floor_kernel(
     layers: wp.array(dtype=float),
     layers_ptr: wp.uint64,
@@ -717,7 +722,7 @@ def word_depth(word: int, byte: int, z: float) -> float:
     return 0.0
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, grid_stride=False)
 def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height: int, layer_w: int, layer_h: int,
                               layers: wp.array(dtype=float)):
     """:data:`deinterleave_layers_kernel` for a width ``W = 4 Wq`` and a mask whose address is a

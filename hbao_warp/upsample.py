@@ -67,7 +67,7 @@ def mask_depth(covered: bool, z: float) -> float:
     return 0.0
 
 
-@wp.kernel
+@wp.kernel(grid_stride=False)
 def downsample_kernel(
     depth_ptr: wp.uint64,
     normal_ptr: wp.uint64,
@@ -96,7 +96,8 @@ def downsample_kernel(
     (more resident warps to wait on its loads: on an H100 at 4K, 0.029 ms against 0.050). Their
     mask bytes, then their depths, are loaded together: on an H100 at 4K 0.0165 ms against 0.0201
     with one load after the other's test, at 800x600 0.0030 against 0.0037 (IEEE: 0.0190 against
-    0.0242 at 4K), the image the same bit for bit."""
+    0.0242 at 4K), the image the same bit for bit; without Warp's grid-stride loop
+    (``grid_stride=False``, as the lean AO kernels) 0.0144 and 0.0028."""
     t = wp.tid()
     y = t / half_width
     x = t - y * half_width
@@ -332,7 +333,7 @@ def word_pick(a: int, z0: float, z1: float, z2: float, z3: float) -> float:
     return z
 
 
-@wp.kernel
+@wp.kernel(grid_stride=False)
 def upsample_words_kernel(
     ao_half_ptr: wp.uint64,
     depth_half_ptr: wp.uint64,
@@ -359,7 +360,9 @@ def upsample_words_kernel(
     loaded before the loop. The image is bit for bit the per-pixel kernel's. Fast math, on an H100
     at 4K: 0.0328 ms against 0.050 for the per-pixel kernel (0.0336 with a depth load in each
     iteration), at 800x600 0.0054-0.0057 against 0.0058; IEEE, on an H100 at 4K, 0.040 (on an
-    H200 against 0.070 for the per-pixel kernel, at 800x600 0.0088 against 0.0073)."""
+    H200 against 0.070 for the per-pixel kernel, at 800x600 0.0088 against 0.0073). Without Warp's
+    grid-stride loop (``grid_stride=False``) 0.0312 ms at 4K against 0.0328, at 800x600 0.0060
+    against 0.0053: kept for the large images, where half resolution pays."""
     w = wp.tid()
     words = wp.array(ptr=mask_ptr, shape=(out.shape[0] / 4,), dtype=wp.int32)
     m = words[w]
@@ -448,10 +451,12 @@ def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:
     is set."""
     if not _FAST:
         options = {"fast_math": True, "enable_backward": False}
-        _FAST["downsample"] = wp.kernel(downsample_kernel.func, module="unique", module_options=options)
+        _FAST["downsample"] = wp.kernel(downsample_kernel.func, module="unique", module_options=options,
+                                        grid_stride=False)
         _FAST["upsample"] = wp.kernel(upsample_kernel.func, module="unique", module_options=options,
                                       cuda_max_registers=FAST_UPSAMPLE_REGISTERS)
         _FAST["upsample_words"] = wp.kernel(upsample_words_kernel.func, module="unique", module_options=options,
+                                            grid_stride=False,
                                             cuda_max_registers=FAST_UPSAMPLE_WORDS_REGISTERS)
     return _FAST["downsample"], _FAST["upsample"], _FAST["upsample_words"]
 
