@@ -197,95 +197,97 @@ def downsample_inputs(depth, normal, mask, intr, background_normals: bool = True
             half_shape(depth.shape)[1], int(bool(background_normals))]
 
 
-@wp.func
-def upsample_tap(acc: wp.vec4, zs: float, value: float, n: wp.vec3, x: int, y: int, inside: bool, bilinear: float,
-                 z: float, ray: wp.vec3, grazing: float, sharpness_over_z: float, intr_half: wp.vec4,
-                 inv_fx_half: float, inv_fy_half: float) -> wp.vec4:
-    """One tap of the upsample: half-resolution texel (x, y) of depth ``zs``, AO ``value`` and
-    normal ``n``, with bilinear weight ``bilinear``, added to ``acc = (sum of w AO, sum of w,
-    smallest |error|, the AO at it)`` for the pixel of depth ``z`` on ``ray``. A texel outside
-    the half-resolution image, on background or with a non-finite AO adds nothing.
+@wp.struct
+class HalfTexel:
+    """What a tap needs of one half-resolution texel, read once however many pixels use it."""
 
-    Written without branches (selects), so that the compiler keeps the tap's loads ahead of the
-    arithmetic instead of moving them into a branch, where they would wait on its test."""
-    valid = inside and zs != 0.0 and wp.isfinite(value)
-    # The texel's tangent plane (through its point zs * ray_s, normal n) along the pixel's ray:
-    # depth n.p / n.ray, or the texel's own depth where the plane faces away or grazes.
+    zs: float  # depth (0: background)
+    value: float  # AO
+    n: wp.vec3  # normal
+    n_p: float  # zs times n . (the texel's centre ray): its tangent plane is n . q = n_p
+    valid: bool  # inside the half-resolution image, covered, with a finite AO
+
+
+@wp.func
+def load_texel(ao_half: wp.array(dtype=float), depth_half: wp.array(dtype=float), normal_half: wp.array(dtype=wp.vec3),
+               x: int, y: int, half_width: int, half_height: int, intr_half: wp.vec4, inv_fx_half: float,
+               inv_fy_half: float) -> HalfTexel:
+    """Texel (x, y) of the flat half-resolution buffers, read from indices clamped into them
+    (unconditionally, so that every texel's loads are in flight together; one outside the image
+    is marked not valid)."""
+    xc = wp.clamp(x, 0, half_width - 1)
+    yc = wp.clamp(y, 0, half_height - 1)
+    k = yc * half_width + xc
+    s = HalfTexel()
+    s.zs = depth_half[k]
+    s.value = ao_half[k]
+    s.n = normal_half[k]
     ray_s = wp.vec3((float(x) + 0.5 - intr_half[2]) * inv_fx_half, (intr_half[3] - float(y) - 0.5) * inv_fy_half, -1.0)
-    n_p = zs * wp.dot(n, ray_s)
-    n_ray = wp.dot(n, ray)
-    predicted = zs
-    if n_p < 0.0 and n_ray < -grazing:
-        predicted = n_p / n_ray
+    s.n_p = s.zs * wp.dot(s.n, ray_s)
+    s.valid = xc == x and yc == y and s.zs != 0.0 and wp.isfinite(s.value)
+    return s
+
+
+@wp.func
+def upsample_tap(acc: wp.vec4, s: HalfTexel, bilinear: float, z: float, ray: wp.vec3, grazing: float,
+                 sharpness_over_z: float) -> wp.vec4:
+    """One tap of the upsample: texel ``s`` with bilinear weight ``bilinear``, added to ``acc =
+    (sum of w AO, sum of w, smallest |error|, the AO at it)`` for the pixel of depth ``z`` on
+    ``ray``. A texel that is not valid adds nothing."""
+    # The texel's tangent plane along the pixel's ray: depth n_p / n.ray, or the texel's own depth
+    # where the plane faces away or grazes.
+    n_ray = wp.dot(s.n, ray)
+    predicted = s.zs
+    if s.n_p < 0.0 and n_ray < -grazing:
+        predicted = s.n_p / n_ray
         if not (predicted > 0.0):
-            predicted = zs
+            predicted = s.zs
     error = (z - predicted) * sharpness_over_z
-    if not valid:
+    if not s.valid:
         return acc
     w = bilinear * wp.exp(-error * error)
     best_error = acc[2]
     best_ao = acc[3]
     if wp.abs(error) < best_error:
         best_error = wp.abs(error)
-        best_ao = value
-    return wp.vec4(acc[0] + w * value, acc[1] + w, best_error, best_ao)
+        best_ao = s.value
+    return wp.vec4(acc[0] + w * s.value, acc[1] + w, best_error, best_ao)
 
 
 @wp.func
-def upsample_pixel(i: int, j: int, z: float, ao_half: wp.array(dtype=float), depth_half: wp.array(dtype=float),
-                   normal_half: wp.array(dtype=wp.vec3), half_width: int, half_height: int, intr_half: wp.vec4,
+def half_origin(i: int, j: int) -> wp.vec2i:
+    """(x0, y0): the half-resolution texel whose centre is left of and above pixel (i, j)'s; the
+    pixel blends texels x0, x0 + 1 and y0, y0 + 1."""
+    return wp.vec2i(int(wp.floor(0.5 * (float(i) + 0.5) - 0.5)), int(wp.floor(0.5 * (float(j) + 0.5) - 0.5)))
+
+
+@wp.func
+def upsample_pixel(i: int, j: int, z: float, s_aa: HalfTexel, s_ba: HalfTexel, s_ab: HalfTexel, s_bb: HalfTexel,
                    intr: wp.vec4, sharpness: float) -> float:
-    """The upsampled AO of covered pixel (column ``i``, row ``j``, depth ``z``) from the flat
-    half-resolution buffers."""
+    """The upsampled AO of covered pixel (column ``i``, row ``j``, depth ``z``) from its four
+    texels (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1) (:func:`half_origin`)."""
     px = float(i) + 0.5
     py = float(j) + 0.5
-    # What every tap shares, computed once: the pixel's view ray and its length (the grazing test
-    # of tangent_plane_depth), the depth error's scale, the half-resolution reciprocals. A tap then
-    # costs one division, where tangent_plane_depth and unproject would cost five.
+    # What the taps share: the pixel's view ray and its length (the grazing test of
+    # tangent_plane_depth) and the depth error's scale.
     ray = view_ray(px, py, intr)
     grazing = GRAZING * wp.length(ray)
     sharpness_over_z = sharpness / z
-    inv_fx_half = 1.0 / intr_half[0]
-    inv_fy_half = 1.0 / intr_half[1]
-    # Position in half-resolution texel units, relative to texel centres.
     hx = 0.5 * px - 0.5
     hy = 0.5 * py - 0.5
-    x0 = int(wp.floor(hx))
-    y0 = int(wp.floor(hy))
-    fx = hx - float(x0)
-    fy = hy - float(y0)
-    # The four taps' twelve loads come first, unconditional, from indices clamped into the buffer,
-    # and every test after them: the loads are then in flight together, where a test between
-    # them would make each tap's loads wait on the one before.
-    xa = wp.clamp(x0, 0, half_width - 1)
-    xb = wp.clamp(x0 + 1, 0, half_width - 1)
-    row_a = wp.clamp(y0, 0, half_height - 1) * half_width
-    row_b = wp.clamp(y0 + 1, 0, half_height - 1) * half_width
-    aa, ba, ab, bb = row_a + xa, row_a + xb, row_b + xa, row_b + xb
-    z_aa, z_ba, z_ab, z_bb = depth_half[aa], depth_half[ba], depth_half[ab], depth_half[bb]
-    v_aa, v_ba, v_ab, v_bb = ao_half[aa], ao_half[ba], ao_half[ab], ao_half[bb]
-    n_aa, n_ba, n_ab, n_bb = normal_half[aa], normal_half[ba], normal_half[ab], normal_half[bb]
-    in_a = xa == x0
-    in_b = xb == x0 + 1
-    in_ya = y0 >= 0 and y0 < half_height
-    in_yb = y0 + 1 < half_height and y0 + 1 >= 0
-    # (sum of w AO, sum of w, smallest |error|, the AO at it), the taps in the order (x, y) =
-    # (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1).
+    fx = hx - wp.floor(hx)
+    fy = hy - wp.floor(hy)
     acc = wp.vec4(0.0, 0.0, 1.0e30, 1.0)
-    acc = upsample_tap(acc, z_aa, v_aa, n_aa, x0, y0, in_a and in_ya, (1.0 - fx) * (1.0 - fy), z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_ba, v_ba, n_ba, x0 + 1, y0, in_b and in_ya, fx * (1.0 - fy), z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_ab, v_ab, n_ab, x0, y0 + 1, in_a and in_yb, (1.0 - fx) * fy, z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
-    acc = upsample_tap(acc, z_bb, v_bb, n_bb, x0 + 1, y0 + 1, in_b and in_yb, fx * fy, z, ray, grazing,
-                       sharpness_over_z, intr_half, inv_fx_half, inv_fy_half)
+    acc = upsample_tap(acc, s_aa, (1.0 - fx) * (1.0 - fy), z, ray, grazing, sharpness_over_z)
+    acc = upsample_tap(acc, s_ba, fx * (1.0 - fy), z, ray, grazing, sharpness_over_z)
+    acc = upsample_tap(acc, s_ab, (1.0 - fx) * fy, z, ray, grazing, sharpness_over_z)
+    acc = upsample_tap(acc, s_bb, fx * fy, z, ray, grazing, sharpness_over_z)
     if acc[1] > 1.0e-20:
         return wp.clamp(acc[0] / acc[1], 0.0, 1.0)
     return wp.clamp(acc[3], 0.0, 1.0)
 
 
-@wp.kernel
+@wp.kernel(grid_stride=False)
 def upsample_kernel(
     ao_half_ptr: wp.uint64,
     depth_half_ptr: wp.uint64,
@@ -303,8 +305,11 @@ def upsample_kernel(
     """Launched 1-D over the H W pixels, on flat views of every buffer (:func:`upsample_inputs`),
     the half-resolution ones read through arrays built here from their addresses, whose element
     stride the compiler then knows: a tap's address is one 32-bit multiply-add, where 2-D indexing
-    costs a 64-bit one and sign extensions for each of the twelve loads. Any width;
-    :data:`upsample_words_kernel` is the faster one where the width allows."""
+    costs a 64-bit one and sign extensions for each load. Any width; :data:`upsample_words_kernel`
+    is the faster one where the width allows. The four texels are read before any of their
+    arithmetic (fast math, on an H100 at 4K capped at 32 registers: 0.042 ms against 0.051 when
+    each texel's plane was worked out in its tap; at 800x600 0.0055 against 0.0059; IEEE 0.059
+    against 0.072 and 0.0058 against 0.0069)."""
     t = wp.tid()
     z = covered_depth_at(depth, mask, t)
     if z == 0.0:
@@ -315,25 +320,20 @@ def upsample_kernel(
     depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
     normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
     j = t / width
-    out[t] = upsample_pixel(t - j * width, j, z, ao_half, depth_half, normal_half, half_width, half_height, intr_half,
-                            intr, sharpness)
+    i = t - j * width
+    o = half_origin(i, j)
+    ifx = 1.0 / intr_half[0]
+    ify = 1.0 / intr_half[1]
+    s_aa = load_texel(ao_half, depth_half, normal_half, o[0], o[1], half_width, half_height, intr_half, ifx, ify)
+    s_ba = load_texel(ao_half, depth_half, normal_half, o[0] + 1, o[1], half_width, half_height, intr_half, ifx, ify)
+    s_ab = load_texel(ao_half, depth_half, normal_half, o[0], o[1] + 1, half_width, half_height, intr_half, ifx, ify)
+    s_bb = load_texel(ao_half, depth_half, normal_half, o[0] + 1, o[1] + 1, half_width, half_height, intr_half, ifx, ify)
+    out[t] = upsample_pixel(i, j, z, s_aa, s_ba, s_ab, s_bb, intr, sharpness)
 
 
-@wp.func
-def word_pick(a: int, z0: float, z1: float, z2: float, z3: float) -> float:
-    """``z_a`` of four values held in registers (selects: a runtime index into a vector would go
-    through local memory)."""
-    z = z3
-    if a == 0:
-        z = z0
-    elif a == 1:
-        z = z1
-    elif a == 2:
-        z = z2
-    return z
-
-
-@wp.kernel(grid_stride=False)
+# IEEE (this kernel as defined here) capped at 72 registers: on an H100 0.0382 ms at 4K and 0.0062
+# at 800x600, against 0.0499 / 0.0068 uncapped and 0.0387 / 0.0067 at 64.
+@wp.kernel(grid_stride=False, cuda_max_registers=72)
 def upsample_words_kernel(
     ao_half_ptr: wp.uint64,
     depth_half_ptr: wp.uint64,
@@ -346,23 +346,19 @@ def upsample_words_kernel(
     width: int,
     intr: wp.vec4,
     sharpness: float,
-    pixels_per_word: int,
     out: wp.array(dtype=float),
 ):
     """:data:`upsample_kernel` for a width ``W`` that is a multiple of 4 and a mask whose address
     is a multiple of 4 (:class:`Upsample` checks): one thread per 32-bit word of the mask, four
     pixels of a row (a ``wp.bool`` is one byte, 0 or 1), launched over ``H W / 4``. A word of
     four background pixels writes its four 1s and stops, so the background (89% of a 4K frame
-    of the Dragon) costs a quarter of the threads; the covered pixels of a word are upsampled one
-    after the other. ``pixels_per_word`` is 4, passed at run time so that the loop stays a loop
-    (unrolled, four copies of the pixel would need more registers; two pixels an iteration, both
-    computed so that their loads overlap, were no faster: 0.0334 ms at 4K). The four depths are
-    loaded before the loop. The image is bit for bit the per-pixel kernel's. Fast math, on an H100
-    at 4K: 0.0328 ms against 0.050 for the per-pixel kernel (0.0336 with a depth load in each
-    iteration), at 800x600 0.0054-0.0057 against 0.0058; IEEE, on an H100 at 4K, 0.040 (on an
-    H200 against 0.070 for the per-pixel kernel, at 800x600 0.0088 against 0.0073). Without Warp's
-    grid-stride loop (``grid_stride=False``) 0.0312 ms at 4K against 0.0328, at 800x600 0.0060
-    against 0.0053: kept for the large images, where half resolution pays."""
+    of the Dragon) costs a quarter of the threads. The four pixels of a word blend texels of
+    four half-resolution columns and two rows, which the thread reads once (eight texels, where
+    pixel by pixel it read sixteen) before any arithmetic; the image is bit for bit the per-pixel
+    kernel's. Fast math, on an H100 at 4K: 0.030 ms capped at 64 registers (0.033 uncapped at 72)
+    against 0.031 for a loop over the pixels reading their own texels, 0.051 for the per-pixel
+    kernel; at 800x600 0.0051 against 0.0060 and 0.0058. IEEE: 0.038 ms at 4K (as before), 0.0062
+    at 800x600 against 0.0077."""
     w = wp.tid()
     words = wp.array(ptr=mask_ptr, shape=(out.shape[0] / 4,), dtype=wp.int32)
     m = words[w]
@@ -373,26 +369,47 @@ def upsample_words_kernel(
         out[t0 + 2] = 1.0
         out[t0 + 3] = 1.0
         return
-    # The word's four depths are loaded together before the loop (one trip to memory, where a
-    # load in each iteration made four), and its row found once: the four pixels share it.
     z0 = depth[t0]
     z1 = depth[t0 + 1]
     z2 = depth[t0 + 2]
     z3 = depth[t0 + 3]
-    j = t0 / width
+    j = t0 / width  # the four pixels share their row
     i0 = t0 - j * width
     n_half = half_width * half_height
     ao_half = wp.array(ptr=ao_half_ptr, shape=(n_half,), dtype=float)
     depth_half = wp.array(ptr=depth_half_ptr, shape=(n_half,), dtype=float)
     normal_half = wp.array(ptr=normal_half_ptr, shape=(n_half,), dtype=wp.vec3)
-    for a in range(pixels_per_word):
-        value = float(1.0)
-        z = word_pick(a, z0, z1, z2, z3)
-        if ((m >> (8 * a)) & 255) != 0:
-            if wp.isfinite(z) and z > 0.0:
-                value = upsample_pixel(i0 + a, j, z, ao_half, depth_half, normal_half, half_width, half_height,
-                                       intr_half, intr, sharpness)
-        out[t0 + a] = value
+    # Pixels i0 .. i0 + 3 blend columns (x - 1, x), (x, x + 1) twice and (x + 1, x + 2), x = i0 / 2,
+    # of rows y and y + 1.
+    o = half_origin(i0 + 1, j)
+    x = o[0]
+    y = o[1]
+    ifx = 1.0 / intr_half[0]
+    ify = 1.0 / intr_half[1]
+    a0 = load_texel(ao_half, depth_half, normal_half, x - 1, y, half_width, half_height, intr_half, ifx, ify)
+    a1 = load_texel(ao_half, depth_half, normal_half, x, y, half_width, half_height, intr_half, ifx, ify)
+    a2 = load_texel(ao_half, depth_half, normal_half, x + 1, y, half_width, half_height, intr_half, ifx, ify)
+    a3 = load_texel(ao_half, depth_half, normal_half, x + 2, y, half_width, half_height, intr_half, ifx, ify)
+    b0 = load_texel(ao_half, depth_half, normal_half, x - 1, y + 1, half_width, half_height, intr_half, ifx, ify)
+    b1 = load_texel(ao_half, depth_half, normal_half, x, y + 1, half_width, half_height, intr_half, ifx, ify)
+    b2 = load_texel(ao_half, depth_half, normal_half, x + 1, y + 1, half_width, half_height, intr_half, ifx, ify)
+    b3 = load_texel(ao_half, depth_half, normal_half, x + 2, y + 1, half_width, half_height, intr_half, ifx, ify)
+    v0 = float(1.0)
+    v1 = float(1.0)
+    v2 = float(1.0)
+    v3 = float(1.0)
+    if (m & 255) != 0 and wp.isfinite(z0) and z0 > 0.0:
+        v0 = upsample_pixel(i0, j, z0, a0, a1, b0, b1, intr, sharpness)
+    if ((m >> 8) & 255) != 0 and wp.isfinite(z1) and z1 > 0.0:
+        v1 = upsample_pixel(i0 + 1, j, z1, a1, a2, b1, b2, intr, sharpness)
+    if ((m >> 16) & 255) != 0 and wp.isfinite(z2) and z2 > 0.0:
+        v2 = upsample_pixel(i0 + 2, j, z2, a1, a2, b1, b2, intr, sharpness)
+    if ((m >> 24) & 255) != 0 and wp.isfinite(z3) and z3 > 0.0:
+        v3 = upsample_pixel(i0 + 3, j, z3, a2, a3, b2, b3, intr, sharpness)
+    out[t0] = v0
+    out[t0 + 1] = v1
+    out[t0 + 2] = v2
+    out[t0 + 3] = v3
 
 
 def upsample_inputs(ao_half, depth_half, normal_half, intr_half, depth, mask, intr, sharpness: float) -> list:
@@ -424,7 +441,6 @@ class Upsample:
         if self.words:
             self.kernel, self.dim = kernels[2], height * width // 4
             self.inputs[7] = wp.uint64(mask.ptr)
-            self.inputs.append(4)
         else:
             self.kernel, self.dim = kernels[1], height * width
 
@@ -434,15 +450,13 @@ class Upsample:
 
 _FAST: dict[str, wp.Kernel] = {}
 
-# Registers per thread of the fast upsamples on CUDA. Their time is the latency of one pixel's
-# loads, hidden by more resident warps. The per-pixel kernel (48 uncapped): on an H100 at 4K (the
-# Dragon) 32 registers took 0.050 ms against 0.062 uncapped and 0.055 at 40 (at 800x600 0.0058
-# against 0.0056); four pixels a thread sharing their taps' 8 texels (85 registers) was slower:
-# 0.071 ms, 0.061 capped at 64. The word kernel (its four depths loaded before its loop) takes 56
-# uncapped: 0.0328 ms at 4K and 0.0057 at 800x600, against 0.0330 / 0.0057 at 56, 0.0335 / 0.0059
-# at 48 and 0.0378 / 0.0062 at 40.
+# Registers per thread of the fast upsamples on CUDA: more resident warps hide the loads'
+# latency, until the spills cost more. On an H100 (the Dragon), the per-pixel kernel: 32 registers
+# 0.042 ms at 4K (uncapped, 40: 0.048), 0.0054 at 800x600 (uncapped 0.0049); the word kernel, its
+# eight texels in registers: 64 registers 0.0303 ms at 4K and 0.0051 at 800x600, uncapped (72)
+# 0.0335 / 0.0048, 56 0.0338 / 0.0055, 80 0.0354 / 0.0047.
 FAST_UPSAMPLE_REGISTERS = 32
-FAST_UPSAMPLE_WORDS_REGISTERS = None
+FAST_UPSAMPLE_WORDS_REGISTERS = 64
 
 
 def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:
@@ -454,7 +468,7 @@ def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel]:
         _FAST["downsample"] = wp.kernel(downsample_kernel.func, module="unique", module_options=options,
                                         grid_stride=False)
         _FAST["upsample"] = wp.kernel(upsample_kernel.func, module="unique", module_options=options,
-                                      cuda_max_registers=FAST_UPSAMPLE_REGISTERS)
+                                      grid_stride=False, cuda_max_registers=FAST_UPSAMPLE_REGISTERS)
         _FAST["upsample_words"] = wp.kernel(upsample_words_kernel.func, module="unique", module_options=options,
                                             grid_stride=False,
                                             cuda_max_registers=FAST_UPSAMPLE_WORDS_REGISTERS)
