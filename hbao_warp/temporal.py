@@ -31,8 +31,10 @@ missed between the steps of every frame stays missed (the mean of the frames' ho
 their maximum), so 8 frames of 4 x 4 end near one frame of 32 x 4, which against the ray-traced
 reference is too bright by the same amount as one 4 x 4 frame, and does not reach one 16 x 16
 frame. Reuse supplies directions, so the per-frame samples are better spent on steps: 8 frames
-of 2 x 8, the same 16 samples per pixel and frame, reach the single-frame 16 x 16 error
-(benchmarks/temporal.py measures both). The screen-space answer also depends on the view (the
+of 2 x 8, the same 16 samples per pixel and frame, reach the single-frame 16 x 16 error on the
+built-in courtyard (tests/test_temporal.py) and come within 5% of it on the Dragon at 800x600
+(benchmarks/temporal.py on an H100: RMSE 0.073 against 0.070 after the blur, 0.076 against 0.074
+raw; temporal 4 x 4 0.086). The screen-space answer also depends on the view (the
 height field is the one the camera sees), so under motion the history mixes slightly different
 estimates of the last few views.
 """
