@@ -1,6 +1,6 @@
 """SASS of the AO kernels without a GPU: registers per thread and the instruction mix of each loop.
 
-    python benchmarks/sass_loops.py [--arch 90] [--kernels lean] [--dump DIR]
+    python benchmarks/sass_loops.py [--arch 90] [--kernels lean|passes|all] [--dump DIR]
 
 Warp compiles each kernel to a cubin for ``--arch`` ahead of time (NVRTC, no driver needed),
 ``cuobjdump -sass`` disassembles it, and every backward branch's body (a loop) is listed,
@@ -42,7 +42,26 @@ def kernels(which: str) -> dict:
                 found[f"lean {layout} ({precision}{label})"] = kernel
     if which == "all":
         found["exact horizon"] = ao.horizon_kernel
+    if which in ("all", "passes"):
+        from hbao_warp import upsample
+
+        if which == "passes":
+            found.clear()
+        down, up, up_words = upsample.fast_math_kernels()
+        found.update({"downsample (fast)": down, "upsample per pixel (fast)": up, "upsample words (fast)": up_words,
+                      "deinterleave words": lean.deinterleave_words_kernel})
     return found
+
+
+def function_text(listing: str, key: str, marker: str) -> str:
+    """The part of a cuobjdump listing that belongs to the forward function of kernel ``key``
+    (Warp names it ``<key>_<hash>_cuda_kernel_forward``); the whole listing if none matches."""
+    parts = listing.split(marker)
+    for part in parts[1:]:
+        name = part.split(None, 1)[0] if part.strip() else ""
+        if name.startswith(key + "_") and "cuda_kernel_forward" in name:
+            return marker + part
+    return listing
 
 
 def loops(sass: str) -> list[tuple[int, int, collections.Counter]]:
@@ -54,6 +73,8 @@ def loops(sass: str) -> list[tuple[int, int, collections.Counter]]:
         target = re.search(r"\bBRA\b.*?0x([0-9a-f]+)", text)
         if target and int(target.group(1), 16) < addr and int(target.group(1), 16) in index:
             body = ins[index[int(target.group(1), 16)]:k + 1]
+            if not body:
+                continue
             ops = collections.Counter(re.sub(r"^@!?U?P\w+\s+", "", t).split()[0] for _, t in body)
             found.append((body[0][0], len(body), ops))
     return sorted(found, key=lambda item: item[1])
@@ -62,7 +83,8 @@ def loops(sass: str) -> list[tuple[int, int, collections.Counter]]:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--arch", type=int, default=90, help="SM architecture (90: H100 / H200)")
-    p.add_argument("--kernels", choices=("lean", "all"), default="lean")
+    p.add_argument("--kernels", choices=("lean", "passes", "all"), default="lean",
+                   help="lean: the lean AO kernels; passes: the half-resolution and deinterleave passes; all: both and the exact kernel")
     p.add_argument("--dump", type=Path, default=None, help="also write each kernel's SASS here")
     p.add_argument("--loops", type=int, default=2, help="loops listed per kernel (innermost first)")
     args = p.parse_args()
@@ -75,13 +97,18 @@ def main():
         sass = subprocess.run(["cuobjdump", "-sass", str(cubin)], capture_output=True, text=True, check=True).stdout
         usage = subprocess.run(["cuobjdump", "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
                                check=True).stdout
+        # A module may hold several kernels: keep this one's forward function, in both listings.
+        sass = function_text(sass, kernel.key, r"Function : ")
+        usage = function_text(usage, kernel.key, r" Function ")
         regs = re.findall(r"REG:(\d+)", usage)
         stack = re.findall(r"STACK:(\d+)", usage)
         spill = re.findall(r"LOCAL:(\d+)", usage)
         # STACK holds the call frames of the IEEE division and square-root subroutines and any
         # spilled registers; LOCAL, local arrays.
+        count = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line))
+        loads = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line) and "LDG" in line)
         print(f"== {name}: {regs[0] if regs else '?'} registers, {stack[0] if stack else '?'} bytes stack, "
-              f"{spill[0] if spill else '?'} bytes local per thread")
+              f"{spill[0] if spill else '?'} bytes local per thread; {count} instructions, {loads} global loads")
         if args.dump:
             args.dump.mkdir(parents=True, exist_ok=True)
             (args.dump / (re.sub(r"\W+", "_", name).strip("_") + ".sass")).write_text(sass)
