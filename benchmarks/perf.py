@@ -338,8 +338,10 @@ def section_half(scene, width, height, cfg, clock, dev) -> dict:
     base = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8)
     converged = hbao_raw(g, base.replace(directions=cfg["converged"], steps=cfg["converged"], jitter=False), device=dev).numpy()
     rows, images = [], {}
+    # Each variant at both resolutions (the half-resolution pass runs the same AO kernel inside).
+    variants = variants_for("horizon", deinterleaved=True)
     for res_name in ("full", "half"):
-        for variant in variants_for("horizon"):
+        for variant in variants:
             params = base.replace(ao_resolution=res_name, **VARIANTS[variant])
             plan = AOPlan(g, params, device=dev)
             raw = plan.run()
@@ -354,7 +356,7 @@ def section_half(scene, width, height, cfg, clock, dev) -> dict:
                 row["upsample_ms"] = clock(half.upsample)["ms"]
             rows.append(row)
     by = {(r["resolution"], r["variant"]): r for r in rows}
-    for variant in variants_for("horizon"):
+    for variant in variants:
         h, f = by[("half", variant)], by[("full", variant)]
         h["speedup_vs_full"] = f["ao_ms"] / h["ao_ms"]
         h["rmse_vs_full"] = rmse(images[("half", variant)], images[("full", variant)], mask)
@@ -671,9 +673,11 @@ def summarise(results: dict, cfg) -> list[dict]:
     half = results.get("half", {}).get("rows", [])
     hrows = [r for r in half if r["resolution"] == "half"]
     if hrows:
-        h = max(hrows, key=lambda r: r["speedup_vs_full"])
+        # The fastest variant within the RMSE bound (the fastest of all if none is).
+        within = [r for r in hrows if r["rmse_increase"] <= 0.01]
+        h = max(within or hrows, key=lambda r: r["speedup_vs_full"])
         add(f"half resolution at {big[0]}x{big[1]} >= 3x faster, RMSE increase <= 0.01",
-            f"{h['speedup_vs_full']:.3g}x, RMSE +{h['rmse_increase']:.4f} ({h['variant']})",
+            f"{h['speedup_vs_full']:.3g}x, RMSE {h['rmse_increase']:+.4f} ({h['variant']})",
             h["speedup_vs_full"] >= 3.0 and h["rmse_increase"] <= 0.01, f"RMSE half vs full {h['rmse_vs_full']:.4f}")
     else:
         add("half resolution >= 3x faster, RMSE increase <= 0.01", "not measured", None)
