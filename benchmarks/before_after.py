@@ -18,9 +18,9 @@ the upsample capped at 32 registers, 0.050 ms against 0.062; both kept, bit-iden
 of CUDA-graph replays (benchmarks/perf.py's clock). ``--small`` runs tiny images (a CPU check of
 the script). The table prints last.
 
-Timed and dropped, on an H100: an upsample of four pixels a thread sharing their taps' 8 texels
-(85 registers: 0.071 ms at 4K, 0.061 capped at 64, against 0.062); reading a packed depth without
-the mask (the downsample 0.031 ms against 0.029 at 4K, the four-pixel upsample 0.077 against
+Timed and dropped, on an H100: an upsample of four pixels a thread sharing their taps' 8 texels,
+with no early exit for background words (85 registers: 0.071 ms at 4K, 0.061 capped at 64, against
+0.062; with that exit it is the word kernel now shipped); reading a packed depth without the mask (the downsample 0.031 ms against 0.029 at 4K, the four-pixel upsample 0.077 against
 0.075); register caps of 64, 80 or 96 on the raster cover pass (0.0734-0.0772 ms
 against 0.0738 uncapped at 800x600); a one-step-ahead prefetch of the lean
 kernels' texels (0.71-0.98x); a downsample with unconditional loads (0.81x at 4K); lean kernels

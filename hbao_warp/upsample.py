@@ -452,7 +452,7 @@ _FAST: dict[str, wp.Kernel] = {}
 
 # Registers per thread of the fast upsamples on CUDA: more resident warps hide the loads'
 # latency, until the spills cost more. On an H100 (the Dragon), the per-pixel kernel: 32 registers
-# 0.042 ms at 4K (uncapped, 40: 0.048), 0.0054 at 800x600 (uncapped 0.0049); the word kernel, its
+# 0.042 ms at 4K (uncapped, which is 40: 0.048), 0.0054 at 800x600 (uncapped 0.0049); the word kernel, its
 # eight texels in registers: 64 registers 0.0303 ms at 4K and 0.0051 at 800x600, uncapped (72)
 # 0.0335 / 0.0048, 56 0.0338 / 0.0055, 80 0.0354 / 0.0047.
 FAST_UPSAMPLE_REGISTERS = 32

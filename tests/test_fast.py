@@ -256,7 +256,7 @@ def test_downsample_ignores_background_depth(odd_courtyard):
     np.testing.assert_array_equal(noisy.depth.numpy(), half.depth.numpy())
     np.testing.assert_array_equal(noisy.mask.numpy(), half.mask.numpy())
     np.testing.assert_array_equal(noisy.normal.numpy(), half.normal.numpy())
-    # A block whose only covered pixel has a NaN depth is background at half resolution.
+    # A block whose covered pixels all have a NaN depth is background at half resolution.
     hm = half.mask.numpy()
     y, x = np.argwhere(hm)[len(np.argwhere(hm)) // 3]
     block = depth[2 * y:2 * y + 2, 2 * x:2 * x + 2]
