@@ -320,6 +320,28 @@ def test_upsample_matches_its_formula_in_numpy(odd_courtyard):
     assert np.all(got[~covered(gb)] == 1.0) and (expected[covered(gb)] < 0.99).mean() > 0.5
 
 
+@pytest.mark.parametrize("width", [68, 67], ids=["mask-word kernel", "per-pixel kernel"])
+def test_upsample_at_the_image_border(width):
+    """A tilted plane fills the frame, so every border pixel is covered and blends taps that fall
+    outside the half-resolution image: those must add nothing (clamped onto the edge texel they
+    would count it twice). The half-resolution normals are tilted at random per texel, so that
+    neighbouring taps predict different depths and weigh differently; the formula in float64."""
+    gb, _ = planes_gbuffer(width, 45, [((0.3, 0.2, 1.0), (0.0, 0.0, -4.0), None)])
+    assert covered(gb).all()
+    half = downsample_gbuffer(gb)
+    rng = np.random.default_rng(11)
+    n = half.normal.numpy() + rng.normal(0.0, 0.15, (*half.normal.shape, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    half = dataclasses.replace(half, normal=wp.array(n.astype(np.float32), dtype=wp.vec3, device=DEVICE))
+    ao_half = rng.uniform(0.0, 1.0, half.depth.shape).astype(np.float32)
+    expected = upsample_in_numpy(ao_half, half, gb, 40.0)
+    got = depth_aware_upsample(ao_half, half, gb, sharpness=40.0).numpy()
+    border = np.zeros(gb.depth.shape, bool)
+    border[[0, -1], :] = border[:, [0, -1]] = True
+    np.testing.assert_allclose(got[border], expected[border], atol=2e-5)
+    np.testing.assert_allclose(got, expected, atol=2e-5)
+
+
 def test_upsample_word_kernel_matches_its_formula_and_the_pixel_kernel():
     """A width that is a multiple of 4 takes the kernel of a mask word a thread: the formula in
     float64 again, and bit for bit the per-pixel kernel's image, with a covered pixel of unusable
