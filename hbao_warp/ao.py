@@ -85,6 +85,16 @@ def covered_depth_at(depth: wp.array(dtype=float), mask: wp.array(dtype=wp.bool)
 
 
 @wp.func
+def mask_depth(covered: bool, z: float) -> float:
+    """Depth ``z`` where ``covered`` and ``z`` is a usable depth (finite, > 0), else 0: the value
+    :func:`covered_depth_at` gives, from a mask value and a depth already loaded (for kernels that
+    load a block's depths together and drop the background ones after the load)."""
+    if covered and wp.isfinite(z) and z > 0.0:
+        return z
+    return 0.0
+
+
+@wp.func
 def finite_depth(depth: wp.array2d(dtype=float), i: int, j: int) -> float:
     """Depth of texel (column i, row j), or 0 outside the image or where it is not finite and
     positive: :func:`covered_depth` of a packed depth (0 wherever there is no surface)."""

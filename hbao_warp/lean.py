@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .ao import REL_EPS, TWO_PI, facing_normal, projected_radius, slice_noise
+from .ao import REL_EPS, TWO_PI, facing_normal, mask_depth, projected_radius, slice_noise
 
 GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 
@@ -717,9 +717,7 @@ def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(
 @wp.func
 def word_depth(word: int, byte: int, z: float) -> float:
     """Depth ``z`` if byte ``byte`` of the mask word is set and ``z`` is a usable depth, else 0."""
-    if ((word >> (8 * byte)) & 255) != 0 and wp.isfinite(z) and z > 0.0:
-        return z
-    return 0.0
+    return mask_depth(((word >> (8 * byte)) & 255) != 0, z)
 
 
 @wp.kernel(enable_backward=False, grid_stride=False)

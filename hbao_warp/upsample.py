@@ -29,10 +29,10 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import (GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth_at, facing_normal,
+from .ao import (GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth_at, facing_normal, mask_depth,
                  tangent_plane_depth)
 from .camera import unproject, view_ray
-from .lean import mask_words_fit
+from .lean import mask_words_fit, word_depth
 from .params import HBAOParams
 from .raster import GBuffer
 
@@ -56,15 +56,6 @@ def half_intrinsics(intrinsics) -> tuple[float, float, float, float]:
 def prefer(z: float, best_z: float, farthest: bool) -> bool:
     """Whether covered depth ``z`` replaces ``best_z`` (0 = none yet) as the block's sample."""
     return z > 0.0 and (best_z == 0.0 or (farthest and z > best_z) or ((not farthest) and z < best_z))
-
-
-@wp.func
-def mask_depth(covered: bool, z: float) -> float:
-    """Depth ``z`` where ``covered`` and ``z`` is a usable depth (finite, > 0), else 0: the value
-    :func:`~hbao_warp.ao.covered_depth_at` gives, from a mask byte and a depth already loaded."""
-    if covered and wp.isfinite(z) and z > 0.0:
-        return z
-    return 0.0
 
 
 @wp.kernel(grid_stride=False)
@@ -369,10 +360,11 @@ def upsample_words_kernel(
         out[t0 + 2] = 1.0
         out[t0 + 3] = 1.0
         return
-    z0 = depth[t0]
-    z1 = depth[t0 + 1]
-    z2 = depth[t0 + 2]
-    z3 = depth[t0 + 3]
+    # The word's four depths, 0 where the pixel is background or its depth unusable.
+    z0 = word_depth(m, 0, depth[t0])
+    z1 = word_depth(m, 1, depth[t0 + 1])
+    z2 = word_depth(m, 2, depth[t0 + 2])
+    z3 = word_depth(m, 3, depth[t0 + 3])
     j = t0 / width  # the four pixels share their row
     i0 = t0 - j * width
     n_half = half_width * half_height
@@ -398,13 +390,13 @@ def upsample_words_kernel(
     v1 = float(1.0)
     v2 = float(1.0)
     v3 = float(1.0)
-    if (m & 255) != 0 and wp.isfinite(z0) and z0 > 0.0:
+    if z0 > 0.0:
         v0 = upsample_pixel(i0, j, z0, a0, a1, b0, b1, intr, sharpness)
-    if ((m >> 8) & 255) != 0 and wp.isfinite(z1) and z1 > 0.0:
+    if z1 > 0.0:
         v1 = upsample_pixel(i0 + 1, j, z1, a1, a2, b1, b2, intr, sharpness)
-    if ((m >> 16) & 255) != 0 and wp.isfinite(z2) and z2 > 0.0:
+    if z2 > 0.0:
         v2 = upsample_pixel(i0 + 2, j, z2, a1, a2, b1, b2, intr, sharpness)
-    if ((m >> 24) & 255) != 0 and wp.isfinite(z3) and z3 > 0.0:
+    if z3 > 0.0:
         v3 = upsample_pixel(i0 + 3, j, z3, a2, a3, b2, b3, intr, sharpness)
     out[t0] = v0
     out[t0 + 1] = v1
