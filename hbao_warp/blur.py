@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import _check_gbuffer, _on_device, covered_depth, finite_depth, output_array
+from .ao import _check_gbuffer, _on_device, output_array
 from .raster import GBuffer
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
@@ -20,44 +20,55 @@ MAX_BLUR_RADIUS = 32
 
 
 @wp.func
-def texel_depth(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), use_mask: int, i: int, j: int) -> float:
-    """:func:`~hbao_warp.ao.covered_depth`, or for a packed depth (``use_mask`` 0) the same with
-    the mask taken as everywhere True (the packed depth is 0 off it): one load a tap, not two."""
-    if use_mask != 0:
-        return covered_depth(depth, mask, i, j)
-    return finite_depth(depth, i, j)
-
-
-@wp.func
 def bilateral_at(
-    src: wp.array2d(dtype=float),
-    depth: wp.array2d(dtype=float),
-    mask: wp.array2d(dtype=wp.bool),
+    src: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    mask: wp.array(dtype=wp.bool),
     use_mask: int,
-    i: int,
-    j: int,
+    t: int,
+    width: int,
+    height: int,
     radius: int,
     inv_two_sigma_sq: float,
     sharpness: float,
     horizontal: int,
 ) -> float:
-    """One 1-D pass at pixel (i, j): the weighted mean of ``src`` over covered neighbours with
-    weights ``exp2(-r^2 / (2 sigma^2) - (sharpness * (z - z_c) / z_c)^2)``; 1 on background."""
-    zc = texel_depth(depth, mask, use_mask, i, j)
-    if zc == 0.0:
+    """One 1-D pass at pixel ``t`` (row-major) of the flat (H W) buffers: the weighted mean of
+    ``src`` over covered neighbours with weights ``exp2(-r^2 / (2 sigma^2) - (sharpness * (z -
+    z_c) / z_c)^2)``; 1 on background. ``use_mask`` 0: ``depth`` is packed (0 where there is no
+    surface), so the mask is not read.
+
+    Flat buffers, because a 2-D index costs a 64-bit multiply-add and two bounds tests a load; the
+    taps' range is clipped to the image once, so a tap has no bounds test, and its depth and
+    value are loaded before their tests (the next taps' loads need not wait on them)."""
+    j = t / width
+    i = t - j * width
+    zc = float(0.0)
+    if use_mask == 0 or mask[t]:
+        zc = depth[t]
+    if not (wp.isfinite(zc) and zc > 0.0):
         return 1.0
-    di = horizontal
-    dj = 1 - horizontal
+    stride = width
+    position = j
+    extent = height
+    if horizontal != 0:
+        stride = 1
+        position = i
+        extent = width
+    first = wp.max(-radius, -position)
+    last = wp.min(radius, extent - 1 - position)
     sharpness_over_zc = sharpness / zc  # one division per pixel, not per tap
     total = float(0.0)
     weight_sum = float(0.0)
-    for o in range(-radius, radius + 1):
-        ii = i + o * di
-        jj = j + o * dj
-        z = texel_depth(depth, mask, use_mask, ii, jj)
-        if z == 0.0:
+    for o in range(first, last + 1):
+        k = t + o * stride
+        z = depth[k]
+        a = src[k]
+        if use_mask != 0:
+            if not mask[k]:
+                continue
+        if not (wp.isfinite(z) and z > 0.0):
             continue
-        a = src[jj, ii]
         if not wp.isfinite(a):
             continue
         dz = (z - zc) * sharpness_over_zc
@@ -72,20 +83,22 @@ def bilateral_at(
 
 @wp.kernel
 def bilateral_pass_kernel(
-    src: wp.array2d(dtype=float),
-    depth: wp.array2d(dtype=float),
-    mask: wp.array2d(dtype=wp.bool),
+    src: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    mask: wp.array(dtype=wp.bool),
+    width: int,
+    height: int,
     radius: int,
     inv_two_sigma_sq: float,
     sharpness: float,
     horizontal: int,
     use_mask: int,
-    out: wp.array2d(dtype=float),
+    out: wp.array(dtype=float),
 ):
-    """One 1-D pass (:func:`bilateral_at`). ``use_mask`` 0: ``depth`` is packed (0 where there is
-    no surface), so the mask is not read."""
-    j, i = wp.tid()
-    out[j, i] = bilateral_at(src, depth, mask, use_mask, i, j, radius, inv_two_sigma_sq, sharpness, horizontal)
+    """One 1-D pass (:func:`bilateral_at`), launched 1-D over the H W pixels of flat buffers."""
+    t = wp.tid()
+    out[t] = bilateral_at(src, depth, mask, use_mask, t, width, height, radius, inv_two_sigma_sq, sharpness,
+                          horizontal)
 
 
 _FAST: list = []
@@ -132,21 +145,34 @@ def bilateral_blur(
     args = blur_pass_args(gbuffer, radius_px, sharpness, dev)
     out = output_array(out, shape, wp.float32, dev)
     kernel = blur_kernel(bool(fast_math))
+    n = shape[0] * shape[1]
     if passes == "horizontal":
-        wp.launch(kernel, dim=shape, inputs=[ao, *args[:5], 1, args[5]], outputs=[out], device=dev)
+        wp.launch(kernel, dim=n, inputs=[flat(ao), *args[:7], 1, args[7]], outputs=[flat(out, "out")], device=dev)
         return out
     horizontal = output_array(scratch, shape, wp.float32, dev)
-    wp.launch(kernel, dim=shape, inputs=[ao, *args[:5], 1, args[5]], outputs=[horizontal], device=dev)
-    wp.launch(kernel, dim=shape, inputs=[horizontal, *args[:5], 0, args[5]], outputs=[out], device=dev)
+    wp.launch(kernel, dim=n, inputs=[flat(ao), *args[:7], 1, args[7]], outputs=[flat(horizontal, "scratch")], device=dev)
+    wp.launch(kernel, dim=n, inputs=[flat(horizontal), *args[:7], 0, args[7]], outputs=[flat(out, "out")], device=dev)
     return out
 
 
 def blur_pass_args(gbuffer: GBuffer, radius_px: int, sharpness: float, device) -> list:
-    """``(depth, mask, radius, 1 / (2 sigma^2), sharpness, use_mask)``: what a pass takes besides
-    its source, its direction and its output (checked by :func:`bilateral_blur`)."""
+    """``(depth, mask, width, height, radius, 1 / (2 sigma^2), sharpness, use_mask)``, the first
+    two flat: what a pass takes besides its source, its direction and its output (checked by
+    :func:`bilateral_blur`)."""
     sigma = 0.5 * (radius_px + 1)
-    return [_on_device(gbuffer.depth, device), _on_device(gbuffer.mask, device), int(radius_px),
-            1.0 / (2.0 * sigma * sigma), float(sharpness), 0 if gbuffer.depth_is_packed else 1]
+    height, width = gbuffer.depth.shape
+    return [flat(_on_device(gbuffer.depth, device)), flat(_on_device(gbuffer.mask, device)), int(width), int(height),
+            int(radius_px), 1.0 / (2.0 * sigma * sigma), float(sharpness), 0 if gbuffer.depth_is_packed else 1]
+
+
+def flat(a: wp.array, output: str | None = None) -> wp.array:
+    """The 1-D view of (H, W) array ``a`` that the pass kernels take: of a contiguous copy where an
+    input is not contiguous; an output named ``output`` must be contiguous (its view is written)."""
+    if a.is_contiguous:
+        return a.flatten()
+    if output is not None:
+        raise ValueError(f"{output} must be a contiguous array")
+    return wp.clone(a).flatten()
 
 
 def _check_blur_input(ao, shape, dev) -> wp.array:

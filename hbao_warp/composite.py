@@ -9,7 +9,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .ao import AOResult, _check_gbuffer, _on_device, output_array
-from .blur import bilateral_at, bilateral_blur, blur_pass_args
+from .blur import bilateral_at, bilateral_blur, blur_pass_args, flat
 from .raster import GBuffer
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
@@ -60,33 +60,36 @@ def composite_kernel(
 
 @wp.kernel
 def blur_composite_kernel(
-    horizontal: wp.array2d(dtype=float),
-    depth: wp.array2d(dtype=float),
-    mask: wp.array2d(dtype=wp.bool),
+    horizontal: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    mask: wp.array(dtype=wp.bool),
+    width: int,
+    height: int,
     radius: int,
     inv_two_sigma_sq: float,
     sharpness: float,
     use_mask: int,
-    normal: wp.array2d(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
     light: wp.vec3,
     albedo: wp.vec3,
     ambient: float,
     diffuse: float,
     background: wp.vec3,
-    blurred: wp.array2d(dtype=float),
-    out: wp.array2d(dtype=wp.vec3),
+    blurred: wp.array(dtype=float),
+    out: wp.array(dtype=wp.vec3),
 ):
     """The blur's vertical pass and the composite in one launch: the blurred visibility is shaded
     while it is in a register (and stored), instead of being written and read back by a second
-    pass. The same values as :func:`~hbao_warp.blur.bilateral_blur` then :func:`composite`."""
-    j, i = wp.tid()
-    a = bilateral_at(horizontal, depth, mask, use_mask, i, j, radius, inv_two_sigma_sq, sharpness, 0)
-    blurred[j, i] = a
-    covered = mask[j, i]
+    pass. The same values as :func:`~hbao_warp.blur.bilateral_blur` then :func:`composite`.
+    Launched 1-D over the H W pixels of flat buffers, as the blur's passes."""
+    t = wp.tid()
+    a = bilateral_at(horizontal, depth, mask, use_mask, t, width, height, radius, inv_two_sigma_sq, sharpness, 0)
+    blurred[t] = a
+    covered = mask[t]
     n = wp.vec3(0.0)
     if covered:
-        n = normal[j, i]
-    out[j, i] = shade(a, covered, n, light, albedo, ambient, diffuse, background)
+        n = normal[t]
+    out[t] = shade(a, covered, n, light, albedo, ambient, diffuse, background)
 
 
 def _colour(name: str, value, lo=0.0, hi=math.inf) -> np.ndarray:
@@ -185,8 +188,9 @@ def blur_composite(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, blurr
     bilateral_blur(ao, gbuffer, int(radius_px), sharpness, device=dev, out=scratch, fast_math=fast_math,
                    passes="horizontal")
     pass_args = blur_pass_args(gbuffer, int(radius_px), sharpness, dev)
-    wp.launch(fused_kernel(bool(fast_math)), dim=shape, inputs=[scratch, *pass_args, _on_device(gbuffer.normal, dev), *args],
-              outputs=[blurred, out], device=dev)
+    wp.launch(fused_kernel(bool(fast_math)), dim=shape[0] * shape[1],
+              inputs=[flat(scratch, "scratch"), *pass_args, flat(_on_device(gbuffer.normal, dev)), *args],
+              outputs=[flat(blurred, "blurred"), flat(out, "out")], device=dev)
     return out
 
 

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+import warp as wp
 
 from hbao_warp import HBAOParams
 from hbao_warp.ao import hbao, hbao_raw
@@ -117,6 +118,23 @@ def test_blur_radius_zero_and_bad_input():
         bilateral_blur(ao, gb, 2, -1.0)
     with pytest.raises(ValueError, match="ao"):
         bilateral_blur(ao[:, :10], gb, 2, 40.0)
+
+
+def test_blur_of_a_strided_view_and_a_strided_output():
+    # The passes read flat views: a non-contiguous input is copied first (same image), while a
+    # non-contiguous output cannot be written through a flat view and is refused by name.
+    gb, _, _ = corner_scene(32, 24)
+    ao = np.random.default_rng(5).uniform(0, 1, (24, 32)).astype(np.float32)
+    wide = wp.array(np.repeat(ao, 2, axis=1), dtype=wp.float32, device=DEVICE)
+    strided = wide[:, ::2]
+    assert not strided.is_contiguous
+    np.testing.assert_array_equal(bilateral_blur(strided, gb, 3, 40.0, device=DEVICE).numpy(),
+                                  bilateral_blur(ao, gb, 3, 40.0, device=DEVICE).numpy())
+    out_wide = wp.zeros((24, 64), dtype=wp.float32, device=DEVICE)
+    with pytest.raises(ValueError, match="out must be a contiguous array"):
+        bilateral_blur(ao, gb, 3, 40.0, device=DEVICE, out=out_wide[:, ::2])
+    with pytest.raises(ValueError, match="scratch must be a contiguous array"):
+        bilateral_blur(ao, gb, 3, 40.0, device=DEVICE, scratch=out_wide[:, ::2])
 
 
 def test_fused_blur_and_composite_equal_the_two_calls():
