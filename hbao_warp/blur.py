@@ -81,7 +81,7 @@ def bilateral_at(
     return 1.0
 
 
-@wp.kernel
+@wp.kernel(grid_stride=False)
 def bilateral_pass_kernel(
     src: wp.array(dtype=float),
     depth: wp.array(dtype=float),
@@ -95,7 +95,13 @@ def bilateral_pass_kernel(
     use_mask: int,
     out: wp.array(dtype=float),
 ):
-    """One 1-D pass (:func:`bilateral_at`), launched 1-D over the H W pixels of flat buffers."""
+    """One 1-D pass (:func:`bilateral_at`), launched 1-D over the H W pixels of flat buffers.
+
+    Flat buffers, the taps clipped once, their loads before their tests, and no grid-stride loop
+    (``grid_stride=False``, a thread per pixel): on an H100 with the Dragon, both passes 0.1005 ms
+    at 4K against 0.158 for the 2-D kernel (IEEE 0.101 against 0.163), 0.0129 against 0.0206 at
+    800x600; on CUDA the values moved by at most 1.8e-7 (at 380 of 8.3M pixels, rounding), on the
+    CPU not at all; the grid-stride loop alone is worth 0.1066 against 0.1005, the same bits."""
     t = wp.tid()
     out[t] = bilateral_at(src, depth, mask, use_mask, t, width, height, radius, inv_two_sigma_sq, sharpness,
                           horizontal)
@@ -110,7 +116,7 @@ def blur_kernel(fast_math: bool = False) -> wp.Kernel:
     if not fast_math:
         return bilateral_pass_kernel
     if not _FAST:
-        _FAST.append(wp.kernel(bilateral_pass_kernel.func, module="unique",
+        _FAST.append(wp.kernel(bilateral_pass_kernel.func, module="unique", grid_stride=False,
                                module_options={"fast_math": True, "enable_backward": False}))
     return _FAST[0]
 

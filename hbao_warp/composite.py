@@ -58,7 +58,7 @@ def composite_kernel(
     out[j, i] = shade(a, covered, n, light, albedo, ambient, diffuse, background)
 
 
-@wp.kernel
+@wp.kernel(grid_stride=False)
 def blur_composite_kernel(
     horizontal: wp.array(dtype=float),
     depth: wp.array(dtype=float),
@@ -164,7 +164,7 @@ def fused_kernel(fast_math: bool = False) -> wp.Kernel:
     if not fast_math:
         return blur_composite_kernel
     if not _FAST:
-        _FAST.append(wp.kernel(blur_composite_kernel.func, module="unique",
+        _FAST.append(wp.kernel(blur_composite_kernel.func, module="unique", grid_stride=False,
                                module_options={"fast_math": True, "enable_backward": False}))
     return _FAST[0]
 
