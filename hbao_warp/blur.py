@@ -38,9 +38,9 @@ def bilateral_at(
     z_c) / z_c)^2)``; 1 on background. ``use_mask`` 0: ``depth`` is packed (0 where there is no
     surface), so the mask is not read.
 
-    Flat buffers, because a 2-D index costs a 64-bit multiply-add and two bounds tests a load; the
-    taps' range is clipped to the image once, so a tap has no bounds test, and its depth and
-    value are loaded before their tests (the next taps' loads need not wait on them)."""
+    Flat buffers, because a 2-D index costs 64-bit address arithmetic a load; the taps' range is
+    clipped to the image once, so a tap tests no bounds, and its depth and value are loaded
+    before their tests (the next taps' loads need not wait on them)."""
     j = t / width
     i = t - j * width
     zc = float(0.0)
