@@ -152,12 +152,13 @@ def bilateral_blur(
     out = output_array(out, shape, wp.float32, dev)
     kernel = blur_kernel(bool(fast_math))
     n = shape[0] * shape[1]
+    out_flat = flat(out, "out")  # checked before anything is launched
     if passes == "horizontal":
-        wp.launch(kernel, dim=n, inputs=[flat(ao), *args[:7], 1, args[7]], outputs=[flat(out, "out")], device=dev)
+        wp.launch(kernel, dim=n, inputs=[flat(ao), *args[:7], 1, args[7]], outputs=[out_flat], device=dev)
         return out
-    horizontal = output_array(scratch, shape, wp.float32, dev)
-    wp.launch(kernel, dim=n, inputs=[flat(ao), *args[:7], 1, args[7]], outputs=[flat(horizontal, "scratch")], device=dev)
-    wp.launch(kernel, dim=n, inputs=[flat(horizontal), *args[:7], 0, args[7]], outputs=[flat(out, "out")], device=dev)
+    horizontal = flat(output_array(scratch, shape, wp.float32, dev), "scratch")
+    wp.launch(kernel, dim=n, inputs=[flat(ao), *args[:7], 1, args[7]], outputs=[horizontal], device=dev)
+    wp.launch(kernel, dim=n, inputs=[horizontal, *args[:7], 0, args[7]], outputs=[out_flat], device=dev)
     return out
 
 

@@ -184,13 +184,14 @@ def blur_composite(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, blurr
         if not isinstance(arr, wp.array) or tuple(arr.shape) != shape or arr.dtype != dtype:
             raise ValueError(f"{name} must be a preallocated {shape} array of {dtype.__name__}")
     args = shading_args(**shading)
+    outputs = [flat(blurred, "blurred"), flat(out, "out")]  # checked before anything is launched
     # The horizontal pass (bilateral_blur checks ao, radius and sharpness), then the fused vertical pass.
     bilateral_blur(ao, gbuffer, int(radius_px), sharpness, device=dev, out=scratch, fast_math=fast_math,
                    passes="horizontal")
     pass_args = blur_pass_args(gbuffer, int(radius_px), sharpness, dev)
     wp.launch(fused_kernel(bool(fast_math)), dim=shape[0] * shape[1],
               inputs=[flat(scratch, "scratch"), *pass_args, flat(_on_device(gbuffer.normal, dev)), *args],
-              outputs=[flat(blurred, "blurred"), flat(out, "out")], device=dev)
+              outputs=outputs, device=dev)
     return out
 
 
