@@ -16,6 +16,10 @@ configuration is scored over the covered pixels against
   ``--rays`` stratified rays per pixel, its standard error reported), the product's ground truth;
 * ``conv``: the converged screen-space answer of that frame (32 x 32, no jitter, no blur), what
   more samples of this estimator tend to;
+* the row ``limit of 4-step frames``: the mean of 16 frames of 16 x 4 with their own noise, what
+  averaging 4-step frames tends to however many there are; its error is the part of temporal 4x4's
+  expected squared error that no reuse removes, so temporal 4x4 cannot reach a single 16x16 frame
+  where this row does not;
 
 each raw and blurred (the default cross-bilateral blur, radius 4, sharpness 40). Configurations:
 temporal 4x4 with stratified (frame-shifted) noise, the default; temporal 4x4 with an independent
@@ -56,6 +60,12 @@ TEMPORAL = [  # name, directions, steps, noise
 ]
 SINGLE = [("single 4x4", 4, 4), ("single 8x8", 8, 8), ("single 16x16", 16, 16)]
 CONVERGED = (32, 32)
+# What averaging 4-step frames tends to, however many: the mean of LIMIT_SEEDS frames of 16 x 4,
+# each its own draw of rotations and first steps (256 directions, 16 first steps a pixel). Its
+# squared error is the part of a temporal 4x4 frame's expected squared error no reuse removes
+# (the rest is the variance of the frames' mean), so it bounds what temporal 4x4 can reach.
+LIMIT_DIRECTIONS, LIMIT_STEPS, LIMIT_SEEDS = 16, 4, 16
+LIMIT = "limit of 4-step frames"
 SCORED_FRAMES = 4  # the mean is over the last four frames (5..8 of 8)
 
 
@@ -146,6 +156,9 @@ def main():
             images[name] = hbao_raw(g, base.replace(directions=d, steps=s, seed=(base.seed + k) % 2**31), radius=radius,
                                     device=dev).numpy()
         images[f"converged {CONVERGED[0]}x{CONVERGED[1]}"] = conv
+        images[LIMIT] = np.mean([hbao_raw(g, base.replace(directions=LIMIT_DIRECTIONS, steps=LIMIT_STEPS,
+                                                          seed=(base.seed + 1000 + j) % 2**31), radius=radius,
+                                          device=dev).numpy() for j in range(LIMIT_SEEDS)], axis=0)
         images["reference, blurred"] = ref.visibility
         for name, a in images.items():
             b = blurred(a, g)
@@ -188,7 +201,7 @@ def main():
     by = {r["config"]: r for r in rows}
 
     checks = []
-    for temporal_name in ("temporal 4x4", "temporal 2x8"):
+    for temporal_name in ("temporal 4x4", "temporal 2x8", LIMIT):
         for metric in ("last_ref_raw", "last_ref_blur", "mean_ref_raw", "mean_ref_blur", "last_conv_raw",
                        "last_conv_blur"):
             a, b = by[temporal_name][metric], by["single 16x16"][metric]
