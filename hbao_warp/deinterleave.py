@@ -39,6 +39,24 @@ wp.set_module_options({"enable_backward": False})
 LAYERS = 4  # per axis: 4 x 4 layers
 
 
+# Below this many pixels the fast layered kernel is capped at SMALL_IMAGE_REGISTERS instead of
+# its default (lean.DEFAULTS, 48): on an H100 with the Dragon at 800x600, 56 registers took
+# 0.0343 ms against 0.0358 (8x8) and 0.1006 against 0.1063 (16x16), where at 3840x2160 they
+# were slower, 0.2716 against 0.2639 and 0.7415 against 0.7143, and at 1920x1080 too, 0.0810
+# against 0.0787 and 0.228 against 0.211: a small image has too few warps for the extra
+# residency of 48 to pay for its spills.
+SMALL_IMAGE_PIXELS = 1920 * 1080
+SMALL_IMAGE_REGISTERS = 56
+
+
+def layered_registers(fast_math: bool, shape) -> int | str:
+    """The register cap of the layered kernel for an (H, W) image: "auto" (:data:`hbao_warp.lean.DEFAULTS`)
+    but for fast math on an image of fewer than :data:`SMALL_IMAGE_PIXELS` pixels."""
+    if fast_math and int(shape[0]) * int(shape[1]) < SMALL_IMAGE_PIXELS:
+        return SMALL_IMAGE_REGISTERS
+    return "auto"
+
+
 def layer_shape(shape) -> tuple[int, int]:
     """(Hq, Wq) = (ceil(H / 4), ceil(W / 4))."""
     return (int(shape[0]) + LAYERS - 1) // LAYERS, (int(shape[1]) + LAYERS - 1) // LAYERS
@@ -65,7 +83,7 @@ class DeinterleavedAO:
         self.layer_h, self.layer_w = layer_shape(self.shape)
         self.layers = wp.zeros((LAYERS * LAYERS, self.layer_h, self.layer_w), dtype=float, device=dev)
         self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
-        self.kernel = lean_kernels(params.fast_math)[1]
+        self.kernel = lean_kernels(params.fast_math, max_registers=layered_registers(params.fast_math, self.shape))[1]
         self.intr = wp.vec4(*[float(v) for v in intrinsics])
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))

@@ -130,38 +130,51 @@ def lean_step(
         return state
     ray_q = wp.vec3(ray_p[0] + o * d_ray[0], ray_p[1] + o * d_ray[1], -1.0)
     return lean_step_ray(zt, tx, ty, ray_q, l_p + o * l_d, texel_ray, texel_l, n_p, planar, p, radius_sq,
-                         inv_radius, near_sq, attenuation, state)
+                         inv_radius, near_sq, attenuation, state, False)
 
 
 @wp.func
 def lean_step_ray(
     zt: float, tx: float, ty: float, ray_q: wp.vec3, l_q: float, texel_ray: wp.vec4, texel_l: wp.vec3, n_p: float,
     planar: bool, p: wp.vec3, radius_sq: float, inv_radius: float, near_sq: float, attenuation: int,
-    state: wp.vec3,
+    state: wp.vec3, radius_on_rise: bool,
 ) -> wp.vec3:
     """:func:`lean_step` given the step's view ray ``ray_q`` and ``l_q = n . ray_q``. The texel
     centre's ray is ``(sx tx + ox, sy ty + oy, -1)`` for ``texel_ray = (sx, ox, sy, oy)`` and its
     ``n . ray = Gx tx + Gy ty + K`` for ``texel_l = (Gx, Gy, K)``.
 
     The horizon test compares ``h_z |h_z|`` with ``sin_h |sin_h| r^2`` (``x |x|`` is monotonic),
-    so ``r`` is needed only where the horizon rises."""
+    so ``r`` is needed only where the horizon rises. ``radius_on_rise`` (a constant at each call)
+    tests the radius and the near limit only for a rising sample, by the sign of its falloff
+    weight (``1 - r^2 / R^2`` or ``1 - r / R``: positive inside the radius, to rounding), which it
+    needs anyway: a sample that does not rise then skips three tests (with the layered kernel's
+    other two changes of the same commit, a planar step of it is 46 instructions, not 51). The
+    same samples count either way (the same image bit for bit on the CPU and on an H100). The layered kernel gains (at 4K 1.6-1.9%), the interleaved one,
+    whose loads it waits on more, lost 1-1.6% at 800x600 and keeps the tests first."""
     if not (zt > 0.0):  # also refuses NaN
         return state
     l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
     h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p)
     r_sq = wp.dot(h, h)
-    if r_sq >= radius_sq or r_sq <= near_sq:
-        return state
     hz = h[2]
-    if hz * wp.abs(hz) <= state[2] * r_sq:
+    if not radius_on_rise:
+        if r_sq >= radius_sq or r_sq <= near_sq:
+            return state
+        if hz * wp.abs(hz) <= state[2] * r_sq:
+            return state
+    elif not (hz * wp.abs(hz) > state[2] * r_sq):  # also refuses NaN
         return state
     inv_r = 1.0 / wp.sqrt(r_sq)
-    sin_s = hz * inv_r
     weight = float(1.0)
     if attenuation == 2:
         weight = 1.0 - r_sq * inv_radius * inv_radius
     elif attenuation == 1:
         weight = 1.0 - r_sq * inv_r * inv_radius
+    elif radius_on_rise and r_sq >= radius_sq:
+        weight = 0.0
+    if radius_on_rise and (not (weight > 0.0) or r_sq <= near_sq):
+        return state
+    sin_s = hz * inv_r
     return wp.vec3(state[0] + weight * (sin_s - state[1]), sin_s, sin_s * wp.abs(sin_s))
 
 
@@ -584,18 +597,21 @@ def _build(fast_math: bool, max_registers: int | None):
             ldy = 0.25 * d.dy
             count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
             o = first * step_px
-            for _ in range(count):
+            # The loop runs on the offset (one float test a step, no counter): half a step of
+            # margin is far more than the running sum's rounding.
+            o_end = (first + float(count) - 0.5) * step_px
+            while o < o_end:
                 lx = lx0 + o * ldx
                 ly = ly0 + o * ldy
                 tx = int(lx)
                 ty = int(ly)
                 texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
                 zt = depth[texel]
-                if texel == t:
-                    zt = 0.0
-                ray_q = wp.vec3(texel_ray[0] * lx + ray_cx, texel_ray[2] * ly + ray_cy, -1.0)
-                state = lean_step_ray(zt, float(tx), float(ty), ray_q, q.l_p + o * d.l_d, texel_ray, texel_l,
-                                      q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+                if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
+                    ray_q = wp.vec3(texel_ray[0] * lx + ray_cx, texel_ray[2] * ly + ray_cy, -1.0)
+                    state = lean_step_ray(zt, float(tx), float(ty), ray_q, q.l_p + o * d.l_d, texel_ray, texel_l,
+                                          q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state,
+                                          True)
                 o += step_px
             total += state[0]
 
@@ -625,8 +641,8 @@ def lean_gather_floor_kernel(
     out: wp.array(dtype=float),
 ):
     """The floor of the interleaved lean kernel: its noise, its step count per slice and its
-    loads (the packed depth through the same typed pointer, the own texel skipped), summed; no AO
-    math. Written per pixel: the depth, the normal's components and every texel read."""
+    loads (the packed depth, :func:`load_global`, the own texel skipped), summed; no AO math.
+    Written per pixel: the depth, the normal's components and every texel read."""
     pix = tiled_pixel(wp.tid(), width, height)
     if pix[0] < 0:
         return
@@ -645,7 +661,6 @@ def lean_gather_floor_kernel(
         py = float(j) + 0.5
         step_px = radius_px / float(steps + 1)
         noise = slice_noise(seed, i, j, width, directions, jitter)
-        depth = wp.array(ptr=packed_ptr, shape=(width * height,), dtype=float)
         last = width * height - 1
         for k in range(directions):
             theta = noise[0] + float(k) * TWO_PI / float(directions)
@@ -657,7 +672,7 @@ def lean_gather_floor_kernel(
                 o = (s_f + noise[1]) * step_px
                 s_f += 1.0
                 texel = wp.max(wp.min(int(py + o * dy) * width + int(px + o * dx), last), 0)
-                zt = depth[texel]
+                zt = load_global(packed_ptr, texel)
                 if texel != t:
                     total += zt
     out[t] = total
@@ -701,8 +716,11 @@ def lean_layered_gather_floor_kernel(
         walk = layer_box(walk, layer_w, layer_h, width, height)
         step_px = radius_px / float(steps + 1)
         noise = layer_noise(seed, walk.layer, directions, jitter)
-        depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
-        last = layer_w * layer_h * 16 - 1
+        # The layer's own address and last texel (a step's texel is clamped into its layer): one
+        # integer add a step less than indexing all 16 layers from their start.
+        layer_ptr = layers_ptr + wp.uint64(4 * walk.base)
+        last = layer_w * layer_h - 1
+        own = t - walk.base
         for k in range(directions):
             theta = noise[0] + float(k) * TWO_PI / float(directions)
             ldx = 0.25 * wp.cos(theta)
@@ -713,9 +731,9 @@ def lean_layered_gather_floor_kernel(
             for _ in range(count):
                 o = (s_f + noise[1]) * step_px
                 s_f += 1.0
-                texel = wp.max(wp.min(walk.base + int(walk.start[1] + o * ldy) * layer_w + int(walk.start[0] + o * ldx), last), 0)
-                zt = depth[texel]
-                if texel != t:
+                texel = wp.max(wp.min(int(walk.start[1] + o * ldy) * layer_w + int(walk.start[0] + o * ldx), last), 0)
+                zt = load_global(layer_ptr, texel)
+                if texel != own:
                     total += zt
     out[pixel] = total
 
@@ -789,6 +807,29 @@ return wp::vec4(p[0], p[1], p[2], p[3]);
 #endif
 """)
 def load_word(ptr: wp.uint64, word: int) -> wp.vec4:
+    ...
+
+
+# A float at ``ptr`` + 4 ``index`` bytes of global memory: one ``ld.global``, opaque to the
+# compiler, whose code around it came out shorter (the floors' step loops, unrolled by 4: 14
+# instructions a step against 17). The gather floors load this way, being the fastest gather of
+# their texels found: on an H100 at 4K, 16x16, the layered floor took 0.309 ms so from its
+# layer's own address, 0.324 with a typed array there (or __ldg) and 0.341 as before (a typed
+# array over all 16 layers); 0.140 / 0.148 / 0.149 at 8x8. The AO kernel took the same time
+# every way (0.7115, 0.7112, 0.7141 ms), so it keeps its typed array. The interleaved floor so:
+# 0.0203 ms against 0.0217 at 800x600 (8x8), the same at 1920x1080, 0.3974 against 0.3953 and
+# 1.173 against 1.146 at 4K (8x8, 16x16), where the interleaved kernel runs at its floor anyway.
+@wp.func_native("""
+const float* p = reinterpret_cast<const float*>(ptr) + index;
+#if defined(__CUDA_ARCH__)
+float v;
+asm("ld.global.f32 %0, [%1];" : "=f"(v) : "l"(p));
+return v;
+#else
+return *p;
+#endif
+""")
+def load_global(ptr: wp.uint64, index: int) -> float:
     ...
 
 

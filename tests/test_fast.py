@@ -11,8 +11,8 @@ import warp as wp
 from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
-from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
-from hbao_warp.lean import Deinterleave, deinterleave_depth
+from hbao_warp.deinterleave import SMALL_IMAGE_REGISTERS, hbao_deinterleaved, layer_shape, layered_registers
+from hbao_warp.lean import Deinterleave, deinterleave_depth, lean_kernels
 from hbao_warp.fast import (
     FMA_CHAINS,
     AOPlan,
@@ -473,6 +473,21 @@ def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b(w, use_mask):
             if mask[j, i] and np.isfinite(depth[j, i]) and depth[j, i] > 0:
                 expected[4 * (j % 4) + i % 4, j // 4, i // 4] = depth[j, i]
     np.testing.assert_array_equal(got, expected)
+
+
+def test_layered_register_cap_follows_the_image_size(courtyard):
+    """Small images get the layered fast kernel capped at 56 registers, from 1920x1080 up the
+    default (48); IEEE keeps its default everywhere. The cap does not change the image."""
+    assert layered_registers(True, (600, 800)) == SMALL_IMAGE_REGISTERS == 56
+    assert layered_registers(True, (1079, 1920)) == 56
+    assert layered_registers(True, (1080, 1920)) == "auto" and layered_registers(True, (2160, 3840)) == "auto"
+    assert layered_registers(False, (600, 800)) == "auto"
+    p = HBAOParams(seed=2, fast_math=True, deinterleaved=True, **SMALL)
+    plan = AOPlan(courtyard, p, device=DEVICE)
+    assert plan.inner.kernel is lean_kernels(True, 56)[1]
+    image = plan.run().numpy().copy()
+    plan.inner.kernel = lean_kernels(True, "auto")[1]
+    np.testing.assert_array_equal(plan.run().numpy(), image)
 
 
 def test_deinterleaved_keeps_open_planes_open_and_matches_interleaved():
