@@ -65,6 +65,20 @@ def lean_offset(zt: float, ray_q: wp.vec3, l_q: float, tx: float, ty: float, tex
     return zt * texel_centre_ray(tx, ty, texel_ray) - p
 
 
+# 1 / sqrt(x): one approximate reciprocal square root (MUFU.RSQ) where the module is compiled
+# with fast math on CUDA, in place of the approximate square root and reciprocal that
+# 1 / wp.sqrt(x) compiles to there; the IEEE square root and division otherwise, the CPU's too.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__) && defined(__USE_FAST_MATH__)
+return rsqrtf(x);
+#else
+return 1.0f / sqrtf(x);
+#endif
+""")
+def reciprocal_sqrt(x: float) -> float:
+    ...
+
+
 @wp.func
 def texel_centre_ray(tx: float, ty: float, texel_ray: wp.vec4) -> wp.vec3:
     """The view ray through the centre of texel ``(tx, ty)``: ``(sx tx + ox, sy ty + oy, -1)``."""
@@ -144,13 +158,20 @@ def lean_step_ray(
     ``n . ray = Gx tx + Gy ty + K`` for ``texel_l = (Gx, Gy, K)``.
 
     The horizon test compares ``h_z |h_z|`` with ``sin_h |sin_h| r^2`` (``x |x|`` is monotonic),
-    so ``r`` is needed only where the horizon rises. ``radius_on_rise`` (a constant at each call)
-    tests the radius and the near limit only for a rising sample, by the sign of its falloff
-    weight (``1 - r^2 / R^2`` or ``1 - r / R``: positive inside the radius, to rounding), which it
-    needs anyway: a sample that does not rise then skips three tests (with the layered kernel's
-    other two changes of the same commit, a planar step of it is 46 instructions, not 51). The
-    same samples count either way (the same image bit for bit on the CPU and on an H100). The layered kernel gains (at 4K 1.6-1.9%), the interleaved one,
-    whose loads it waits on more, lost 1-1.6% at 800x600 and keeps the tests first."""
+    so ``r`` is needed only where the horizon rises. ``inv_radius`` is ``1 / R``.
+
+    ``radius_on_rise`` (a constant at each call) is the layered kernel's form. It tests the radius
+    and the near limit only for a rising sample, by the sign of its falloff weight (``1 - r^2 /
+    R^2`` or ``1 - r / R``: positive inside the radius, to rounding), which it needs anyway: a
+    sample that does not rise skips three tests (with the layered kernel's other two changes of the
+    same commit, a planar step of it is 46 instructions, not 51). The same samples count either way
+    (the same image bit for bit on the CPU and on an H100); at 4K the layered kernel gained
+    1.6-1.9%, while the interleaved one, which waits on its loads more, lost 1-1.6% at 800x600 and
+    keeps the tests first. In this form ``inv_radius`` is ``1 / R^2`` for the quadratic falloff
+    (squared once by the caller) and the rising sample's ``1 / r`` is one reciprocal square root
+    (:func:`reciprocal_sqrt`): its branch 13 instructions -> 10, the layered kernel on an H100
+    0.7097 ms against 0.7142 at 4K 16x16, 0.0334 against 0.0344 at 800x600 8x8, the image within
+    2.4e-7 of the other form."""
     if not (zt > 0.0):  # also refuses NaN
         return state
     l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
@@ -164,9 +185,15 @@ def lean_step_ray(
             return state
     elif not (hz * wp.abs(hz) > state[2] * r_sq):  # also refuses NaN
         return state
-    inv_r = 1.0 / wp.sqrt(r_sq)
+    inv_r = float(0.0)
+    if radius_on_rise:
+        inv_r = reciprocal_sqrt(r_sq)
+    else:
+        inv_r = 1.0 / wp.sqrt(r_sq)
     weight = float(1.0)
-    if attenuation == 2:
+    if attenuation == 2 and radius_on_rise:
+        weight = 1.0 - r_sq * inv_radius  # inv_radius = 1 / R^2 here
+    elif attenuation == 2:
         weight = 1.0 - r_sq * inv_radius * inv_radius
     elif attenuation == 1:
         weight = 1.0 - r_sq * inv_r * inv_radius
@@ -582,6 +609,9 @@ def _build(fast_math: bool, max_registers: int | None):
         # 0.7483 (16x16) and 0.2681 against 0.2719 (8x8), at 800x600 0.1098 against 0.1185 and
         # 0.0367 against 0.0383; the image moves by float32 rounding (over 1e-3 at 3-8 of 8.3M
         # pixels, where a step's texel changes).
+        falloff = inv_radius  # lean_step_ray's inv_radius in the layered form: 1 / R^2 for the quadratic falloff
+        if attenuation == 2:
+            falloff = inv_radius * inv_radius
         ray_cx = q.ray_p[0] - texel_ray[0] * lx0
         ray_cy = q.ray_p[1] - texel_ray[2] * ly0
         depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
@@ -610,7 +640,7 @@ def _build(fast_math: bool, max_registers: int | None):
                 if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
                     ray_q = wp.vec3(texel_ray[0] * lx + ray_cx, texel_ray[2] * ly + ray_cy, -1.0)
                     state = lean_step_ray(zt, float(tx), float(ty), ray_q, q.l_p + o * d.l_d, texel_ray, texel_l,
-                                          q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state,
+                                          q.n_p, planar, q.p, radius_sq, falloff, q.near_sq, attenuation, state,
                                           True)
                 o += step_px
             total += state[0]
