@@ -79,6 +79,43 @@ def reciprocal_sqrt(x: float) -> float:
     ...
 
 
+FLOOR_SHIFT = wp.constant(12582912.0)  # 1.5 * 2^23: floats in [2^23, 2^24) are the integers
+
+
+# The texel coordinates of a step without a float-to-int conversion. F2I runs on the same
+# quarter-rate unit as the step's reciprocal (one a step) and square roots; a float add rounded
+# down runs on the FMA pipe. floor(x) + 1.5 * 2^23 is exact for |x| < 2^22, its float value less
+# the shift is floor(x) as a float and its bits less the shift's are floor(x) as an integer. On an
+# H100 (the Dragon, fast math): the layered kernel 0.7009 ms against 0.7105 at 4K 16x16, 0.2608
+# against 0.2630 at 8x8 (1% slower at 800x600); the interleaved one 0.0305 against 0.0312 at
+# 800x600 8x8, 0.0913 against 0.0939 at 16x16, 0.2567 against 0.2653 at 1920x1080 16x16, the same
+# at 4K; the gather floors the same at 4K and 1080p, 2-4% faster at 800x600. Same images bit for
+# bit (a step's position is never negative, bar rounding at the image's edge, where floor and the
+# truncation int() did differ: its texel is then clamped into the buffer either way).
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __fadd_rd(x, 12582912.0f);
+#else
+return wp::floor(x) + 12582912.0f;
+#endif
+""")
+def shifted_floor(x: float) -> float:
+    """``floor(x) + FLOOR_SHIFT``, exactly, for ``|x| < 2^22``: one float add rounded down."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __float_as_int(s) - 0x4B400000;
+#else
+return (int)(s - 12582912.0f);
+#endif
+""")
+def shifted_floor_int(s: float) -> int:
+    """``floor(x)`` as an integer from ``s = shifted_floor(x)``: the bits of ``s`` less those of ``FLOOR_SHIFT``."""
+    ...
+
+
 @wp.func
 def texel_centre_ray(tx: float, ty: float, texel_ray: wp.vec4) -> wp.vec3:
     """The view ray through the centre of texel ``(tx, ty)``: ``(sx tx + ox, sy ty + oy, -1)``."""
@@ -531,16 +568,16 @@ def _build(fast_math: bool, max_registers: int | None):
             for _ in range(count):
                 o = (s_f + first) * step_px
                 s_f += 1.0
-                ti = int(q.px + o * d.dx)
-                tj = int(q.py + o * d.dy)
+                si = shifted_floor(q.px + o * d.dx)  # the texel's column and row, shifted (no F2I)
+                sj = shifted_floor(q.py + o * d.dy)
                 # Clamped into the buffer: a step within rounding of the image's edge can land
                 # one texel past it. Never negative, which the compiler then knows (no
                 # wrap-around of negative indices, a 32-bit offset).
-                texel = wp.max(wp.min(tj * width + ti, last), 0)
+                texel = wp.max(wp.min(shifted_floor_int(sj) * width + shifted_floor_int(si), last), 0)
                 zt = depth[texel]  # unconditional: the loads do not wait on the tests
                 if texel == t:
                     zt = 0.0
-                state = lean_step(zt, float(ti), float(tj), o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
+                state = lean_step(zt, si - FLOOR_SHIFT, sj - FLOOR_SHIFT, o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
                                   q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
             total += state[0]
 
@@ -633,13 +670,13 @@ def _build(fast_math: bool, max_registers: int | None):
             while o < o_end:
                 lx = lx0 + o * ldx
                 ly = ly0 + o * ldy
-                tx = int(lx)
-                ty = int(ly)
-                texel = wp.max(wp.min(walk.base + ty * layer_w + tx, last), 0)  # as in the interleaved kernel
+                sx = shifted_floor(lx)
+                sy = shifted_floor(ly)
+                texel = wp.max(wp.min(walk.base + shifted_floor_int(sy) * layer_w + shifted_floor_int(sx), last), 0)  # as in the interleaved kernel
                 zt = depth[texel]
                 if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
                     ray_q = wp.vec3(texel_ray[0] * lx + ray_cx, texel_ray[2] * ly + ray_cy, -1.0)
-                    state = lean_step_ray(zt, float(tx), float(ty), ray_q, q.l_p + o * d.l_d, texel_ray, texel_l,
+                    state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d, texel_ray, texel_l,
                                           q.n_p, planar, q.p, radius_sq, falloff, q.near_sq, attenuation, state,
                                           True)
                 o += step_px
@@ -701,7 +738,8 @@ def lean_gather_floor_kernel(
             for _ in range(count):
                 o = (s_f + noise[1]) * step_px
                 s_f += 1.0
-                texel = wp.max(wp.min(int(py + o * dy) * width + int(px + o * dx), last), 0)
+                texel = wp.max(wp.min(shifted_floor_int(shifted_floor(py + o * dy)) * width
+                                      + shifted_floor_int(shifted_floor(px + o * dx)), last), 0)
                 zt = load_global(packed_ptr, texel)
                 if texel != t:
                     total += zt
@@ -761,7 +799,8 @@ def lean_layered_gather_floor_kernel(
             for _ in range(count):
                 o = (s_f + noise[1]) * step_px
                 s_f += 1.0
-                texel = wp.max(wp.min(int(walk.start[1] + o * ldy) * layer_w + int(walk.start[0] + o * ldx), last), 0)
+                texel = wp.max(wp.min(shifted_floor_int(shifted_floor(walk.start[1] + o * ldy)) * layer_w
+                                      + shifted_floor_int(shifted_floor(walk.start[0] + o * ldx)), last), 0)
                 zt = load_global(layer_ptr, texel)
                 if texel != own:
                     total += zt
