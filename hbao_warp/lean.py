@@ -427,7 +427,11 @@ _KERNELS: dict[tuple, tuple] = {}
 # 4K, 0.85-0.95x at 800x600 (64 ties it on the geometric mean, 0.94x at 4K); IEEE interleaved
 # at 64, 1.32-1.41x; IEEE layered at 64, 1.25-1.31x. Fast layered at 4K, H100, with twice the
 # default radius too: 48 registers 0.311 ms (8x8) and 0.785 (16x16), against 0.318 / 0.813 at 56,
-# 0.326 / 0.787 at 40, 0.328 / 0.857 at 64 (deinterleave pass included).
+# 0.326 / 0.787 at 40, 0.328 / 0.857 at 64 (deinterleave pass included). With the later step
+# loop (the texel coordinates without F2I), still so at 4K: 48 0.7013 ms (16x16) against 0.7258
+# at 44, 0.7299 at 52, 0.7302 at 56; below 1920x1080 pixels the deinterleaved plan takes 56
+# (hbao_warp.deinterleave.layered_registers). The fast interleaved kernel uncapped (68) against
+# 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600.
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
