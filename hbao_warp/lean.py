@@ -200,8 +200,8 @@ def lean_step_ray(
     ``radius_on_rise`` (a constant at each call) is the layered kernel's form. It tests the radius
     and the near limit only for a rising sample, by the sign of its falloff weight (``1 - r^2 /
     R^2`` or ``1 - r / R``: positive inside the radius, to rounding), which it needs anyway: a
-    sample that does not rise skips three tests (with the layered kernel's other two changes of the
-    same commit, a planar step of it is 46 instructions, not 51). The same samples count either way
+    sample that does not rise skips three tests (with the layered kernel's own texel in its
+    sample predicate and its loop on the offset, a planar step of it is 46 instructions, not 51). The same samples count either way
     (the same image bit for bit on the CPU and on an H100); at 4K the layered kernel gained
     1.6-1.9%, while the interleaved one, which waits on its loads more, lost 1-1.6% at 800x600 and
     keeps the tests first. In this form ``inv_radius`` is ``1 / R^2`` for the quadratic falloff
@@ -581,8 +581,8 @@ def _build(fast_math: bool, max_registers: int | None):
                 zt = depth[texel]  # unconditional: the loads do not wait on the tests
                 if texel == t:
                     zt = 0.0
-                state = lean_step(zt, si - FLOOR_SHIFT, sj - FLOOR_SHIFT, o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray, texel_l,
-                                  q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
+                state = lean_step(zt, si - FLOOR_SHIFT, sj - FLOOR_SHIFT, o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray,
+                                  texel_l, q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
             total += state[0]
 
         occlusion = total / (float(directions) * (1.0 - sin_bias))
@@ -676,13 +676,14 @@ def _build(fast_math: bool, max_registers: int | None):
                 ly = ly0 + o * ldy
                 sx = shifted_floor(lx)
                 sy = shifted_floor(ly)
-                texel = wp.max(wp.min(walk.base + shifted_floor_int(sy) * layer_w + shifted_floor_int(sx), last), 0)  # as in the interleaved kernel
+                # Clamped as in the interleaved kernel.
+                texel = wp.max(wp.min(walk.base + shifted_floor_int(sy) * layer_w + shifted_floor_int(sx), last), 0)
                 zt = depth[texel]
                 if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
                     ray_q = wp.vec3(texel_ray[0] * lx + ray_cx, texel_ray[2] * ly + ray_cy, -1.0)
-                    state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d, texel_ray, texel_l,
-                                          q.n_p, planar, q.p, radius_sq, falloff, q.near_sq, attenuation, state,
-                                          True)
+                    state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d, texel_ray,
+                                          texel_l, q.n_p, planar, q.p, radius_sq, falloff, q.near_sq, attenuation,
+                                          state, True)
                 o += step_px
             total += state[0]
 
@@ -889,9 +890,11 @@ def load_word(ptr: wp.uint64, word: int) -> wp.vec4:
 # their texels found: on an H100 at 4K, 16x16, the layered floor took 0.309 ms so from its
 # layer's own address, 0.324 with a typed array there (or __ldg) and 0.341 as before (a typed
 # array over all 16 layers); 0.140 / 0.148 / 0.149 at 8x8. The AO kernel took the same time
-# every way (0.7115, 0.7112, 0.7141 ms), so it keeps its typed array. The interleaved floor so:
-# 0.0203 ms against 0.0217 at 800x600 (8x8), the same at 1920x1080, 0.3974 against 0.3953 and
-# 1.173 against 1.146 at 4K (8x8, 16x16), where the interleaved kernel runs at its floor anyway.
+# every way (0.7115, 0.7112, 0.7141 ms), so it keeps its typed array. The interleaved floor,
+# loading this way against its typed array: 0.0203 ms against 0.0217 at 800x600 (8x8), the same
+# at 1920x1080, but 0.3974 against 0.3953 and 1.173 against 1.146 at 4K (8x8, 16x16): there it
+# is up to 2.4% looser, where the interleaved kernel runs at or below its floor either way
+# (0.93-1.01x).
 @wp.func_native("""
 const float* p = reinterpret_cast<const float*>(ptr) + index;
 #if defined(__CUDA_ARCH__)

@@ -12,6 +12,7 @@ from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.deinterleave import SMALL_IMAGE_REGISTERS, hbao_deinterleaved, layer_shape, layered_registers
+from hbao_warp import lean
 from hbao_warp.lean import Deinterleave, deinterleave_depth, lean_kernels
 from hbao_warp.fast import (
     FMA_CHAINS,
@@ -301,6 +302,28 @@ def test_downsample_pairs_give_the_texel_kernels_bits(fast_math):
     odd = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 67, 45), device=DEVICE)
     halves = [wp.zeros(half_shape(odd.depth.shape), dtype=t, device=DEVICE) for t in (float, wp.vec3, wp.bool)]
     assert not Downsample(odd.depth, odd.normal, odd.mask, odd.intrinsics_wp, *halves, fast_math, DEVICE).pairs
+
+
+def test_shifted_floor_gives_floor_as_float_and_int():
+    """The lean kernels' texel coordinates: floor(x) + 1.5 * 2^23 exactly, its float value less
+    the shift and its bits less the shift's both floor(x), for negative, integer and large x."""
+    xs = np.array([0.0, 0.3, 0.999999, 1.0, 1.5, 2.0, 7.75, -0.3, -1.0, -1.5, 1023.999, 4095.5, 2.0**22 - 1.5,
+                   -(2.0**22) + 0.5, 123456.25, 0.49999997], dtype=np.float32)
+
+    @wp.kernel(module="unique")
+    def floors(x: wp.array(dtype=float), as_float: wp.array(dtype=float), as_int: wp.array(dtype=int)):
+        i = wp.tid()
+        s = lean.shifted_floor(x[i])
+        as_float[i] = s - lean.FLOOR_SHIFT
+        as_int[i] = lean.shifted_floor_int(s)
+
+    x = wp.array(xs, dtype=float, device=DEVICE)
+    as_float = wp.empty(len(xs), dtype=float, device=DEVICE)
+    as_int = wp.empty(len(xs), dtype=int, device=DEVICE)
+    wp.launch(floors, dim=len(xs), inputs=[x], outputs=[as_float, as_int], device=DEVICE)
+    expected = np.floor(xs.astype(np.float64))
+    np.testing.assert_array_equal(as_float.numpy(), expected)
+    np.testing.assert_array_equal(as_int.numpy(), expected.astype(np.int64))
 
 
 def test_small_divide_is_exact_division():
