@@ -11,7 +11,8 @@ deinterleaved layers), and the two gather floors. ncu replays each launch to rea
 and stall reasons are what this is for). Then the report is read back and a table prints last,
 one row a launch: duration, issue-slot use, achieved occupancy, registers, L1 and L2 hit rates,
 DRAM throughput, cycles per issued instruction, active threads per executed instruction (of 32),
-and the three largest stall reasons in cycles per issued instruction. The raw CSV is kept in ``--out``.
+the use of the XU, FMA and ALU pipes, and the three largest stall reasons in cycles per issued
+instruction. The raw CSV is kept in ``--out``.
 
 ``--passes`` profiles the full-resolution passes instead: the deinterleave and the half-resolution
 downsample and upsample (fast math), which do little arithmetic per byte.
@@ -46,6 +47,11 @@ COLUMNS = {  # table column: ncu metric
     "dram%": "gpu__dram_throughput.avg.pct_of_peak_sustained_elapsed",
     "cpi": "smsp__average_warp_latency_per_inst_issued.ratio",
     "thr/warp": "smsp__thread_inst_executed_per_inst_executed.ratio",  # active threads an instruction, of 32
+    # Pipe use (ComputeWorkloadAnalysis), % of each pipe's peak: XU is the quarter-rate unit of
+    # the reciprocals, square roots, sines and float-int conversions.
+    "xu%": "sm__inst_executed_pipe_xu.avg.pct_of_peak_sustained_active",
+    "fma%": "sm__inst_executed_pipe_fma.avg.pct_of_peak_sustained_active",
+    "alu%": "sm__inst_executed_pipe_alu.avg.pct_of_peak_sustained_active",
     "dram rd MB": "dram__bytes_read.sum",
     "dram wr MB": "dram__bytes_write.sum",
 }
