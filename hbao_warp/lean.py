@@ -201,16 +201,15 @@ def lean_step_ray(
     and the near limit only for a rising sample, by the sign of its falloff weight (``1 - r^2 /
     R^2`` or ``1 - r / R``: positive inside the radius, to rounding), which it needs anyway: a
     sample that does not rise skips three tests (with the layered kernel's own texel in its
-    sample predicate and its loop on the offset, a planar step of it is 46 instructions, not 51). The same samples count either way
-    (the same image bit for bit on the CPU and on an H100); at 4K the layered kernel gained
+    sample predicate and its loop on the offset, a planar step of it is 46 instructions, not
+    51). The same samples count either way (the same image bit for bit on the CPU and on an
+    H100); at 4K the layered kernel gained
     1.6-1.9%, while the interleaved one, which waits on its loads more, lost 1-1.6% at 800x600 and
     keeps the tests first. In this form ``inv_radius`` is ``1 / R^2`` for the quadratic falloff
     (squared once by the caller) and the rising sample's ``1 / r`` is one reciprocal square root
     (:func:`reciprocal_sqrt`): its branch 13 instructions -> 10, the layered kernel on an H100
     0.7097 ms against 0.7142 at 4K 16x16, 0.0334 against 0.0344 at 800x600 8x8, the image within
-    2.4e-7 of the other form."""
-    if not (zt > 0.0):  # also refuses NaN
-        return state
+    2.4e-7 of the other form. The callers have tested ``zt > 0``."""
     l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
     h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p)
     r_sq = wp.dot(h, h)
@@ -650,11 +649,11 @@ def _build(fast_math: bool, max_registers: int | None):
         # 0.7483 (16x16) and 0.2681 against 0.2719 (8x8), at 800x600 0.1098 against 0.1185 and
         # 0.0367 against 0.0383; the image moves by float32 rounding (over 1e-3 at 3-8 of 8.3M
         # pixels, where a step's texel changes).
+        ray_cx = q.ray_p[0] - texel_ray[0] * lx0
+        ray_cy = q.ray_p[1] - texel_ray[2] * ly0
         falloff = inv_radius  # lean_step_ray's inv_radius in the layered form: 1 / R^2 for the quadratic falloff
         if attenuation == 2:
             falloff = inv_radius * inv_radius
-        ray_cx = q.ray_p[0] - texel_ray[0] * lx0
-        ray_cy = q.ray_p[1] - texel_ray[2] * ly0
         depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
         last = layer_w * layer_h * 16 - 1
 
