@@ -166,6 +166,31 @@ def steps_inside(x0: float, y0: float, ddx: float, ddy: float, lo_x: float, lo_y
 
 
 @wp.func
+def exit_offset(e_lo: wp.vec2, e_hi: wp.vec2, ddx: float, ddy: float) -> float:
+    """The offset ``o`` at which the ray ``o (ddx, ddy)`` from a point strictly inside a box leaves
+    it, given the box's edges relative to the point (``e_lo < 0 < e_hi`` on each axis); +inf on
+    an axis the ray does not move along (a positive distance over ``|d| = 0``, on the CPU too).
+
+    What :func:`steps_inside` works out with a branch per axis, without one: the AO kernels find a
+    slice's last step with it (:func:`steps_before`, or the layered kernel's loop bound directly).
+    On an H100 (the Dragon, fast math) the direction loop's set-up 327 -> 290 instructions, 21 ->
+    16 reloads of spilled values a direction (layered); the layered kernel 0.6703 ms against
+    0.7008 at 4K 16x16, 0.2450 against 0.2607 at 8x8, 0.0318 against 0.0336 at 800x600 8x8; the
+    interleaved one 0.0796 against 0.0837 at 1920x1080 8x8 (56 registers, as in the
+    half-resolution pass), the same at 4K. The same images bit for bit."""
+    o_x = wp.where(ddx > 0.0, e_hi[0], -e_lo[0]) / wp.abs(ddx)
+    o_y = wp.where(ddy > 0.0, e_hi[1], -e_lo[1]) / wp.abs(ddy)
+    return wp.min(o_x, o_y)
+
+
+@wp.func
+def steps_before(o_exit: float, inv_step_px: float, first: float, steps: int) -> int:
+    """How many of the steps ``o = (s + first) step_px`` (s = 0 .. steps - 1) lie before
+    ``o_exit`` (``inv_step_px = 1 / step_px``): the first ones, as in :func:`steps_inside`."""
+    return int(wp.ceil(wp.clamp(o_exit * inv_step_px - first, 0.0, float(steps))))
+
+
+@wp.func
 def lean_step(
     zt: float, tx: float, ty: float, o: float, ray_p: wp.vec3, d_ray: wp.vec2, l_p: float, l_d: float,
     texel_ray: wp.vec4, texel_l: wp.vec3, n_p: float, planar: bool, p: wp.vec3, radius_sq: float,
@@ -549,8 +574,12 @@ def _build(fast_math: bool, max_registers: int | None):
             return
         q = lean_pixel(i, j, z, normal[t], intr, inv_f)
         step_px = radius_px / float(steps + 1)
+        inv_step_px = float(steps + 1) / radius_px
         noise = slice_noise(seed, i, j, width, directions, jitter)
         first = noise[1]
+        # The image's edges relative to the pixel, for exit_offset.
+        e_lo = wp.vec2(-q.px, -q.py)
+        e_hi = wp.vec2(float(width) - q.px, float(height) - q.py)
         # Texel (ti, tj)'s centre ray: ((ti + 0.5 - cx) / fx, (cy - tj - 0.5) / fy, -1).
         texel_ray = wp.vec4(inv_f[0], (0.5 - intr[2]) * inv_f[0], -inv_f[1], (intr[3] - 0.5) * inv_f[1])
         texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
@@ -566,7 +595,7 @@ def _build(fast_math: bool, max_registers: int | None):
             d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
             state = d.state
             planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
-            count = steps_inside(q.px, q.py, d.dx, d.dy, 0.0, 0.0, float(width), float(height), step_px, first, steps)
+            count = steps_before(exit_offset(e_lo, e_hi, d.dx, d.dy), inv_step_px, first, steps)
             s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
             for _ in range(count):
                 o = (s_f + first) * step_px
@@ -643,6 +672,11 @@ def _build(fast_math: bool, max_registers: int | None):
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
         lx0 = walk.start[0]
         ly0 = walk.start[1]
+        e_lo = walk.lo - walk.start  # the box's edges relative to the texel, for exit_offset
+        e_hi = walk.hi - walk.start
+        o_first = first * step_px
+        # Past the last step by half a step: far more margin than the running sum's rounding.
+        o_max = (first + float(steps) - 0.5) * step_px
         # The view ray at layer position (lx, ly) is (sx lx + ray_cx, sy ly + ray_cy, -1) (texel
         # centres lie at (tx + 0.5, ty + 0.5)), so a step's ray follows from the position its
         # texel is found from, and the offset is a running sum: on an H100 at 4K 0.7257 ms against
@@ -665,11 +699,10 @@ def _build(fast_math: bool, max_registers: int | None):
             planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
             ldx = 0.25 * d.dx
             ldy = 0.25 * d.dy
-            count = steps_inside(lx0, ly0, ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1], step_px, first, steps)
-            o = first * step_px
-            # The loop runs on the offset (one float test a step, no counter): half a step of
-            # margin is far more than the running sum's rounding.
-            o_end = (first + float(count) - 0.5) * step_px
+            # The loop runs on the offset (one float test a step, no counter), to the last step
+            # or where the slice leaves the box, whichever comes first.
+            o = o_first
+            o_end = wp.min(o_max, exit_offset(e_lo, e_hi, ldx, ldy))
             while o < o_end:
                 lx = lx0 + o * ldx
                 ly = ly0 + o * ldy
@@ -737,6 +770,10 @@ def lean_gather_floor_kernel(
             theta = noise[0] + float(k) * TWO_PI / float(directions)
             dx = wp.cos(theta)
             dy = wp.sin(theta)
+            # The kernel's step counts, found with the branches of steps_inside: with exit_offset,
+            # as in the kernel, this floor took 0.407 ms against 0.397 at 4K 8x8 (H100) and
+            # 1.291 against 1.174 at 16x16 (not profiled), though 0.0178 against 0.0201 at
+            # 800x600 8x8. A floor is the fastest gather where its target is judged, at 4K.
             count = steps_inside(px, py, dx, dy, 0.0, 0.0, float(width), float(height), step_px, noise[1], steps)
             s_f = float(0.0)
             for _ in range(count):
@@ -787,6 +824,9 @@ def lean_layered_gather_floor_kernel(
     if radius_px >= 1.0:
         walk = layer_box(walk, layer_w, layer_h, width, height)
         step_px = radius_px / float(steps + 1)
+        inv_step_px = float(steps + 1) / radius_px
+        e_lo = walk.lo - walk.start
+        e_hi = walk.hi - walk.start
         noise = layer_noise(seed, walk.layer, directions, jitter)
         # The layer's own address and last texel (a step's texel is clamped into its layer): one
         # integer add a step less than indexing all 16 layers from their start.
@@ -797,8 +837,7 @@ def lean_layered_gather_floor_kernel(
             theta = noise[0] + float(k) * TWO_PI / float(directions)
             ldx = 0.25 * wp.cos(theta)
             ldy = 0.25 * wp.sin(theta)
-            count = steps_inside(walk.start[0], walk.start[1], ldx, ldy, walk.lo[0], walk.lo[1], walk.hi[0], walk.hi[1],
-                                 step_px, noise[1], steps)
+            count = steps_before(exit_offset(e_lo, e_hi, ldx, ldy), inv_step_px, noise[1], steps)
             s_f = float(0.0)
             for _ in range(count):
                 o = (s_f + noise[1]) * step_px

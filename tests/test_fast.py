@@ -326,6 +326,55 @@ def test_shifted_floor_gives_floor_as_float_and_int():
     np.testing.assert_array_equal(as_int.numpy(), expected.astype(np.int64))
 
 
+def test_exit_offset_counts_the_steps_inside_the_box():
+    """The lean kernels' last step of a slice: steps_before(exit_offset(...)) is the number of steps
+    ``(s + first) step`` from a point inside a box that are still in it (a float64 count), for
+    random directions, the four axis directions (a zero component, of either sign), and steps
+    past the box or none in it; and it agrees with steps_inside, which the interleaved floor uses."""
+    rng = np.random.default_rng(5)
+    n = 400
+    lo = rng.uniform(-3.0, 2.0, (n, 2))
+    hi = lo + rng.uniform(1.0, 60.0, (n, 2))
+    start = lo + rng.uniform(0.05, 0.95, (n, 2)) * (hi - lo)
+    angle = rng.uniform(0.0, 2.0 * np.pi, n)
+    d = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    d[:8] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [1.0, -0.0], [-0.0, 1.0], [-1.0, -0.0], [-0.0, -1.0]]
+    step = rng.uniform(0.05, 8.0, n)
+    first = rng.uniform(0.0, 1.0, n)
+    steps = rng.integers(1, 33, n)
+    f32 = lambda a: a.astype(np.float32).astype(np.float64)  # noqa: E731 - the kernel's inputs, exactly
+    lo, hi, start, d, step, first = map(f32, (lo, hi, start, d, step, first))
+    o = (np.arange(32)[None, :] + first[:, None]) * step[:, None]
+    q = start[:, None, :] + o[..., None] * d[:, None, :]
+    inside = np.all((q >= lo[:, None, :]) & (q < hi[:, None, :]), axis=2) & (np.arange(32)[None, :] < steps[:, None])
+    expected = np.argmin(np.concatenate([inside, np.zeros((n, 1), bool)], axis=1), axis=1)  # the first step outside
+    # Leave out the cases where a step lies within rounding of an edge (counted either way).
+    margin = np.min(np.abs(np.concatenate([q - lo[:, None, :], q - hi[:, None, :]], axis=2)), axis=2)
+    clear = np.all((margin > 1e-3) | (np.arange(32)[None, :] >= steps[:, None]), axis=1)
+    e, s = expected[clear], steps[clear]
+    assert clear.sum() > 0.8 * n and (e == 0).any() and ((0 < e) & (e < s)).any() and (e == s).any()
+
+    @wp.kernel(module="unique")
+    def counts(lo: wp.array(dtype=wp.vec2), hi: wp.array(dtype=wp.vec2), start: wp.array(dtype=wp.vec2),
+               d: wp.array(dtype=wp.vec2), step: wp.array(dtype=float), first: wp.array(dtype=float),
+               steps: wp.array(dtype=int), out: wp.array(dtype=wp.vec2i)):
+        k = wp.tid()
+        o_exit = lean.exit_offset(lo[k] - start[k], hi[k] - start[k], d[k][0], d[k][1])
+        by_exit = lean.steps_before(o_exit, 1.0 / step[k], first[k], steps[k])
+        by_branches = lean.steps_inside(start[k][0], start[k][1], d[k][0], d[k][1], lo[k][0], lo[k][1], hi[k][0],
+                                        hi[k][1], step[k], first[k], steps[k])
+        out[k] = wp.vec2i(by_exit, by_branches)
+
+    arrays = [wp.array(a, dtype=wp.vec2, device=DEVICE) for a in (lo, hi, start, d)]
+    arrays += [wp.array(step, dtype=float, device=DEVICE), wp.array(first, dtype=float, device=DEVICE),
+               wp.array(steps, dtype=int, device=DEVICE)]
+    out = wp.empty(n, dtype=wp.vec2i, device=DEVICE)
+    wp.launch(counts, dim=n, inputs=arrays, outputs=[out], device=DEVICE)
+    got = out.numpy()
+    np.testing.assert_array_equal(got[clear, 0], expected[clear])
+    np.testing.assert_array_equal(got[:, 0], got[:, 1])
+
+
 def test_small_divide_is_exact_division():
     """The tiled launches' index arithmetic divides with a float estimate and integer
     corrections: the exact quotient and remainder at multiples of d, one below and one above,
