@@ -40,13 +40,13 @@ LAYERS = 4  # per axis: 4 x 4 layers
 
 
 # Below this many pixels the fast layered kernel is capped at SMALL_IMAGE_REGISTERS instead of
-# its default (lean.DEFAULTS, 48): on an H100 with the Dragon at 800x600, 56 registers took
-# 0.0343 ms against 0.0358 (8x8) and 0.1006 against 0.1063 (16x16), where at 3840x2160 they
-# were slower, 0.2716 against 0.2639 and 0.7415 against 0.7143, and at 1920x1080 too, 0.0810
-# against 0.0787 and 0.228 against 0.211: a small image has too few warps for the extra
-# residency of 48 to pay for its spills.
+# its default (lean.DEFAULTS, 48): a small image has too few warps for the extra residency of 48
+# to pay for its spills. On an H100 with the Dragon (the slice's last step from exit_offset),
+# 800x600: 64 registers 0.0307 ms (8x8) and 0.0896 (16x16), against 0.0317 / 0.0950 at 56 and
+# 0.0331 / 0.0993 at 48; 1920x1080: 48 the fastest of 40-64 (0.0727 / 0.1988, 64 0.0757 /
+# 0.2168), and 3840x2160 too (0.2452 / 0.6724, 64 0.2656 / 0.7280).
 SMALL_IMAGE_PIXELS = 1920 * 1080
-SMALL_IMAGE_REGISTERS = 56
+SMALL_IMAGE_REGISTERS = 64
 
 
 def layered_registers(fast_math: bool, shape) -> int | str:

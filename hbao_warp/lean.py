@@ -453,8 +453,9 @@ _KERNELS: dict[tuple, tuple] = {}
 # default radius too: 48 registers 0.311 ms (8x8) and 0.785 (16x16), against 0.318 / 0.813 at 56,
 # 0.326 / 0.787 at 40, 0.328 / 0.857 at 64 (deinterleave pass included). With the later step
 # loop (the texel coordinates without F2I), still so at 4K: 48 0.7013 ms (16x16) against 0.7258
-# at 44, 0.7299 at 52, 0.7302 at 56; below 1920x1080 pixels the deinterleaved plan takes 56
-# (hbao_warp.deinterleave.layered_registers). The fast interleaved kernel uncapped (68) against
+# at 44, 0.7299 at 52, 0.7302 at 56; and with the slice's last step from exit_offset, 0.6724
+# against 0.6664 at 40 (but 8x8 0.2452 against 0.2484), 0.6912 at 44, 0.689 at 56; below
+# 1920x1080 pixels the deinterleaved plan takes 64 (hbao_warp.deinterleave.layered_registers). The fast interleaved kernel uncapped (68) against
 # 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600.
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap

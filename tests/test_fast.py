@@ -548,15 +548,15 @@ def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b(w, use_mask):
 
 
 def test_layered_register_cap_follows_the_image_size(courtyard):
-    """Small images get the layered fast kernel capped at 56 registers, from 1920x1080 up the
+    """Small images get the layered fast kernel capped at 64 registers, from 1920x1080 up the
     default (48); IEEE keeps its default everywhere. The cap does not change the image."""
-    assert layered_registers(True, (600, 800)) == SMALL_IMAGE_REGISTERS == 56
-    assert layered_registers(True, (1079, 1920)) == 56
+    assert layered_registers(True, (600, 800)) == SMALL_IMAGE_REGISTERS == 64
+    assert layered_registers(True, (1079, 1920)) == 64
     assert layered_registers(True, (1080, 1920)) == "auto" and layered_registers(True, (2160, 3840)) == "auto"
     assert layered_registers(False, (600, 800)) == "auto"
     p = HBAOParams(seed=2, fast_math=True, deinterleaved=True, **SMALL)
     plan = AOPlan(courtyard, p, device=DEVICE)
-    assert plan.inner.kernel is lean_kernels(True, 56)[1]
+    assert plan.inner.kernel is lean_kernels(True, 64)[1]
     image = plan.run().numpy().copy()
     plan.inner.kernel = lean_kernels(True, "auto")[1]
     np.testing.assert_array_equal(plan.run().numpy(), image)
