@@ -50,7 +50,8 @@ def fit(times: dict) -> dict:
     t = np.array([times[k] for k in GRID])
     coef, *_ = np.linalg.lstsq(design, t, rcond=None)
     residual = np.abs(design @ coef - t) / t
-    return {"a_ms": float(coef[0]), "b_ms": float(coef[1]), "c_ms": float(coef[2]), "max_rel_residual": float(residual.max())}
+    return {"a_ms": float(coef[0]), "b_ms": float(coef[1]), "c_ms": float(coef[2]),
+            "max_rel_residual": float(residual.max())}
 
 
 def main():

@@ -151,7 +151,8 @@ def steps_inside(x0: float, y0: float, ddx: float, ddy: float, lo_x: float, lo_y
     o (ddx, ddy)`` in the box ``[lo, hi)``, given that ``(x0, y0)`` is in it: the slice leaves a box
     once, so these are the first ones. Counting them once per slice replaces four tests a sample.
     A step within rounding of the edge may be counted either way; its texel is then the edge one
-    or the one past it, which the caller clamps into the buffer."""
+    or the one past it, which the caller clamps into the buffer. The interleaved gather floor
+    counts this way; the AO kernels use :func:`exit_offset` (the same counts, no branches)."""
     o_exit = float(1.0e30)
     if ddx > 0.0:
         o_exit = (hi_x - x0) / ddx
@@ -455,8 +456,10 @@ _KERNELS: dict[tuple, tuple] = {}
 # loop (the texel coordinates without F2I), still so at 4K: 48 0.7013 ms (16x16) against 0.7258
 # at 44, 0.7299 at 52, 0.7302 at 56; and with the slice's last step from exit_offset, 0.6724
 # against 0.6664 at 40 (but 8x8 0.2452 against 0.2484), 0.6912 at 44, 0.689 at 56; below
-# 1920x1080 pixels the deinterleaved plan takes 64 (hbao_warp.deinterleave.layered_registers). The fast interleaved kernel uncapped (68) against
-# 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600.
+# 1920x1080 pixels the deinterleaved plan takes 64 (hbao_warp.deinterleave.layered_registers).
+# The fast interleaved kernel uncapped (68) against 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K
+# 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600 (at 1920x1080, after the exit_offset change, 56 was
+# faster: 0.0827 against 0.0877 at 8x8, 0.2124 against 0.2553 at 16x16; not yet a default).
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
