@@ -458,8 +458,8 @@ _KERNELS: dict[tuple, tuple] = {}
 # against 0.6664 at 40 (but 8x8 0.2452 against 0.2484), 0.6912 at 44, 0.689 at 56; below
 # 1920x1080 pixels the deinterleaved plan takes 64 (hbao_warp.deinterleave.layered_registers).
 # The fast interleaved kernel uncapped (68) against 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K
-# 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600 (at 1920x1080, after the exit_offset change, 56 was
-# faster: 0.0827 against 0.0877 at 8x8, 0.2124 against 0.2553 at 16x16; not yet a default).
+# 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600; from 1280x720 to 1920x1080 pixels 56 is faster
+# and the plans take it (hbao_warp.fast.interleaved_registers).
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128

@@ -561,18 +561,14 @@ _FAST: dict[str, wp.Kernel] = {}
 FAST_UPSAMPLE_REGISTERS = 32
 FAST_UPSAMPLE_WORDS_REGISTERS = 64
 
-# Launch settings of the half-resolution pass that pay only on large images, measured on an H100
-# with the Dragon, fast math, 8x8 (medians of CUDA-graph replays):
-# - the half-resolution AO (the lean interleaved kernel, uncapped by default) capped at 56
-#   registers from 1920x1080 half-resolution texels up: at half of 3840x2160 0.0876 ms against
-#   0.0912 uncapped (an earlier run: 0.0875 against 0.0913); at half of 800x600 slower, 0.0272
-#   against 0.0257;
-# - the word upsample in blocks of 128 threads (256 by default) from 1920x1080 pixels up: at 4K
-#   0.0285 ms against 0.0300; at 1920x1080 (with its 16-byte loads and stores, which alone
-#   changed nothing at 4K: 0.0284 against 0.0284) 0.0085 against 0.0101 for the scalar kernel in
-#   blocks of 256; at 800x600 0.0050 against 0.0048.
-HALF_AO_LARGE_TEXELS = 1920 * 1080
-HALF_AO_LARGE_REGISTERS = 56
+# A launch setting of the half-resolution pass that pays only on large images, measured on an
+# H100 with the Dragon, fast math, 8x8 (medians of CUDA-graph replays): the word upsample in
+# blocks of 128 threads (256 by default) from 1920x1080 pixels up: at 4K 0.0285 ms against
+# 0.0300; at 1920x1080 (with its 16-byte loads and stores, which alone changed nothing at 4K:
+# 0.0284 against 0.0284) 0.0085 against 0.0101 for the scalar kernel in blocks of 256; at 800x600
+# 0.0050 against 0.0048. (The half-resolution AO's register cap follows the interleaved kernel's
+# rule, hbao_warp.fast.interleaved_registers, by its texel count: 56 at half of 3840x2160, 0.0876
+# ms against 0.0912 uncapped; uncapped at half of 800x600, 0.0257 against 0.0272.)
 UPSAMPLE_LARGE_PIXELS = 1920 * 1080
 UPSAMPLE_LARGE_BLOCK = 128
 
@@ -647,9 +643,7 @@ class HalfResAO:
             self.inner = DeinterleavedAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
         else:
             # The half-resolution depth is 0 wherever nothing is covered: it is already packed.
-            large = hshape[0] * hshape[1] >= HALF_AO_LARGE_TEXELS
-            self.inner = FullResAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True,
-                                   max_registers=HALF_AO_LARGE_REGISTERS if large else "auto")
+            self.inner = FullResAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
 
     def downsample(self):
         self._downsample.run()

@@ -16,10 +16,12 @@ from hbao_warp import lean
 from hbao_warp.lean import Deinterleave, deinterleave_depth, lean_kernels
 from hbao_warp.fast import (
     FMA_CHAINS,
+    MID_IMAGE_REGISTERS,
     AOPlan,
     fp32_rate,
     gather_floor_kernel,
     horizon_noise,
+    interleaved_registers,
 )
 from hbao_warp.pipeline import Frame
 from hbao_warp.upsample import (Upsample, depth_aware_upsample, downsample_gbuffer, hbao_half, upsample_inputs,
@@ -559,6 +561,29 @@ def test_layered_register_cap_follows_the_image_size(courtyard):
     assert plan.inner.kernel is lean_kernels(True, 64)[1]
     image = plan.run().numpy().copy()
     plan.inner.kernel = lean_kernels(True, "auto")[1]
+    np.testing.assert_array_equal(plan.run().numpy(), image)
+
+
+def test_interleaved_register_cap_follows_the_image_size(courtyard):
+    """The interleaved fast kernel is capped at 56 registers from 1280x720 to 1920x1080 pixels
+    (both included) and left to its default elsewhere, at full and at half resolution (by the
+    half-resolution texels); IEEE keeps its default. The cap does not change the image."""
+    assert interleaved_registers(True, (720, 1280)) == MID_IMAGE_REGISTERS == 56
+    assert interleaved_registers(True, (1080, 1920)) == 56 and interleaved_registers(True, (1440, 1440)) == 56
+    for shape in ((719, 1280), (1081, 1920), (600, 800), (1440, 2560), (2160, 3840)):
+        assert interleaved_registers(True, shape) == "auto", shape
+    assert interleaved_registers(False, (1080, 1920)) == "auto"
+    fast = HBAOParams(fast_math=True, **SMALL)
+    full = AOPlan(planes_gbuffer(1280, 720, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0], fast, radius=1.0, device=DEVICE)
+    assert full.inner.kernel is lean_kernels(True, 56)[0]
+    # Half of 2560x1440 is 1280x720 texels: capped; half of 3840x2160 is 1920x1080: capped too.
+    for w, h, cap in ((2560, 1440, 56), (3840, 2160, 56), (1920, 1080, "auto")):
+        gb = planes_gbuffer(w, h, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0]
+        half = AOPlan(gb, fast.replace(ao_resolution="half"), radius=1.0, device=DEVICE)
+        assert half.inner.inner.kernel is lean_kernels(True, cap)[0], (w, h)
+    plan = AOPlan(courtyard, HBAOParams(seed=2, fast_math=True, **SMALL), device=DEVICE)
+    image = plan.run().numpy().copy()
+    plan.inner.kernel = lean_kernels(True, 56)[0]
     np.testing.assert_array_equal(plan.run().numpy(), image)
 
 
