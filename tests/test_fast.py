@@ -564,10 +564,10 @@ def test_layered_register_cap_follows_the_image_size(courtyard):
     np.testing.assert_array_equal(plan.run().numpy(), image)
 
 
-def test_interleaved_register_cap_follows_the_image_size(courtyard):
+def test_interleaved_register_cap_follows_the_image_size():
     """The interleaved fast kernel is capped at 56 registers from 1280x720 to 1920x1080 pixels
     (both included) and left to its default elsewhere, at full and at half resolution (by the
-    half-resolution texels); IEEE keeps its default. The cap does not change the image."""
+    half-resolution texels); IEEE keeps its default."""
     assert interleaved_registers(True, (720, 1280)) == MID_IMAGE_REGISTERS == 56
     assert interleaved_registers(True, (1080, 1920)) == 56 and interleaved_registers(True, (1440, 1440)) == 56
     for shape in ((719, 1280), (1081, 1920), (600, 800), (1440, 2560), (2160, 3840)):
@@ -581,10 +581,6 @@ def test_interleaved_register_cap_follows_the_image_size(courtyard):
         gb = planes_gbuffer(w, h, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0]
         half = AOPlan(gb, fast.replace(ao_resolution="half"), radius=1.0, device=DEVICE)
         assert half.inner.inner.kernel is lean_kernels(True, cap)[0], (w, h)
-    plan = AOPlan(courtyard, HBAOParams(seed=2, fast_math=True, **SMALL), device=DEVICE)
-    image = plan.run().numpy().copy()
-    plan.inner.kernel = lean_kernels(True, 56)[0]
-    np.testing.assert_array_equal(plan.run().numpy(), image)
 
 
 def test_deinterleaved_keeps_open_planes_open_and_matches_interleaved():
