@@ -347,7 +347,7 @@ class LayerWalk:
 
 
 @wp.func
-def tiled_layer_walk(thread: int, layer_w: int, layer_h: int, width: int, height: int) -> LayerWalk:
+def tiled_layer_walk(thread: int, layer_w: int, layer_h: int) -> LayerWalk:
     """The thread of a layered launch: its layer texel (layer-major order, each layer's warps on
     8 x 4 tiles of :func:`tiled_pixel`) and its walk. The layer and the texel's column and row
     come from the tile decomposition itself (two divisions by runtime values, where recovering
@@ -643,7 +643,7 @@ def _build(fast_math: bool, max_registers: int | None):
         jitter: int,
         out: wp.array(dtype=float),
     ):
-        walk = tiled_layer_walk(wp.tid(), layer_w, layer_h, width, height)
+        walk = tiled_layer_walk(wp.tid(), layer_w, layer_h)
         if walk.t < 0:
             return
         t = walk.t
@@ -811,7 +811,7 @@ def lean_layered_gather_floor_kernel(
 ):
     """The floor of the layered lean kernel (its thread order, layer noise, step counts and
     loads), as :data:`lean_gather_floor_kernel` is of the interleaved one."""
-    walk = tiled_layer_walk(wp.tid(), layer_w, layer_h, width, height)
+    walk = tiled_layer_walk(wp.tid(), layer_w, layer_h)
     if walk.t < 0:
         return
     t = walk.t
