@@ -219,8 +219,9 @@ def precompile(dev) -> dict:
     kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
                raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel, upsample.upsample_words_kernel,
                *upsample.fast_math_kernels(), blur_kernel(True), blur_kernel(True, "words", True), blur_kernel(True, "words", False), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel, lean.lean_gather_floor_kernel, lean.lean_layered_gather_floor_kernel,
-               *lean.lean_kernels(True), *lean.lean_kernels(False), lean.lean_kernels(True, fast.MID_IMAGE_REGISTERS)[0],
-               lean.lean_kernels(True, importlib.import_module("hbao_warp.deinterleave").SMALL_IMAGE_REGISTERS)[1]]
+               *lean.lean_kernels(True), *lean.lean_kernels(False),
+               *[lean.lean_kernels(fast_math, cap)[lean.LAYOUTS.index(layout)]
+                 for (fast_math, layout), bands in lean.SIZE_REGISTERS.items() for _, _, cap in bands]]
     modules = list({id(m): m for m in [*(k.module for k in kernels), wp.get_module("hbao_warp.reference")]}.values())
     workers = max(1, min(16, os.cpu_count() or 1))
     t0 = time.perf_counter()

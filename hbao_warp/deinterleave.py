@@ -31,30 +31,12 @@ import warp as wp
 
 from ._device import resolve_device
 from .lean import (Deinterleave, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
-                   lean_layered_gather_floor_kernel)
+                   lean_layered_gather_floor_kernel, plan_registers)
 from .params import ATTENUATION_CODE, HBAOParams
 
 wp.set_module_options({"enable_backward": False})
 
 LAYERS = 4  # per axis: 4 x 4 layers
-
-
-# Below this many pixels the fast layered kernel is capped at SMALL_IMAGE_REGISTERS instead of
-# its default (lean.DEFAULTS, 48): a small image has too few warps for the extra residency of 48
-# to pay for its spills. On an H100 with the Dragon (the slice's last step from exit_offset),
-# 800x600: 64 registers 0.0307 ms (8x8) and 0.0896 (16x16), against 0.0317 / 0.0950 at 56 and
-# 0.0331 / 0.0993 at 48; 1920x1080: 48 the fastest of 40-64 (0.0727 / 0.1988, 64 0.0757 /
-# 0.2168), and 3840x2160 too (0.2452 / 0.6724, 64 0.2656 / 0.7280).
-SMALL_IMAGE_PIXELS = 1920 * 1080
-SMALL_IMAGE_REGISTERS = 64
-
-
-def layered_registers(fast_math: bool, shape) -> int | str:
-    """The register cap of the layered kernel for an (H, W) image: "auto" (:data:`hbao_warp.lean.DEFAULTS`)
-    but for fast math on an image of fewer than :data:`SMALL_IMAGE_PIXELS` pixels."""
-    if fast_math and int(shape[0]) * int(shape[1]) < SMALL_IMAGE_PIXELS:
-        return SMALL_IMAGE_REGISTERS
-    return "auto"
 
 
 def layer_shape(shape) -> tuple[int, int]:
@@ -83,7 +65,7 @@ class DeinterleavedAO:
         self.layer_h, self.layer_w = layer_shape(self.shape)
         self.layers = wp.zeros((LAYERS * LAYERS, self.layer_h, self.layer_w), dtype=float, device=dev)
         self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
-        self.kernel = lean_kernels(params.fast_math, max_registers=layered_registers(params.fast_math, self.shape))[1]
+        self.kernel = lean_kernels(params.fast_math, max_registers=plan_registers(params.fast_math, "layered", self.shape))[1]
         self.intr = wp.vec4(*[float(v) for v in intrinsics])
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))

@@ -43,7 +43,7 @@ from .ao import (
     resolve_ao_radius,
     split_kernel,
 )
-from .lean import depth_inputs, lean_args, lean_gather_floor_kernel, lean_kernels, packed_launch_dim
+from .lean import depth_inputs, lean_args, lean_gather_floor_kernel, lean_kernels, packed_launch_dim, plan_registers
 from .params import ATTENUATION_CODE, HBAOParams
 from .raster import GBuffer
 
@@ -196,28 +196,6 @@ def _estimator_args(params: HBAOParams) -> tuple[list, list]:
     return head, tail
 
 
-# From 1280x720 to 1920x1080 pixels the fast interleaved kernel is capped at MID_IMAGE_REGISTERS
-# instead of its default (lean.DEFAULTS: uncapped, 68 registers). On an H100 with the Dragon
-# (fast math, the whole pass; 56 against uncapped): 1280x720 0.0381 ms against 0.0497 (8x8),
-# 0.1135 against 0.147 (16x16); 1920x1080 0.0806 / 0.0859, 0.211 / 0.2521; but 800x600 0.0344 /
-# 0.0303, 0.1053 / 0.0911; 2560x1440 0.1753 / 0.1723, 0.4187 / 0.4408 (64: 0.1662, 0.3973);
-# 3840x2160 0.4072 / 0.4025, 1.126 / 1.094. Not monotonic in the size (how many blocks fit at
-# once against how many there are), so a measured band rather than a threshold. The
-# half-resolution pass's AO follows the same rule by its own texel count.
-MID_IMAGE_PIXELS = (1280 * 720, 1920 * 1080)
-MID_IMAGE_REGISTERS = 56
-
-
-def interleaved_registers(fast_math: bool, shape) -> int | str:
-    """The register cap of the interleaved lean kernel for an (H, W) image: "auto"
-    (:data:`hbao_warp.lean.DEFAULTS`) but for fast math on an image of :data:`MID_IMAGE_PIXELS`
-    pixels (both ends included)."""
-    pixels = int(shape[0]) * int(shape[1])
-    if fast_math and MID_IMAGE_PIXELS[0] <= pixels <= MID_IMAGE_PIXELS[1]:
-        return MID_IMAGE_REGISTERS
-    return "auto"
-
-
 class FullResAO:
     """The interleaved AO pass over given (H, W) buffers: the exact kernel or (``fast_math``) the
     lean fast-math kernel of :mod:`hbao_warp.lean`.
@@ -227,7 +205,7 @@ class FullResAO:
     ``max_radius_px`` is the cap in this buffer's pixels (``inf`` for none); the buffer's diagonal
     caps it too, as in :func:`~hbao_warp.ao.hbao_raw`. ``out`` (H, W) float32 is written by
     :meth:`run`. ``max_registers`` caps the lean kernel's registers (:func:`~hbao_warp.lean.lean_kernels`;
-    "auto": :func:`interleaved_registers` for this buffer's size).
+    "auto": :func:`~hbao_warp.lean.plan_registers` for this buffer's size).
     """
 
     def __init__(self, depth, normal, mask, intrinsics, params: HBAOParams, radius: float, device,
@@ -248,7 +226,7 @@ class FullResAO:
             # The lean fast-math kernel reads the packed depth; the exact one reads depth and mask.
             self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
             if max_registers == "auto":
-                max_registers = interleaved_registers(True, self.shape)
+                max_registers = plan_registers(True, "interleaved", self.shape)
             self.kernel = lean_kernels(fast_math=True, max_registers=max_registers)[0]
             inv_f, inv_radius = lean_args(intrinsics, self.radius)
             h, w = self.shape

@@ -456,10 +456,9 @@ _KERNELS: dict[tuple, tuple] = {}
 # loop (the texel coordinates without F2I), still so at 4K: 48 0.7013 ms (16x16) against 0.7258
 # at 44, 0.7299 at 52, 0.7302 at 56; and with the slice's last step from exit_offset, 0.6724
 # against 0.6664 at 40 (but 8x8 0.2452 against 0.2484), 0.6912 at 44, 0.689 at 56; below
-# 1920x1080 pixels the deinterleaved plan takes 64 (hbao_warp.deinterleave.layered_registers).
-# The fast interleaved kernel uncapped (68) against 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K
-# 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600; from 1280x720 to 1920x1080 pixels 56 is faster
-# and the plans take it (hbao_warp.fast.interleaved_registers).
+# 1920x1080 pixels the plans take 64 (SIZE_REGISTERS). The fast interleaved kernel uncapped (68)
+# against 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600;
+# from 1280x720 to 1920x1080 pixels 56 is faster and the plans take it (SIZE_REGISTERS).
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
@@ -473,6 +472,36 @@ DEFAULTS = {
     (False, "layered"): 64,
 }
 LAYOUTS = ("interleaved", "layered")
+
+# Where the fastest cap depends on the image: (fast math, layout) -> ((fewest pixels, most
+# pixels, cap), ...), both ends included; :func:`plan_registers` reads it, DEFAULTS holds
+# elsewhere. Measured on an H100 with the Dragon (fast math, the whole pass, 8x8 / 16x16):
+# * layered, below 1920x1080 pixels: too few warps for the extra residency of 48 registers to pay
+#   for its spills. 800x600 at 64: 0.0307 / 0.0896 ms, against 0.0317 / 0.0950 at 56 and 0.0331 /
+#   0.0993 at 48; 48 is the fastest of 40-64 at 1920x1080 (0.0727 / 0.1988; 64 0.0757 / 0.2168)
+#   and at 3840x2160 (0.2452 / 0.6724; 64 0.2656 / 0.7280).
+# * interleaved, from 1280x720 to 1920x1080 pixels, 56 against uncapped: 1280x720 0.0381 /
+#   0.1135 ms against 0.0497 / 0.147; 1920x1080 0.0806 / 0.211 against 0.0859 / 0.2521; but
+#   800x600 0.0344 / 0.1053 against 0.0303 / 0.0911, 2560x1440 0.1753 / 0.4187 against 0.1723 /
+#   0.4408 (64: 0.1662 / 0.3973), 3840x2160 0.4072 / 1.126 against 0.4025 / 1.094. Not monotonic
+#   in the size (how many blocks fit at once against how many there are): a measured band. The
+#   half-resolution pass's AO takes the interleaved rule by its own texel count.
+SIZE_REGISTERS = {
+    (True, "interleaved"): ((1280 * 720, 1920 * 1080, 56),),
+    (True, "layered"): ((0, 1920 * 1080 - 1, 64),),
+}
+
+
+def plan_registers(fast_math: bool, layout: str, shape) -> int | str:
+    """The register cap of a lean kernel (``layout`` "interleaved" or "layered") for an (H, W)
+    image or buffer: its band's in :data:`SIZE_REGISTERS`, else "auto" (:data:`DEFAULTS`)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    pixels = int(shape[0]) * int(shape[1])
+    for fewest, most, cap in SIZE_REGISTERS.get((bool(fast_math), layout), ()):
+        if fewest <= pixels <= most:
+            return cap
+    return "auto"
 
 
 def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:

@@ -567,7 +567,7 @@ FAST_UPSAMPLE_WORDS_REGISTERS = 64
 # 0.0300; at 1920x1080 (with its 16-byte loads and stores, which alone changed nothing at 4K:
 # 0.0284 against 0.0284) 0.0085 against 0.0101 for the scalar kernel in blocks of 256; at 800x600
 # 0.0050 against 0.0048. (The half-resolution AO's register cap follows the interleaved kernel's
-# rule, hbao_warp.fast.interleaved_registers, by its texel count: 56 at half of 3840x2160, 0.0876
+# rule, hbao_warp.lean.plan_registers, by its texel count: 56 at half of 3840x2160, 0.0876
 # ms against 0.0912 uncapped; uncapped at half of 800x600, 0.0257 against 0.0272.)
 UPSAMPLE_LARGE_PIXELS = 1920 * 1080
 UPSAMPLE_LARGE_BLOCK = 128

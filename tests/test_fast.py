@@ -11,17 +11,15 @@ import warp as wp
 from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
-from hbao_warp.deinterleave import SMALL_IMAGE_REGISTERS, hbao_deinterleaved, layer_shape, layered_registers
+from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
 from hbao_warp import lean
-from hbao_warp.lean import Deinterleave, deinterleave_depth, lean_kernels
+from hbao_warp.lean import SIZE_REGISTERS, Deinterleave, deinterleave_depth, lean_kernels, plan_registers
 from hbao_warp.fast import (
     FMA_CHAINS,
-    MID_IMAGE_REGISTERS,
     AOPlan,
     fp32_rate,
     gather_floor_kernel,
     horizon_noise,
-    interleaved_registers,
 )
 from hbao_warp.pipeline import Frame
 from hbao_warp.upsample import (Upsample, depth_aware_upsample, downsample_gbuffer, hbao_half, upsample_inputs,
@@ -552,10 +550,10 @@ def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b(w, use_mask):
 def test_layered_register_cap_follows_the_image_size(courtyard):
     """Small images get the layered fast kernel capped at 64 registers, from 1920x1080 up the
     default (48); IEEE keeps its default everywhere. The cap does not change the image."""
-    assert layered_registers(True, (600, 800)) == SMALL_IMAGE_REGISTERS == 64
-    assert layered_registers(True, (1079, 1920)) == 64
-    assert layered_registers(True, (1080, 1920)) == "auto" and layered_registers(True, (2160, 3840)) == "auto"
-    assert layered_registers(False, (600, 800)) == "auto"
+    assert plan_registers(True, "layered", (600, 800)) == 64
+    assert plan_registers(True, "layered", (1079, 1920)) == 64
+    assert plan_registers(True, "layered", (1080, 1920)) == "auto" and plan_registers(True, "layered", (2160, 3840)) == "auto"
+    assert plan_registers(False, "layered", (600, 800)) == "auto"
     p = HBAOParams(seed=2, fast_math=True, deinterleaved=True, **SMALL)
     plan = AOPlan(courtyard, p, device=DEVICE)
     assert plan.inner.kernel is lean_kernels(True, 64)[1]
@@ -568,11 +566,11 @@ def test_interleaved_register_cap_follows_the_image_size():
     """The interleaved fast kernel is capped at 56 registers from 1280x720 to 1920x1080 pixels
     (both included) and left to its default elsewhere, at full and at half resolution (by the
     half-resolution texels); IEEE keeps its default."""
-    assert interleaved_registers(True, (720, 1280)) == MID_IMAGE_REGISTERS == 56
-    assert interleaved_registers(True, (1080, 1920)) == 56 and interleaved_registers(True, (1440, 1440)) == 56
-    for shape in ((719, 1280), (1081, 1920), (600, 800), (1440, 2560), (2160, 3840)):
-        assert interleaved_registers(True, shape) == "auto", shape
-    assert interleaved_registers(False, (1080, 1920)) == "auto"
+    assert plan_registers(True, "interleaved", (720, 1280)) == 56
+    assert plan_registers(True, "interleaved", (1080, 1920)) == 56 and plan_registers(True, "interleaved", (1440, 1440)) == 56
+    for shape in ((719, 1280), (1081, 1920), (600, 800), (2160, 3840)):
+        assert plan_registers(True, "interleaved", shape) == "auto", shape
+    assert plan_registers(False, "interleaved", (1080, 1920)) == "auto"
     fast = HBAOParams(fast_math=True, **SMALL)
     full = AOPlan(planes_gbuffer(1280, 720, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0], fast, radius=1.0, device=DEVICE)
     assert full.inner.kernel is lean_kernels(True, 56)[0]
@@ -581,6 +579,19 @@ def test_interleaved_register_cap_follows_the_image_size():
         gb = planes_gbuffer(w, h, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0]
         half = AOPlan(gb, fast.replace(ao_resolution="half"), radius=1.0, device=DEVICE)
         assert half.inner.inner.kernel is lean_kernels(True, cap)[0], (w, h)
+
+
+def test_register_bands_are_disjoint_and_named():
+    """Each layout's size bands in SIZE_REGISTERS are ordered, disjoint and capped within what
+    the kernels are measured at; an unknown layout is refused by name."""
+    for (fast_math, layout), bands in SIZE_REGISTERS.items():
+        assert layout in ("interleaved", "layered")
+        for (lo, hi, cap), nxt in zip(bands, bands[1:] + ((None, None, None),)):
+            assert 0 <= lo <= hi and 32 <= cap <= 255
+            assert nxt[0] is None or hi < nxt[0]
+            assert plan_registers(fast_math, layout, (1, lo)) == cap and plan_registers(fast_math, layout, (1, hi)) == cap
+    with pytest.raises(ValueError, match="layout"):
+        plan_registers(True, "tiled", (10, 10))
 
 
 def test_deinterleaved_keeps_open_planes_open_and_matches_interleaved():
