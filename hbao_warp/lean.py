@@ -494,7 +494,8 @@ SIZE_REGISTERS = {
 
 def plan_registers(fast_math: bool, layout: str, shape) -> int | str:
     """The register cap of a lean kernel (``layout`` "interleaved" or "layered") for an (H, W)
-    image or buffer: its band's in :data:`SIZE_REGISTERS`, else "auto" (:data:`DEFAULTS`)."""
+    image or buffer: the cap of the size band of :data:`SIZE_REGISTERS` that holds its pixel
+    count, else "auto" (:data:`DEFAULTS`)."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     pixels = int(shape[0]) * int(shape[1])
