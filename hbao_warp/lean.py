@@ -44,7 +44,7 @@ GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 
 @wp.func
 def lean_offset(zt: float, ray_q: wp.vec3, l_q: float, tx: float, ty: float, texel_ray: wp.vec4, l_c: float, n_p: float,
-                planar: bool, p: wp.vec3) -> wp.vec3:
+                planar: bool, p: wp.vec3, layered: bool) -> wp.vec3:
     """``h``, the offset from P of the height-field point of :func:`hbao_warp.ao.surface_at` for a
     texel of depth ``zt``: its height above the tangent plane moved onto the ray ``ray_q`` through
     the step position, or the texel's own point on its centre ray (``texel_ray`` at the texel's
@@ -55,14 +55,25 @@ def lean_offset(zt: float, ray_q: wp.vec3, l_q: float, tx: float, ty: float, tex
     over is ``n_p (l_c - l_q) / (l_q l_c)``: one division. ``planar`` (:func:`slice_is_planar`)
     says the facing and grazing tests pass for every ray of the slice, so they are not made. The
     centre ray is built only where it is used, and P is subtracted in each branch (fused
-    multiply-adds).
+    multiply-adds). ``layered`` (a constant at each call): ``texel_ray`` is the ray at layer
+    positions, whose texel centres lie at ``(tx + 0.5, ty + 0.5)`` (:func:`centre_ray`).
     """
     if planar or (n_p < 0.0 and l_q < 0.0 and l_c < 0.0 and l_q * l_q > GRAZING_SQ * wp.dot(ray_q, ray_q)
-                  and l_c * l_c > GRAZING_SQ * wp.dot(texel_centre_ray(tx, ty, texel_ray), texel_centre_ray(tx, ty, texel_ray))):
+                  and l_c * l_c > GRAZING_SQ * wp.dot(centre_ray(tx, ty, texel_ray, layered), centre_ray(tx, ty, texel_ray, layered))):
         zq = zt + n_p * (l_c - l_q) / (l_q * l_c)
         if zq > 0.0:
             return zq * ray_q - p
-    return zt * texel_centre_ray(tx, ty, texel_ray) - p
+    return zt * centre_ray(tx, ty, texel_ray, layered) - p
+
+
+@wp.func
+def centre_ray(tx: float, ty: float, texel_ray: wp.vec4, layered: bool) -> wp.vec3:
+    """The view ray through the centre of texel ``(tx, ty)``: :func:`texel_centre_ray` there, or,
+    ``layered``, at the layer position ``(tx + 0.5, ty + 0.5)`` for ``texel_ray`` the ray at layer
+    positions (the layered kernel's step ray, so that it keeps two values fewer in its loop)."""
+    if layered:
+        return texel_centre_ray(tx + 0.5, ty + 0.5, texel_ray)
+    return texel_centre_ray(tx, ty, texel_ray)
 
 
 # 1 / sqrt(x): one approximate reciprocal square root (MUFU.RSQ) where the module is compiled
@@ -235,9 +246,11 @@ def lean_step_ray(
     (squared once by the caller) and the rising sample's ``1 / r`` is one reciprocal square root
     (:func:`reciprocal_sqrt`): its branch 13 instructions -> 10, the layered kernel on an H100
     0.7097 ms against 0.7142 at 4K 16x16, 0.0334 against 0.0344 at 800x600 8x8, the image within
-    2.4e-7 of the other form. The callers have tested ``zt > 0``."""
+    2.4e-7 of the other form. In this form too ``texel_ray`` is the ray at layer positions, ``(sx
+    L + ox, sy M + oy, -1)``, whose texel centres lie at ``(tx + 0.5, ty + 0.5)``, while
+    ``texel_l`` is that of the texel indices as in the other. The callers have tested ``zt > 0``."""
     l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
-    h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p)
+    h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p, radius_on_rise)
     r_sq = wp.dot(h, h)
     hz = h[2]
     if not radius_on_rise:
@@ -479,7 +492,10 @@ LAYOUTS = ("interleaved", "layered")
 # * layered, below 1920x1080 pixels: too few warps for the extra residency of 48 registers to pay
 #   for its spills. 800x600 at 64: 0.0307 / 0.0896 ms, against 0.0317 / 0.0950 at 56 and 0.0331 /
 #   0.0993 at 48; 48 is the fastest of 40-64 at 1920x1080 (0.0727 / 0.1988; 64 0.0757 / 0.2168)
-#   and at 3840x2160 (0.2452 / 0.6724; 64 0.2656 / 0.7280).
+#   and at 3840x2160 (0.2452 / 0.6724; 64 0.2656 / 0.7280). Since the step ray serves the texel
+#   centres (fewer spills), 40 is the fastest at 3840x2160: 0.2400 / 0.6452 ms (the kernel alone)
+#   against 0.2441 / 0.6724 at 48, while at 1920x1080 40 is slower (0.0734 / 0.2039 against
+#   0.0727 / 0.1997); between them 48 (not measured), as above 4K (not measured either).
 # * interleaved, from 1280x720 to 1920x1080 pixels, 56 against uncapped: 1280x720 0.0381 /
 #   0.1135 ms against 0.0497 / 0.147; 1920x1080 0.0806 / 0.211 against 0.0859 / 0.2521; but
 #   800x600 0.0344 / 0.1053 against 0.0303 / 0.0911, 2560x1440 0.1753 / 0.4187 against 0.1723 /
@@ -488,7 +504,7 @@ LAYOUTS = ("interleaved", "layered")
 #   half-resolution pass's AO takes the interleaved rule by its own texel count.
 SIZE_REGISTERS = {
     (True, "interleaved"): ((1280 * 720, 1920 * 1080, 56),),
-    (True, "layered"): ((0, 1920 * 1080 - 1, 64),),
+    (True, "layered"): ((0, 1920 * 1080 - 1, 64), (3840 * 2160, 1 << 40, 40)),
 }
 
 
@@ -719,6 +735,15 @@ def _build(fast_math: bool, max_registers: int | None):
         # pixels, where a step's texel changes).
         ray_cx = q.ray_p[0] - texel_ray[0] * lx0
         ray_cy = q.ray_p[1] - texel_ray[2] * ly0
+        # The same ray serves the texel centres, at layer positions (tx + 0.5, ty + 0.5), in the
+        # rare steps that need them (lean_offset), so that the loop keeps two values fewer: at 48
+        # registers 16 -> 14 reloads of spilled values a direction, stack 72 -> 64 bytes. On an
+        # H100 (the Dragon, 4K, fast math), now fastest at 40 registers (SIZE_REGISTERS): 16x16
+        # 0.6452 ms against 0.6695 before at 48, 8x8 0.2400 / 0.2447, 16x8 0.3999 / 0.4089, 8x16
+        # 0.3612 / 0.3779 (the kernel alone); at 48 the same as before, also at 1920x1080 (0.0727
+        # / 0.1997 ms; 40 slower there) and at 800x600 (64: 0.0300 / 0.0305 at 8x8). The image
+        # moves by float32 rounding (3.6e-7).
+        step_ray = wp.vec4(texel_ray[0], ray_cx, texel_ray[2], ray_cy)
         falloff = inv_radius  # lean_step_ray's inv_radius in the layered form: 1 / R^2 for the quadratic falloff
         if attenuation == 2:
             falloff = inv_radius * inv_radius
@@ -746,8 +771,8 @@ def _build(fast_math: bool, max_registers: int | None):
                 texel = wp.max(wp.min(walk.base + shifted_floor_int(sy) * layer_w + shifted_floor_int(sx), last), 0)
                 zt = depth[texel]
                 if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
-                    ray_q = wp.vec3(texel_ray[0] * lx + ray_cx, texel_ray[2] * ly + ray_cy, -1.0)
-                    state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d, texel_ray,
+                    ray_q = wp.vec3(step_ray[0] * lx + step_ray[1], step_ray[2] * ly + step_ray[3], -1.0)
+                    state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d, step_ray,
                                           texel_l, q.n_p, planar, q.p, radius_sq, falloff, q.near_sq, attenuation,
                                           state, True)
                 o += step_px

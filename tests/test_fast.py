@@ -549,10 +549,12 @@ def test_deinterleave_puts_pixel_4x_plus_a_4y_plus_b_in_layer_a_b(w, use_mask):
 
 def test_layered_register_cap_follows_the_image_size(courtyard):
     """Small images get the layered fast kernel capped at 64 registers, from 1920x1080 up the
-    default (48); IEEE keeps its default everywhere. The cap does not change the image."""
+    default (48), from 3840x2160 up 40; IEEE keeps its default everywhere. The cap does not
+    change the image."""
     assert plan_registers(True, "layered", (600, 800)) == 64
     assert plan_registers(True, "layered", (1079, 1920)) == 64
-    assert plan_registers(True, "layered", (1080, 1920)) == "auto" and plan_registers(True, "layered", (2160, 3840)) == "auto"
+    assert plan_registers(True, "layered", (1080, 1920)) == "auto" and plan_registers(True, "layered", (2159, 3840)) == "auto"
+    assert plan_registers(True, "layered", (2160, 3840)) == 40 and plan_registers(True, "layered", (4320, 7680)) == 40
     assert plan_registers(False, "layered", (600, 800)) == "auto"
     p = HBAOParams(seed=2, fast_math=True, deinterleaved=True, **SMALL)
     plan = AOPlan(courtyard, p, device=DEVICE)
