@@ -467,11 +467,9 @@ _KERNELS: dict[tuple, tuple] = {}
 # default radius too: 48 registers 0.311 ms (8x8) and 0.785 (16x16), against 0.318 / 0.813 at 56,
 # 0.326 / 0.787 at 40, 0.328 / 0.857 at 64 (deinterleave pass included). With the later step
 # loop (the texel coordinates without F2I), still so at 4K: 48 0.7013 ms (16x16) against 0.7258
-# at 44, 0.7299 at 52, 0.7302 at 56; and with the slice's last step from exit_offset, 0.6724
-# against 0.6664 at 40 (but 8x8 0.2452 against 0.2484), 0.6912 at 44, 0.689 at 56; below
-# 1920x1080 pixels the plans take 64 (SIZE_REGISTERS). The fast interleaved kernel uncapped (68)
-# against 64 / 56: 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600;
-# from 1280x720 to 1920x1080 pixels 56 is faster and the plans take it (SIZE_REGISTERS).
+# at 44, 0.7299 at 52, 0.7302 at 56. The fast interleaved kernel uncapped (68) against 64 / 56:
+# 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600. Where the image's
+# size changes the fastest cap, the plans take it from SIZE_REGISTERS.
 # Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
 # directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
 # against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
@@ -491,11 +489,11 @@ LAYOUTS = ("interleaved", "layered")
 # elsewhere. Measured on an H100 with the Dragon (fast math, the whole pass, 8x8 / 16x16):
 # * layered, below 1920x1080 pixels: too few warps for the extra residency of 48 registers to pay
 #   for its spills. 800x600 at 64: 0.0307 / 0.0896 ms, against 0.0317 / 0.0950 at 56 and 0.0331 /
-#   0.0993 at 48; 48 is the fastest of 40-64 at 1920x1080 (0.0727 / 0.1988; 64 0.0757 / 0.2168)
-#   and at 3840x2160 (0.2452 / 0.6724; 64 0.2656 / 0.7280). Since the step ray serves the texel
-#   centres (fewer spills), 40 is the fastest at 3840x2160: 0.2400 / 0.6452 ms (the kernel alone)
-#   against 0.2441 / 0.6724 at 48, while at 1920x1080 40 is slower (0.0734 / 0.2039 against
-#   0.0727 / 0.1997); between them 48 (not measured), as above 4K (not measured either).
+#   0.0993 at 48; 48 is the fastest of 40-64 at 1920x1080 (0.0727 / 0.1988; 64 0.0757 / 0.2168).
+#   From 3840x2160 up 40, since the step ray serves the texel centres (fewer spills; see the
+#   layered kernel): 0.2400 / 0.6452 ms (the kernel alone) against 0.2441 / 0.6724 at 48, where
+#   at 1920x1080 40 is slower (0.0734 / 0.2039 against 0.0727 / 0.1997); 48 between them and
+#   above 4K, neither measured.
 # * interleaved, from 1280x720 to 1920x1080 pixels, 56 against uncapped: 1280x720 0.0381 /
 #   0.1135 ms against 0.0497 / 0.147; 1920x1080 0.0806 / 0.211 against 0.0859 / 0.2521; but
 #   800x600 0.0344 / 0.1053 against 0.0303 / 0.0911, 2560x1440 0.1753 / 0.4187 against 0.1723 /
@@ -737,11 +735,10 @@ def _build(fast_math: bool, max_registers: int | None):
         ray_cy = q.ray_p[1] - texel_ray[2] * ly0
         # The same ray serves the texel centres, at layer positions (tx + 0.5, ty + 0.5), in the
         # rare steps that need them (lean_offset), so that the loop keeps two values fewer: at 48
-        # registers 16 -> 14 reloads of spilled values a direction, stack 72 -> 64 bytes. On an
-        # H100 (the Dragon, 4K, fast math), now fastest at 40 registers (SIZE_REGISTERS): 16x16
-        # 0.6452 ms against 0.6695 before at 48, 8x8 0.2400 / 0.2447, 16x8 0.3999 / 0.4089, 8x16
-        # 0.3612 / 0.3779 (the kernel alone); at 48 the same as before, also at 1920x1080 (0.0727
-        # / 0.1997 ms; 40 slower there) and at 800x600 (64: 0.0300 / 0.0305 at 8x8). The image
+        # registers 16 -> 14 reloads of spilled values a direction, stack 72 -> 64 bytes, and at
+        # 4K 40 registers pay (SIZE_REGISTERS). On an H100 (the Dragon, 4K, fast math, the kernel
+        # alone) 16x16 0.6452 ms against 0.6695 before, 8x8 0.2400 / 0.2447, 16x8 0.3999 /
+        # 0.4089, 8x16 0.3612 / 0.3779; the same as before at 1920x1080 and 800x600. The image
         # moves by float32 rounding (3.6e-7).
         step_ray = wp.vec4(texel_ray[0], ray_cx, texel_ray[2], ray_cy)
         falloff = inv_radius  # lean_step_ray's inv_radius in the layered form: 1 / R^2 for the quadratic falloff
