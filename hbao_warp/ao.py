@@ -151,6 +151,29 @@ def slice_noise(seed: int, i: int, j: int, width: int, directions: int, jitter: 
 
 
 @wp.func
+def wrap_unit(x: float) -> float:
+    """``x - floor(x)``, in [0, 1): a draw in [0, 1) plus a shift in [0, 1), wrapped (exact for the
+    draw alone, so a shift of 0 changes nothing)."""
+    return x - wp.floor(x)
+
+
+@wp.func
+def pixel_draws(seed: int, i: int, j: int, width: int, jitter: int, rotation_shift: float, first_shift: float) -> wp.vec2:
+    """Pixel (i, j)'s two draws of :func:`slice_noise` as fractions in [0, 1), each plus a shift,
+    wrapped (:func:`wrap_unit`): the rotation of its directions in units of their spacing, and its
+    first step in units of the step; (0, 1) without jitter. The exact kernels take them in this
+    form (previous-frame reuse shifts them, GTAO and the bitmask space their slices over pi);
+    the lean kernels keep :func:`slice_noise`, which their register caps were measured with."""
+    rotation = float(0.0)
+    first = float(1.0)
+    if jitter != 0:
+        state = wp.rand_init(seed, j * width + i)
+        rotation = wrap_unit(wp.randf(state) + rotation_shift)
+        first = wrap_unit(wp.randf(state) + first_shift)
+    return wp.vec2(rotation, first)
+
+
+@wp.func
 def tangent_plane_depth(px: float, py: float, p: wp.vec3, n: wp.vec3, intr: wp.vec4) -> float:
     """Depth of the plane through ``p`` with normal ``n`` along the view ray through pixel (px, py).
 
@@ -288,13 +311,6 @@ def depth_normals_kernel(
 # "horizon": slices around the view axis
 # ---------------------------------------------------------------------------------------------
 @wp.func
-def wrap_unit(x: float) -> float:
-    """``x - floor(x)``, in [0, 1): a draw in [0, 1) plus a shift in [0, 1), wrapped (exact for the
-    draw alone, so a shift of 0 changes nothing)."""
-    return x - wp.floor(x)
-
-
-@wp.func
 def horizon_visibility(
     depth: wp.array2d(dtype=float),
     normal: wp.array2d(dtype=wp.vec3),
@@ -315,7 +331,7 @@ def horizon_visibility(
     j: int,
 ) -> float:
     """Unclamped ``1 - contrast * occlusion`` of pixel (i, j) for :data:`horizon_kernel`; 1 where
-    nothing is estimated (background, ``R_px < 1``). The pixel's two draws (see :func:`slice_noise`)
+    nothing is estimated (background, ``R_px < 1``). The pixel's two draws (:func:`pixel_draws`)
     are shifted by ``rotation_shift`` and ``first_shift`` (fractions, wrapped into [0, 1)); the
     single-frame kernel passes 0 for both, previous-frame reuse (:mod:`hbao_warp.temporal`) turns
     them from frame to frame."""
@@ -332,12 +348,9 @@ def horizon_visibility(
         return 1.0
     step_px = radius_px / float(steps + 1)
 
-    rotation = float(0.0)
-    first = float(1.0)
-    if jitter != 0:
-        state = wp.rand_init(seed, j * depth.shape[1] + i)
-        rotation = wrap_unit(wp.randf(state) + rotation_shift) * TWO_PI / float(directions)
-        first = wrap_unit(wp.randf(state) + first_shift)
+    draws = pixel_draws(seed, i, j, depth.shape[1], jitter, rotation_shift, first_shift)
+    rotation = draws[0] * TWO_PI / float(directions)
+    first = draws[1]
 
     total = float(0.0)
     for k in range(directions):

@@ -88,6 +88,7 @@ from .ao import (
     facing_normal,
     falloff,
     hbao_raw,
+    pixel_draws,
     projected_radius,
     resolve_ao_radius,
     slice_noise,
@@ -281,12 +282,9 @@ def gtao_kernel(
         return
     step_px = radius_px / float(steps + 1)
 
-    rotation = float(0.0)
-    first = float(1.0)
-    if jitter != 0:
-        state = wp.rand_init(seed, j * depth.shape[1] + i)
-        rotation = wp.randf(state)
-        first = wp.randf(state)
+    draws = pixel_draws(seed, i, j, depth.shape[1], jitter, 0.0, 0.0)  # the rotation in units of pi / Nd
+    rotation = draws[0]
+    first = draws[1]
 
     visible = float(0.0)
     open_total = float(0.0)
@@ -380,12 +378,9 @@ def bitmask_kernel(
         return
     step_px = radius_px / float(steps + 1)
 
-    rotation = float(0.0)
-    first = float(1.0)
-    if jitter != 0:
-        state = wp.rand_init(seed, j * depth.shape[1] + i)
-        rotation = wp.randf(state)
-        first = wp.randf(state)
+    draws = pixel_draws(seed, i, j, depth.shape[1], jitter, 0.0, 0.0)  # the rotation in units of pi / Nd
+    rotation = draws[0]
+    first = draws[1]
 
     count = float(sectors)
     visible = float(0.0)

@@ -346,7 +346,7 @@ def launch_pass(src: wp.array, args: list, horizontal: bool, out: wp.array, fast
 
 def bilateral_blur(
     ao, gbuffer: GBuffer, radius_px: int, sharpness: float, device=None, out: wp.array | None = None,
-    scratch: wp.array | None = None, fast_math: bool = False, passes: str = "both", layout: str = "auto",
+    scratch: wp.array | None = None, fast_math: bool = False, layout: str = "auto",
 ) -> wp.array:
     """Cross-bilateral blur of ``ao`` ((H, W) float32 Warp or numpy array) guided by the G-buffer depth.
 
@@ -356,12 +356,29 @@ def bilateral_blur(
     covered pixels contribute; background pixels come out exactly 1. ``radius_px`` 0 copies.
     ``out`` and ``scratch`` (the horizontal pass) may be preallocated (H, W) float32 arrays.
     ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`). A packed G-buffer
-    (``gbuffer.depth_is_packed``) is read without its mask. ``passes="horizontal"`` runs the first
-    pass only, into ``out`` (:func:`~hbao_warp.composite.blur_composite` fuses the second).
-    ``layout`` picks the kernels: "pixels" a thread a pixel, "words" a thread per four pixels of
+    (``gbuffer.depth_is_packed``) is read without its mask. ``layout`` picks the kernels: "pixels" a thread a pixel, "words" a thread per four pixels of
     a row (where the width is a multiple of 4 and the buffers are aligned, else pixels), "auto"
     by the image's size (:data:`WORD_MIN_PIXELS`); every choice gives the same values.
     """
+    shape, dev, ao = checked_blur_input(ao, gbuffer, radius_px, sharpness, device)
+    if radius_px == 0:
+        return wp.clone(ao)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    args = blur_pass_args(gbuffer, radius_px, sharpness, dev)
+    out = output_array(out, shape, wp.float32, dev)
+    fast_math = bool(fast_math)
+    out_flat = flat(out, "out")  # checked before anything is launched
+    horizontal = flat(output_array(scratch, shape, wp.float32, dev), "scratch")
+    launch_pass(flat(ao), args, True, horizontal, fast_math, layout, dev)
+    launch_pass(horizontal, args, False, out_flat, fast_math, layout, dev)
+    return out
+
+
+def checked_blur_input(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, device):
+    """``(shape, device, ao)`` for a blur of ``ao`` over ``gbuffer``: the arguments of
+    :func:`bilateral_blur` checked (``ao`` a float32 array of the G-buffer's shape, numpy or Warp,
+    on the device), so that a bad one raises before anything is launched."""
     shape = _check_gbuffer(gbuffer)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or not 0 <= radius_px <= MAX_BLUR_RADIUS:
         raise ValueError(f"radius_px must be an integer in [0, {MAX_BLUR_RADIUS}], got {radius_px!r}")
@@ -369,24 +386,7 @@ def bilateral_blur(
     if not (ok and math.isfinite(sharpness) and sharpness >= 0):
         raise ValueError(f"sharpness must be a finite number >= 0, got {sharpness!r}")
     dev = gbuffer.device if device is None else resolve_device(device)
-    ao = _check_blur_input(ao, shape, dev)
-    if radius_px == 0:
-        return wp.clone(ao)
-    if passes not in ("both", "horizontal"):
-        raise ValueError(f"passes must be 'both' or 'horizontal', got {passes!r}")
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-    args = blur_pass_args(gbuffer, radius_px, sharpness, dev)
-    out = output_array(out, shape, wp.float32, dev)
-    fast_math = bool(fast_math)
-    out_flat = flat(out, "out")  # checked before anything is launched
-    if passes == "horizontal":
-        launch_pass(flat(ao), args, True, out_flat, fast_math, layout, dev)
-        return out
-    horizontal = flat(output_array(scratch, shape, wp.float32, dev), "scratch")
-    launch_pass(flat(ao), args, True, horizontal, fast_math, layout, dev)
-    launch_pass(horizontal, args, False, out_flat, fast_math, layout, dev)
-    return out
+    return shape, dev, _check_blur_input(ao, shape, dev)
 
 
 def blur_pass_args(gbuffer: GBuffer, radius_px: int, sharpness: float, device) -> list:

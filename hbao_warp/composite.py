@@ -9,7 +9,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .ao import AOResult, _check_gbuffer, _on_device, output_array
-from .blur import bilateral_at, bilateral_blur, blur_pass_args, flat
+from .blur import bilateral_at, blur_pass_args, checked_blur_input, flat, launch_pass
 from .raster import GBuffer
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
@@ -180,21 +180,20 @@ def blur_composite(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, blurr
     in one launch (:data:`blur_composite_kernel`); the same values as the two calls. ``radius_px``
     >= 1; ``shading`` takes :func:`composite`'s keywords. ``fast_math`` compiles both launches with
     fast math, as the blur's does. Returns ``out``."""
-    shape = _check_gbuffer(gbuffer)
-    dev = gbuffer.device if device is None else resolve_device(device)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or radius_px < 1:
         raise ValueError(f"radius_px must be an integer >= 1 (0 is a copy: use bilateral_blur, then composite), got {radius_px!r}")
+    shape, dev, ao = checked_blur_input(ao, gbuffer, int(radius_px), sharpness, device)
     for name, arr, dtype in (("blurred", blurred, wp.float32), ("scratch", scratch, wp.float32), ("out", out, wp.vec3)):
         if not isinstance(arr, wp.array) or tuple(arr.shape) != shape or arr.dtype != dtype:
             raise ValueError(f"{name} must be a preallocated {shape} array of {dtype.__name__}")
     args = shading_args(**shading)
+    horizontal = flat(scratch, "scratch")
     outputs = [flat(blurred, "blurred"), flat(out, "out")]  # checked before anything is launched
-    # The horizontal pass (bilateral_blur checks ao, radius and sharpness), then the fused vertical pass.
-    bilateral_blur(ao, gbuffer, int(radius_px), sharpness, device=dev, out=scratch, fast_math=fast_math,
-                   passes="horizontal")
+    # The horizontal pass, then the vertical one fused with the shading.
     pass_args = blur_pass_args(gbuffer, int(radius_px), sharpness, dev)
+    launch_pass(flat(ao), pass_args, True, horizontal, bool(fast_math), "auto", dev)
     wp.launch(fused_kernel(bool(fast_math)), dim=shape[0] * shape[1],
-              inputs=[flat(scratch, "scratch"), *pass_args, flat(_on_device(gbuffer.normal, dev)), *args],
+              inputs=[horizontal, *pass_args, flat(_on_device(gbuffer.normal, dev)), *args],
               outputs=outputs, device=dev)
     return out
 
