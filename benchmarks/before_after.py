@@ -3,11 +3,13 @@
     git show 5f520c9:hbao_warp/lean.py > hbao_warp/_lean_before.py
     git show 2453d08:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
+        [--caps none,64,56,48,40] [--fast-only] [--sizes 800x600,3840x2160]
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the
 half-resolution downsample and upsample before their register changes; any
 ``hbao_warp/_lean_alt*.py``, a variant under trial with the current arguments, is timed too, with
-the same register caps). On the full Dragon: the lean "horizon"
+the same register caps; ``--caps``, ``--fast-only`` and ``--sizes`` narrow the lean cases to
+what a trial needs, so that it fits one short GPU call). On the full Dragon: the lean "horizon"
 kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
@@ -96,7 +98,34 @@ def lean_tag(fast, regs) -> str:
     return f"regs<={regs}"
 
 
-def best_settings(rows) -> dict:
+def lean_variants(caps=None, fast_only: bool = False) -> list:
+    """LEAN_VARIANTS, or the (fast_math, max_registers) pairs of ``caps`` (None: uncapped), fast
+    math only if ``fast_only``."""
+    if caps is None:
+        return [v for v in LEAN_VARIANTS if v[0] or not fast_only]
+    return [(fast, cap) for fast in ((True,) if fast_only else (True, False)) for cap in caps]
+
+
+def parse_caps(text: str) -> list:
+    """``"none,48,40"`` -> [None, 48, 40]."""
+    try:
+        return [None if c.strip().lower() == "none" else int(c) for c in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--caps takes integers or 'none', comma-separated, got {text!r}") from None
+
+
+def parse_sizes(text: str) -> list:
+    """``"800x600,3840x2160"`` -> [(800, 600), (3840, 2160)]."""
+    try:
+        sizes = [tuple(int(v) for v in item.lower().split("x")) for item in text.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or any(len(size) != 2 or min(size) < 1 for size in sizes):
+        raise argparse.ArgumentTypeError(f"--sizes takes WIDTHxHEIGHT, comma-separated, got {text!r}")
+    return sizes
+
+
+def best_settings(rows, variants) -> dict:
     """Per "<precision> <layout>" (e.g. "fast layered"): the max_registers of the
     current lean kernel with the smallest geometric mean time over every case timed, as
     lean.DEFAULTS takes them, with the geometric mean time of the library's current default."""
@@ -105,7 +134,7 @@ def best_settings(rows) -> dict:
         for layout in lean.LAYOUTS:
             name = f"{'fast' if fast else 'IEEE'} {layout}"
             means = {}
-            for regs in {r for f, r in LEAN_VARIANTS if f == fast}:
+            for regs in {r for f, r in variants if f == fast}:
                 times = [r["ms"] for r in rows if r.get("lean") == [name, regs]]
                 if times:
                     means[regs] = float(np.exp(np.mean(np.log(times))))
@@ -128,7 +157,7 @@ def exact_cases(g, radius, capped, clock, dev, add):
         for regs in (None, *EXACT_CAPS):
             plan.kernel = kernel if regs is None else capped[(formulation, regs)]
             plan.run()
-            image = plan.out.numpy()
+            image = plan.out.numpy().copy()  # on the CPU numpy() is a view of the buffer the next launch writes
             reference = image if reference is None else reference
             props = kernel_properties(plan.kernel, dev)
             ms = clock(plan.run)["ms"]
@@ -138,9 +167,9 @@ def exact_cases(g, radius, capped, clock, dev, add):
                  "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")})
 
 
-def lean_cases(g, radius, before, alts, clock, dev, add, rows):
+def lean_cases(g, radius, before, alts, clock, dev, add, variants):
     """The lean kernels before, after and as in each alternative, with each setting of
-    LEAN_VARIANTS, 8x8 and 16x16; every image against the previous kernel's."""
+    ``variants`` (:func:`lean_variants`), 8x8 and 16x16; every image against the previous kernel's."""
     height, width = g.depth.shape
     mask = g.mask.numpy().astype(bool)
     hq, wq = (height + 3) // 4, (width + 3) // 4
@@ -151,10 +180,11 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
     depth_in, layers_in = lean.depth_inputs(g.depth), lean.depth_inputs(layers)
-    variants = [("before", before.lean_kernels(True), True, None), ("before", before.lean_kernels(False), False, None)]
-    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0], v) for v in LEAN_VARIANTS]
+    settings = variants
+    variants = [("before", before.lean_kernels(fast), fast, None) for fast in sorted({f for f, _ in settings}, reverse=True)]
+    variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0], v) for v in settings]
     for name, module in alts.items():
-        variants += [(f"{name}, {lean_tag(*v)}", module.lean_kernels(*v), v[0], None) for v in LEAN_VARIANTS]
+        variants += [(f"{name}, {lean_tag(*v)}", module.lean_kernels(*v), v[0], None) for v in settings]
     for d, s in ((8, 8), (16, 16)):
         params = HBAOParams(radius=radius, directions=d, steps=s)
         tail = [math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], 1.0, params.seed, 1]
@@ -176,7 +206,7 @@ def lean_cases(g, radius, before, alts, clock, dev, add, rows):
             for layout, launch in launches.items():
                 name = f"{layout} {'fast' if fast else 'IEEE'}"
                 launch()
-                image = out.numpy()
+                image = out.numpy().copy()  # a view on the CPU, overwritten by the next launch
                 kernel = inter if layout == "interleaved" else layered
                 props = kernel_properties(kernel, dev)
                 row = {"case": case, "kernel": f"{name} ({tag})", "ms": clock(launch)["ms"],
@@ -199,24 +229,32 @@ def main():
     p.add_argument("--small", action="store_true", help="tiny images (a CPU check of the script)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--lean-only", action="store_true", help="only the lean kernels (no blur, upsample or exact caps)")
+    p.add_argument("--caps", type=parse_caps, default=None,
+                   help="register caps of the lean cases, e.g. none,48,40 (default: those of LEAN_VARIANTS)")
+    p.add_argument("--fast-only", action="store_true", help="only the fast-math lean kernels")
+    p.add_argument("--sizes", type=parse_sizes, default=None,
+                   help="image sizes, e.g. 3840x2160,1920x1080 (default 800x600,3840x2160; --small 80x60,96x54)")
     args = p.parse_args()
+    variants = lean_variants(args.caps, args.fast_only)
     before, upsample_before = baselines()
     alts = alternatives()
     dev = pick_device(args.device)
     clock = StageClock(dev, warmup=3, repeats=args.repeats)
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
-    sizes = [(80, 60), (96, 54)] if args.small else [(800, 600), (3840, 2160)]
+    sizes = args.sizes or ([(80, 60), (96, 54)] if args.small else [(800, 600), (3840, 2160)])
     rows = []
     capped_exact = {(name, regs): wp.kernel(kernel.func, module="unique", cuda_max_registers=regs,
                                             module_options={"enable_backward": False})
                     for name, kernel in (("horizon", ao_module.horizon_kernel), ("split", ao_module.split_kernel))
                     for regs in EXACT_CAPS}
     # Every module compiled first, in parallel, as perf.py does.
-    kernels = [*before.lean_kernels(True), *before.lean_kernels(False),
-               *[k for module in alts.values() for v in LEAN_VARIANTS for k in module.lean_kernels(*v)],
-               *[k for v in LEAN_VARIANTS for k in lean.lean_kernels(*v)], *capped_exact.values(),
-               *upsample_before.fast_math_kernels(), *upsample_after.fast_math_kernels(), blur_kernel(True),
+    kernels = [*[k for fast in {f for f, _ in variants} for k in before.lean_kernels(fast)],
+               *[k for module in alts.values() for v in variants for k in module.lean_kernels(*v)],
+               *[k for v in variants for k in lean.lean_kernels(*v)],
                lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel]
+    if not args.lean_only:
+        kernels += [*capped_exact.values(), *upsample_before.fast_math_kernels(), *upsample_after.fast_math_kernels(),
+                    blur_kernel(True)]
     t0 = time.perf_counter()
     if dev.is_cuda:
         wp.force_load(device=dev, modules=list({id(k.module): k.module for k in kernels}.values()), max_workers=16)
@@ -233,7 +271,7 @@ def main():
         radius = 0.25 * scene.width
 
         if args.lean_only:
-            lean_cases(g, radius, before, alts, clock, dev, add, rows)
+            lean_cases(g, radius, before, alts, clock, dev, add, variants)
             continue
 
         # The blur: the packed depth alone against the mask and depth.
@@ -262,15 +300,14 @@ def main():
             "after": (half._upsample.kernel, half._upsample.dim, half._upsample.inputs, half._upsample.outputs),
             "down before": (upsample_before.fast_math_kernels()[0], half.half_depth.size,
                             upsample_before.downsample_inputs(*down_args), halves_flat),
-            "down after": (upsample_after.fast_math_kernels()[0], half.half_depth.size, half._downsample_inputs,
-                           halves_flat),
+            "down after": (half._downsample.kernel, half._downsample.dim, half._downsample.inputs, halves_flat),
         }
         for tag, (kernel, dim, inputs, out) in launches.items():
             def launch(kernel=kernel, dim=dim, inputs=inputs, out=out):
                 wp.launch(kernel, dim=dim, inputs=inputs, outputs=out, device=dev)
             launch()
             images[tag] = np.concatenate([a.numpy().reshape(-1).astype(np.float64) for a in halves]) \
-                if tag.startswith("down") else half.out.numpy()
+                if tag.startswith("down") else half.out.numpy().copy()
             name = f"downsample fast ({tag.split()[1]})" if tag.startswith("down") else f"upsample fast ({tag})"
             row = {"case": case, "kernel": name, "ms": clock(launch)["ms"]}
             if tag.endswith("after"):
@@ -279,11 +316,11 @@ def main():
                 row["speedup"] = rows[-1]["ms"] / row["ms"]
             add(row)
 
-        lean_cases(g, radius, before, alts, clock, dev, add, rows)
+        lean_cases(g, radius, before, alts, clock, dev, add, variants)
         exact_cases(g, radius, capped_exact, clock, dev, add)
 
     wp.synchronize_device(dev)
-    best = best_settings(rows)
+    best = best_settings(rows, variants)
     write_json(args.json, {"device": describe_device(dev), "rows": rows, "best": best})
     print(f"\ndevice: {describe_device(dev)}")
     print_table("changed kernels against their previous versions (ms: median GPU time of one launch)", rows,

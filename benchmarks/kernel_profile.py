@@ -122,7 +122,7 @@ def main():
                     name = ("lean layered" if is_layered else "lean interleaved") + tag + " (kernel only)"
                     fn = launcher(kern, is_layered, block_dim)
                     fn()
-                    images[name] = out.numpy()
+                    images[name] = out.numpy().copy()  # a view on the CPU, overwritten by the next launch
                     cases.append((name, fn, kern, ref))
             cases += [
                 ("floor: exact addressing", lambda: plans["exact"].inner.floor(floor_out), None, None),
