@@ -356,9 +356,10 @@ def bilateral_blur(
     covered pixels contribute; background pixels come out exactly 1. ``radius_px`` 0 copies.
     ``out`` and ``scratch`` (the horizontal pass) may be preallocated (H, W) float32 arrays.
     ``fast_math`` uses the fast-math copy of the kernel (:func:`blur_kernel`). A packed G-buffer
-    (``gbuffer.depth_is_packed``) is read without its mask. ``layout`` picks the kernels: "pixels" a thread a pixel, "words" a thread per four pixels of
-    a row (where the width is a multiple of 4 and the buffers are aligned, else pixels), "auto"
-    by the image's size (:data:`WORD_MIN_PIXELS`); every choice gives the same values.
+    (``gbuffer.depth_is_packed``) is read without its mask. ``layout`` picks the kernels:
+    "pixels" a thread a pixel, "words" a thread per four pixels of a row (where the width is a
+    multiple of 4 and the buffers are aligned, else pixels), "auto" by the image's size
+    (:data:`WORD_MIN_PIXELS`); every choice gives the same values.
     """
     shape, dev, ao = checked_blur_input(ao, gbuffer, radius_px, sharpness, device)
     if radius_px == 0:
