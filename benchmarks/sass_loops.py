@@ -1,11 +1,15 @@
 """SASS of the AO kernels without a GPU: registers per thread and the instruction mix of each loop.
 
     python benchmarks/sass_loops.py [--arch 90] [--kernels lean|passes|all] [--dump DIR]
+        [--caps none,48,40] [--module hbao_warp._lean_alt_a]
 
 Warp compiles each kernel to a cubin for ``--arch`` ahead of time (NVRTC, no driver needed),
 ``cuobjdump -sass`` disassembles it, and every backward branch's body (a loop) is listed,
 innermost first, with its instruction count and opcode histogram; a kernel's step loop is the
-first one. This is how the lean kernels' cost per sample was cut: count, change, count again,
+first one, and the largest loop (a kernel's direction loop) last, each with its local-memory
+loads and stores (LDL / STL: spilled registers reloaded and saved). ``--caps`` compiles the lean
+kernels at those register caps in place of their defaults and uncapped; ``--module`` takes them
+from a copy of lean.py under trial. This is how the lean kernels' cost per sample was cut: count, change, count again,
 then time on the GPU (benchmarks/kernel_profile.py). Needs ``cuobjdump`` and ``nvdisasm`` on
 PATH (``pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm``, then add their ``bin`` folder).
 """
@@ -14,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import importlib
 import re
 import shutil
 import subprocess
@@ -30,13 +35,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 INSTRUCTION = re.compile(r"\s*/\*([0-9a-f]{4,})\*/\s+(.*?);")
 
 
-def kernels(which: str) -> dict:
-    from hbao_warp import ao, lean
+def kernels(which: str, caps=None, module: str = "hbao_warp.lean") -> dict:
+    from hbao_warp import ao
 
+    lean = importlib.import_module(module)
+    settings = [("auto", ""), (None, ", uncapped")] if caps is None else \
+        [(cap, ", uncapped" if cap is None else f", cap {cap}") for cap in caps]
     found = {}
     for fast in (True, False):
         precision = "fast" if fast else "IEEE"
-        for regs, label in (("auto", ""), (None, ", uncapped")):
+        for regs, label in settings:
             inter, layered = lean.lean_kernels(fast, regs)
             for layout, kernel in (("interleaved", inter), ("layered", layered)):
                 found[f"lean {layout} ({precision}{label})"] = kernel
@@ -88,12 +96,15 @@ def main():
                    help="lean: the lean AO kernels; passes: the half-resolution and deinterleave passes; all: both and the exact kernel")
     p.add_argument("--dump", type=Path, default=None, help="also write each kernel's SASS here")
     p.add_argument("--loops", type=int, default=2, help="loops listed per kernel (innermost first)")
+    p.add_argument("--caps", default=None, help="lean kernels at these register caps, e.g. none,48,40")
+    p.add_argument("--module", default="hbao_warp.lean", help="the lean kernels from this module (a copy under trial)")
     args = p.parse_args()
+    caps = None if args.caps is None else [None if c == "none" else int(c) for c in args.caps.split(",")]
     for tool in ("cuobjdump", "nvdisasm"):
         if shutil.which(tool) is None:
             sys.exit(f"{tool} is not on PATH: pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm, then add their bin folder")
     build = Path(tempfile.mkdtemp(prefix="hbao-sass-"))
-    for name, kernel in kernels(args.kernels).items():
+    for name, kernel in kernels(args.kernels, caps, args.module).items():
         cubin = wp.compile_aot_module(kernel.module, arch=args.arch, module_dir=build, use_ptx=False)[0]
         sass = subprocess.run(["cuobjdump", "-sass", str(cubin)], capture_output=True, text=True, check=True).stdout
         usage = subprocess.run(["cuobjdump", "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
@@ -115,9 +126,12 @@ def main():
             (args.dump / (re.sub(r"\W+", "_", name).strip("_") + ".sass")).write_text(sass)
         # Loops of a few instructions are the index arithmetic's correction steps
         # (hbao_warp.lean.small_divide), which seldom run: left out, so the step loop is listed first.
-        for start, count, ops in [loop for loop in loops(sass) if loop[1] > 8][: args.loops]:
+        found = [loop for loop in loops(sass) if loop[1] > 8]
+        listed = found[: args.loops] + ([found[-1]] if len(found) > args.loops else [])
+        for start, count, ops in listed:
             top = ", ".join(f"{op} {n}" for op, n in ops.most_common(12))
-            print(f"   loop at {start:#06x}: {count} instructions (all paths): {top}")
+            local = {kind: sum(n for op, n in ops.items() if op.startswith(kind)) for kind in ("LDL", "STL")}
+            print(f"   loop at {start:#06x}: {count} instructions (all paths), LDL {local['LDL']} STL {local['STL']}: {top}")
 
 
 if __name__ == "__main__":
