@@ -201,7 +201,7 @@ def bad_input(dev):
     for k, (j, i) in enumerate(zip(*np.nonzero(corrupt))):
         if k % 2:
             dirty_depth[j, i] = bad_depths[k % len(bad_depths)]
-            expected_bad += 1
+            expected_bad += bad_depths[k % len(bad_depths)] != 0.0  # without a mask depth 0 is background, not invalid
         else:
             dirty_normal[j, i] = bad_normals[k % 3]
             expected_bad += k % 3 != 2

@@ -1,12 +1,14 @@
-"""The main benchmark, ``benchmarks/perf.py --cpu-smoke``, end to end on the CPU (tiny images).
-
-It runs every path of the GPU suite (graph capture, the floors, half resolution, deinterleaving,
-the reference at equal error), so that a broken script is found here and not in a GPU run. No
-timing is asserted: only that what it measures is there and the images it times agree.
+"""The benchmarks end to end on the CPU (tiny images), so that a broken script is found here and
+not in a GPU run. ``benchmarks/perf.py --cpu-smoke`` runs every path of the GPU suite (graph
+capture, the floors, half resolution, deinterleaving, the reference at equal error) and its
+results are checked; the other scripts must run and name the device they measured. No timing is
+asserted. (``before_after.py`` needs its git-written baselines, ``torch_hbao.py`` PyTorch,
+``ncu_lean.py`` and ``sass_loops.py`` NVIDIA's tools: not run here.)
 """
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -86,3 +88,29 @@ def test_perf_summary_reports_every_target(perf_smoke):
     assert reference["tracer_vs_reference_ao_max_diff"] < 1e-5
     for row in reference["rows"]:
         assert 0.0 < row["rmse"] < 0.3 and row["rays_n"] >= 1, row
+
+
+# Each script in its smallest setting: (script, arguments after the data folder, or None for a
+# script that takes none), and what its output must say: the device timed, named as
+# common.describe_device names it; for stability.py, every extreme as it expects.
+DEVICE_NAMED = r"CPU .*\(Warp CPU backend, one thread\)"
+SMALL_RUNS = [
+    ("cost_model.py", ["--size", "96x54"], DEVICE_NAMED),
+    ("temporal.py", ["--size", "64x48", "--frames", "3", "--rays", "16"], DEVICE_NAMED),
+    ("seed_dragon.py", ["--width", "64", "--height", "48"], DEVICE_NAMED),
+    ("raster_dragon.py", ["--width", "64", "--height", "48"], DEVICE_NAMED),
+    ("raster_large_triangles.py", ["--width", "128", "--height", "72"], DEVICE_NAMED),
+    ("estimators.py", ["--scenes", "room", "--width", "48", "--height", "32", "--directions", "4", "--steps", "4",
+                       "--reference-samples", "32"], DEVICE_NAMED),
+    ("kernel_profile.py", ["--small"], DEVICE_NAMED),
+    ("stability.py", None, r"on cpu: (\d+) of \1 cases ok"),  # and exits 1 if one fails
+]
+
+
+@pytest.mark.parametrize("script, extra, expected", SMALL_RUNS, ids=[run[0] for run in SMALL_RUNS])
+def test_benchmark_runs_and_names_its_device(script, extra, expected, data_dir):
+    command = [sys.executable, str(ROOT / "benchmarks" / script)]
+    command += [] if extra is None else [str(data_dir), *extra]
+    run = subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert re.search(expected, run.stdout), run.stdout[-2000:]
