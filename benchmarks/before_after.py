@@ -3,13 +3,14 @@
     git show 5f520c9:hbao_warp/lean.py > hbao_warp/_lean_before.py
     git show 2453d08:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
-        [--caps none,64,56,48,40] [--fast-only] [--sizes 800x600,3840x2160]
+        [--caps none,64,56,48,40] [--fast-only] [--sizes 800x600,3840x2160] [--before current]
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the
 half-resolution downsample and upsample before their register changes; any
 ``hbao_warp/_lean_alt*.py``, a variant under trial with the current arguments, is timed too, with
 the same register caps; ``--caps``, ``--fast-only`` and ``--sizes`` narrow the lean cases to
-what a trial needs, so that it fits one short GPU call). On the full Dragon: the lean "horizon"
+what a trial needs, so that it fits one short GPU call; ``--before current`` takes the current
+modules as the baseline, with no files written). On the full Dragon: the lean "horizon"
 kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
@@ -70,7 +71,11 @@ from hbao_warp.scene import load_scene  # noqa: E402
 upsample_after = importlib.import_module("hbao_warp.upsample")
 
 
-def baselines():
+def baselines(which: str = "files"):
+    """The lean and upsample modules timed as "before": the git-written copies, or with
+    ``which="current"`` the current ones (a trial against HEAD with no files written)."""
+    if which == "current":
+        return lean, upsample_after
     try:
         return importlib.import_module("hbao_warp._lean_before"), importlib.import_module("hbao_warp._upsample_before")
     except ImportError:
@@ -232,11 +237,13 @@ def main():
     p.add_argument("--caps", type=parse_caps, default=None,
                    help="register caps of the lean cases, e.g. none,48,40 (default: those of LEAN_VARIANTS)")
     p.add_argument("--fast-only", action="store_true", help="only the fast-math lean kernels")
+    p.add_argument("--before", choices=("files", "current"), default="files",
+                   help="the baseline: the git-written _lean_before / _upsample_before (files), or the current modules")
     p.add_argument("--sizes", type=parse_sizes, default=None,
                    help="image sizes, e.g. 3840x2160,1920x1080 (default 800x600,3840x2160; --small 80x60,96x54)")
     args = p.parse_args()
     variants = lean_variants(args.caps, args.fast_only)
-    before, upsample_before = baselines()
+    before, upsample_before = baselines(args.before)
     alts = alternatives()
     dev = pick_device(args.device)
     clock = StageClock(dev, warmup=3, repeats=args.repeats)

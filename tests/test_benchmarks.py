@@ -2,8 +2,8 @@
 not in a GPU run. ``benchmarks/perf.py --cpu-smoke`` runs every path of the GPU suite (graph
 capture, the floors, half resolution, deinterleaving, the reference at equal error) and its
 results are checked; the other scripts must run and name the device they measured. No timing is
-asserted. (``before_after.py`` needs its git-written baselines, ``torch_hbao.py`` PyTorch,
-``ncu_lean.py`` and ``sass_loops.py`` NVIDIA's tools: not run here.)
+asserted. (``torch_hbao.py`` needs PyTorch, ``ncu_lean.py`` and ``sass_loops.py`` NVIDIA's tools,
+``cpu_cuda_agreement.py`` a GPU: not run here.)
 """
 
 import json
@@ -114,3 +114,19 @@ def test_benchmark_runs_and_names_its_device(script, extra, expected, data_dir):
     run = subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert re.search(expected, run.stdout), run.stdout[-2000:]
+
+
+def test_before_after_against_the_current_kernels(tmp_path, data_dir):
+    # The current modules as their own baseline: every kernel pair it compares gives the same
+    # image (the downsample pairs kernel against the per-texel one, register caps, fast blur).
+    out = tmp_path / "before_after.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "before_after.py"), str(data_dir), "--small",
+                          "--before", "current", "--caps", "48", "--sizes", "64x48", "--json", str(out)],
+                         capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert re.search(DEVICE_NAMED, run.stdout)
+    rows = json.loads(out.read_text())["rows"]
+    compared = [row for row in rows if "max_diff" in row and "alt" not in row["kernel"]]
+    assert len(compared) >= 10
+    for row in compared:
+        assert row["max_diff"] == 0.0, row
