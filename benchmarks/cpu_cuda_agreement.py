@@ -60,9 +60,11 @@ def run_all(data_dir, device, inputs=None):
         gn = g.numpy()
         for k in ("depth", "normal", "mask", "triangle_id"):
             out[f"{name}/raster/{k}"] = gn[k]
-        if inputs is not None:  # isolate the later kernels from raster differences
-            g = GBuffer.from_arrays(inputs[f"{name}/raster/depth"], inputs[f"{name}/raster/normal"],
-                                    inputs[f"{name}/raster/mask"], camera=camera, scene_width=scene.width, device=device)
+        # The later kernels read the CPU G-buffer on both sides (isolated from raster differences),
+        # through the same from_arrays, so that the CPU against itself agrees bit for bit.
+        source = out if inputs is None else inputs
+        g = GBuffer.from_arrays(source[f"{name}/raster/depth"], source[f"{name}/raster/normal"],
+                                source[f"{name}/raster/mask"], camera=camera, scene_width=scene.width, device=device)
         radius = 0.125 * scene.width
         for pname, params in PARAMS.items():
             out[f"{name}/ao/{pname}"] = hbao_raw(g, params, radius=radius, device=device).numpy()

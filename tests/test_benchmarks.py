@@ -2,8 +2,8 @@
 not in a GPU run. ``benchmarks/perf.py --cpu-smoke`` runs every path of the GPU suite (graph
 capture, the floors, half resolution, deinterleaving, the reference at equal error) and its
 results are checked; the other scripts must run and name the device they measured. No timing is
-asserted. (``torch_hbao.py`` needs PyTorch, ``ncu_lean.py`` and ``sass_loops.py`` NVIDIA's tools,
-``cpu_cuda_agreement.py`` a GPU: not run here.)
+asserted. (``torch_hbao.py`` needs PyTorch, ``ncu_lean.py`` and ``sass_loops.py`` NVIDIA's tools:
+not run here; ``cpu_cuda_agreement.py`` compares the CPU with itself.)
 """
 
 import json
@@ -130,3 +130,18 @@ def test_before_after_against_the_current_kernels(tmp_path, data_dir):
     assert len(compared) >= 10
     for row in compared:
         assert row["max_diff"] == 0.0, row
+
+
+def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path, data_dir):
+    # Its CUDA side fed the CPU's saved inputs on the CPU: every kernel's output the same bits,
+    # so what a GPU run reports is the kernels' own difference.
+    saved, table = tmp_path / "cpu.npz", tmp_path / "rows.json"
+    script = str(ROOT / "benchmarks" / "cpu_cuda_agreement.py")
+    for extra in (["--save", str(saved)], ["--compare", str(saved), "--device", "cpu", "--json", str(table)]):
+        run = subprocess.run([sys.executable, script, str(data_dir), *extra], capture_output=True, text=True,
+                             timeout=900, cwd=ROOT)
+        assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    rows = json.loads(table.read_text())["rows"]
+    assert len(rows) >= 30
+    for row in rows:
+        assert row["max_abs"] == 0.0 and row["ok"], row
