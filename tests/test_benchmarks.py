@@ -145,3 +145,33 @@ def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path, data_dir):
     assert len(rows) >= 30
     for row in rows:
         assert row["max_abs"] == 0.0 and row["ok"], row
+
+
+def test_seed_sweep_on_a_small_grid(tmp_path, data_dir):
+    # The seed's sweep script on its own scene, a 2 x 2 x 2 x 2 grid at 48 x 36.
+    config = tmp_path / "tiny.toml"
+    config.write_text(f"""[sweep]
+scenes = ["{(ROOT / 'data' / 'dragon.toml').as_posix()}"]
+directions = [2, 8]
+steps = [2, 8]
+formulation = ["horizon", "split"]
+blur = [true, false]
+resolution = [[48, 36]]
+normal_rays = 1
+radius_fraction = 0.25
+repeats = 2
+reference_samples = 32
+decompose = true
+converged_directions = 8
+converged_steps = 8
+""")
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "seed_sweep.py"), str(data_dir), "--config",
+                          str(config), "--out", str(tmp_path)], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert re.search(DEVICE_NAMED, run.stdout)
+    assert "16 configurations, 0 failed" in run.stdout
+    csv_rows = (tmp_path / "sweep_seed_dragon.csv").read_text().strip().splitlines()
+    assert len(csv_rows) == 1 + 16  # the header and every configuration
+    for png in ("sweep_seed_dragon_pareto.png", "sweep_seed_dragon_convergence.png"):
+        assert (tmp_path / png).stat().st_size > 0
+    assert "8x8, blur off" in run.stdout  # the seed's case, both formulations timed
