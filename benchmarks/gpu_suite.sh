@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one or two device calls, each part's log and JSON written to OUT.
 #   bash benchmarks/gpu_suite.sh DATA_DIR OUT part1|part2
-# part1: the seed's experiment, the Dragon raster, CPU/CUDA agreement, the seed sweep.
+# part1: the seed's experiment, the Dragon raster, CPU/CUDA agreement, the seed sweep. The
+#   agreement reads DATA_DIR/agreement_cpu.npz, written beforehand where Warp's CPU backend runs:
+#   python benchmarks/cpu_cuda_agreement.py DATA_DIR --save DATA_DIR/agreement_cpu.npz
 # part2: performance variants against their floors, then every estimator on one harness.
 set -u
 data=$1; out=$2; part=$3
