@@ -9,9 +9,11 @@ innermost first, with its instruction count and opcode histogram; a kernel's ste
 first one, and the largest loop (a kernel's direction loop) last, each with its local-memory
 loads and stores (LDL / STL: spilled registers reloaded and saved). ``--caps`` compiles the lean
 kernels at those register caps in place of their defaults and uncapped; ``--module`` takes them
-from a copy of lean.py under trial. This is how the lean kernels' cost per sample was cut: count, change, count again,
-then time on the GPU (benchmarks/kernel_profile.py). Needs ``cuobjdump`` and ``nvdisasm`` on
-PATH (``pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm``, then add their ``bin`` folder).
+from a copy of lean.py under trial. This is how the lean kernels' cost per sample was cut:
+count, change, count again, then time on the GPU (benchmarks/kernel_profile.py). Needs ``cuobjdump`` and ``nvdisasm``: on
+PATH, or installed with pip (``pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm``, in the
+test extras), whose ``bin`` folder is then found. tests/test_sass.py checks with it that the lean
+kernels' step loops do not spill at the register caps the library uses.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import collections
 import importlib
+import os
 import re
 import shutil
 import subprocess
@@ -62,6 +65,45 @@ def kernels(which: str, caps=None, module: str = "hbao_warp.lean") -> dict:
     return found
 
 
+def find_tools() -> None:
+    """Put the pip-installed ``cuobjdump`` and ``nvdisasm`` (``nvidia/cu*/bin``) on PATH where
+    they are not on it already; SystemExit naming the packages where there are none."""
+    if all(shutil.which(tool) for tool in ("cuobjdump", "nvdisasm")):
+        return
+    try:
+        import nvidia
+
+        folders = [str(b) for root in nvidia.__path__ for b in sorted(Path(root).glob("cu*/bin"))]
+    except ImportError:
+        folders = []
+    os.environ["PATH"] = os.pathsep.join([*folders, os.environ.get("PATH", "")])
+    for tool in ("cuobjdump", "nvdisasm"):
+        if shutil.which(tool) is None:
+            sys.exit(f"{tool} not found: pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm (or put it on PATH)")
+
+
+def kernel_sass(kernel, arch: int, build: Path) -> tuple[str, dict]:
+    """The SASS of ``kernel``'s forward function compiled for ``arch`` (no GPU needed), and its
+    resource usage: ``{"registers", "stack", "local"}`` per thread (bytes for the last two;
+    STACK holds the call frames of the IEEE division and square-root subroutines and any spilled
+    registers, LOCAL local arrays)."""
+    cubin = wp.compile_aot_module(kernel.module, arch=arch, module_dir=build, use_ptx=False)[0]
+    sass = subprocess.run(["cuobjdump", "-sass", str(cubin)], capture_output=True, text=True, check=True).stdout
+    usage = subprocess.run(["cuobjdump", "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
+                           check=True).stdout
+    # A module may hold several kernels: keep this one's forward function, in both listings.
+    sass = function_text(sass, kernel.key, r"Function : ")
+    usage = function_text(usage, kernel.key, r" Function ")
+    found = {name: re.findall(rf"{tag}:(\d+)", usage) for name, tag in
+             (("registers", "REG"), ("stack", "STACK"), ("local", "LOCAL"))}
+    return sass, {name: int(v[0]) if v else None for name, v in found.items()}
+
+
+def local_traffic(ops: collections.Counter) -> dict:
+    """``{"LDL": n, "STL": n}``: the local-memory loads and stores (spills) among ``ops``."""
+    return {kind: sum(n for op, n in ops.items() if op.startswith(kind)) for kind in ("LDL", "STL")}
+
+
 def function_text(listing: str, key: str, marker: str) -> str:
     """The part of a cuobjdump listing that belongs to the forward function of kernel ``key``
     (Warp names it ``<key>_<hash>_cuda_kernel_forward``); the whole listing if none matches."""
@@ -100,27 +142,14 @@ def main():
     p.add_argument("--module", default="hbao_warp.lean", help="the lean kernels from this module (a copy under trial)")
     args = p.parse_args()
     caps = None if args.caps is None else [None if c == "none" else int(c) for c in args.caps.split(",")]
-    for tool in ("cuobjdump", "nvdisasm"):
-        if shutil.which(tool) is None:
-            sys.exit(f"{tool} is not on PATH: pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm, then add their bin folder")
+    find_tools()
     build = Path(tempfile.mkdtemp(prefix="hbao-sass-"))
     for name, kernel in kernels(args.kernels, caps, args.module).items():
-        cubin = wp.compile_aot_module(kernel.module, arch=args.arch, module_dir=build, use_ptx=False)[0]
-        sass = subprocess.run(["cuobjdump", "-sass", str(cubin)], capture_output=True, text=True, check=True).stdout
-        usage = subprocess.run(["cuobjdump", "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
-                               check=True).stdout
-        # A module may hold several kernels: keep this one's forward function, in both listings.
-        sass = function_text(sass, kernel.key, r"Function : ")
-        usage = function_text(usage, kernel.key, r" Function ")
-        regs = re.findall(r"REG:(\d+)", usage)
-        stack = re.findall(r"STACK:(\d+)", usage)
-        spill = re.findall(r"LOCAL:(\d+)", usage)
-        # STACK holds the call frames of the IEEE division and square-root subroutines and any
-        # spilled registers; LOCAL, local arrays.
+        sass, usage = kernel_sass(kernel, args.arch, build)
         count = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line))
         loads = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line) and "LDG" in line)
-        print(f"== {name}: {regs[0] if regs else '?'} registers, {stack[0] if stack else '?'} bytes stack, "
-              f"{spill[0] if spill else '?'} bytes local per thread; {count} instructions, {loads} global loads")
+        print(f"== {name}: {usage['registers']} registers, {usage['stack']} bytes stack, "
+              f"{usage['local']} bytes local per thread; {count} instructions, {loads} global loads")
         if args.dump:
             args.dump.mkdir(parents=True, exist_ok=True)
             (args.dump / (re.sub(r"\W+", "_", name).strip("_") + ".sass")).write_text(sass)
@@ -130,7 +159,7 @@ def main():
         listed = found[: args.loops] + ([found[-1]] if len(found) > args.loops else [])
         for start, count, ops in listed:
             top = ", ".join(f"{op} {n}" for op, n in ops.most_common(12))
-            local = {kind: sum(n for op, n in ops.items() if op.startswith(kind)) for kind in ("LDL", "STL")}
+            local = local_traffic(ops)
             print(f"   loop at {start:#06x}: {count} instructions (all paths), LDL {local['LDL']} STL {local['STL']}: {top}")
 
 

@@ -1,0 +1,62 @@
+"""The lean kernels as the GPU runs them: compiled ahead of time for sm_90 (an H100; no GPU is
+needed) and disassembled (benchmarks/sass_loops.py). Their measured speed rests on a step loop
+that keeps its values in registers at every register cap the library picks
+(hbao_warp.lean.plan_registers): a spill there would reload local memory on every sample. The
+direction loop around it may spill (that is what a cap trades for more resident warps).
+"""
+
+import sys
+from pathlib import Path
+
+import pytest
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import sass_loops  # noqa: E402
+
+from hbao_warp import lean  # noqa: E402
+
+# Image sizes on each side of every band of lean.SIZE_REGISTERS, so that each cap it can pick is here.
+SHAPES = [(600, 800), (720, 1280), (1080, 1920), (1440, 2560), (2160, 3840), (4320, 7680)]
+
+
+def used_plans() -> list:
+    """Every (fast math, layout, register cap) the library launches at for SHAPES."""
+    plans = set()
+    for fast in (True, False):
+        for layout in lean.LAYOUTS:
+            for shape in SHAPES:
+                cap = lean.plan_registers(fast, layout, shape)
+                plans.add((fast, layout, lean.DEFAULTS[(fast, layout)] if cap == "auto" else cap))
+    return sorted(plans, key=lambda plan: (not plan[0], plan[1], -1 if plan[2] is None else plan[2]))
+
+
+PLANS = used_plans()
+
+
+@pytest.fixture(scope="module")
+def build_dir(tmp_path_factory):
+    sass_loops.find_tools()
+    return tmp_path_factory.mktemp("sass")
+
+
+def test_the_plans_include_every_size_band():
+    caps = {(fast, layout): {cap for f, l, cap in PLANS if (f, l) == (fast, layout)} for fast, layout, _ in PLANS}
+    assert caps[(True, "layered")] >= {64, 48, 40}
+    assert caps[(True, "interleaved")] >= {None, 56}
+
+
+@pytest.mark.parametrize("fast, layout, cap", PLANS,
+                         ids=[f"{'fast' if f else 'ieee'}-{l}-{c}" for f, l, c in PLANS])
+def test_step_loops_do_not_spill_at_the_caps_in_use(fast, layout, cap, build_dir):
+    kernel = lean.lean_kernels(fast, cap)[lean.LAYOUTS.index(layout)]
+    sass, usage = sass_loops.kernel_sass(kernel, 90, build_dir)
+    if cap is not None:
+        assert usage["registers"] <= cap
+    found = [loop for loop in sass_loops.loops(sass) if loop[1] > 8]
+    assert len(found) >= 2, "no step loop inside a direction loop"
+    direction_loop = max(found, key=lambda loop: loop[1])
+    for start, count, ops in found:
+        if (start, count) == direction_loop[:2]:
+            continue
+        assert sass_loops.local_traffic(ops) == {"LDL": 0, "STL": 0}, (f"loop at {start:#x}", count, usage)
