@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one or two device calls, each part's log and JSON written to OUT.
-#   bash benchmarks/gpu_suite.sh DATA_DIR OUT part1|part2
+#   bash benchmarks/gpu_suite.sh DATA_DIR OUT part1|part2|trials
 # part1: the seed's experiment, the Dragon raster, CPU/CUDA agreement, the seed sweep. The
 #   agreement reads DATA_DIR/agreement_cpu.npz, written beforehand where Warp's CPU backend runs:
 #   python benchmarks/cpu_cuda_agreement.py DATA_DIR --save DATA_DIR/agreement_cpu.npz
 # part2: performance variants against their floors, then every estimator on one harness.
+# trials: each lean-kernel copy under trial (hbao_warp/_lean_alt*.py) against the current kernels
+#   at the register caps in $CAPS (default 48,44,40), 4K and 1080p, fast math; then perf.py --quick.
 set -u
 data=$1; out=$2; part=$3
 mkdir -p "$out"
@@ -22,6 +24,11 @@ if [ "$part" = part1 ]; then
   run agreement 90 python3 benchmarks/cpu_cuda_agreement.py "$data" --compare "$data/agreement_cpu.npz" --json "$out/agreement.json"
   run seed_sweep 240 python3 benchmarks/seed_sweep.py "$data" --out "$out/sweep"
   cp out/sweep_seed_dragon/*.png "$logs/seed_sweep.log" "$out/" 2>/dev/null
+elif [ "$part" = trials ]; then
+  run before_after 300 python3 benchmarks/before_after.py "$data" --before current --lean-only --fast-only \
+    --caps "${CAPS:-48,44,40}" --sizes 3840x2160,1920x1080 --json "$out/before_after.json"
+  run perf 270 python3 benchmarks/perf.py "$data" --quick --json "$out/perf.json"
+  cp "$logs/before_after.log" "$logs/perf.log" "$out/" 2>/dev/null
 else
   run perf 330 python3 benchmarks/perf.py "$data" --json "$out/perf.json"
   run estimators 240 python3 benchmarks/estimators.py "$data" --scenes dragon,room --directions 4,8,16 --steps 4,8,16
