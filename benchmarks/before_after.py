@@ -58,7 +58,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 from perf import StageClock  # noqa: E402  (also installs the matplotlib stand-in where needed)
-from common import describe_device, kernel_properties, pick_device, print_table, write_json  # noqa: E402
+from common import (describe_device, kernel_properties, parse_caps, parse_sizes, pick_device,  # noqa: E402
+                    print_table, write_json)
 
 from hbao_warp import Camera, HBAOParams, lean  # noqa: E402
 from hbao_warp.blur import bilateral_blur, blur_kernel  # noqa: E402
@@ -109,25 +110,6 @@ def lean_variants(caps=None, fast_only: bool = False) -> list:
     if caps is None:
         return [v for v in LEAN_VARIANTS if v[0] or not fast_only]
     return [(fast, cap) for fast in ((True,) if fast_only else (True, False)) for cap in caps]
-
-
-def parse_caps(text: str) -> list:
-    """``"none,48,40"`` -> [None, 48, 40]."""
-    try:
-        return [None if c.strip().lower() == "none" else int(c) for c in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--caps takes integers or 'none', comma-separated, got {text!r}") from None
-
-
-def parse_sizes(text: str) -> list:
-    """``"800x600,3840x2160"`` -> [(800, 600), (3840, 2160)]."""
-    try:
-        sizes = [tuple(int(v) for v in item.lower().split("x")) for item in text.split(",")]
-    except ValueError:
-        sizes = []
-    if not sizes or any(len(size) != 2 or min(size) < 1 for size in sizes):
-        raise argparse.ArgumentTypeError(f"--sizes takes WIDTHxHEIGHT, comma-separated, got {text!r}")
-    return sizes
 
 
 def best_settings(rows, variants) -> dict:

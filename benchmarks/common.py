@@ -21,6 +21,30 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def parse_size(text: str, least: int = 1) -> tuple[int, int]:
+    """``"800x600"`` -> (800, 600), each at least ``least``; an argparse type (a bad one is a usage error)."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 160x120, got {text!r}") from None
+    if width < least or height < least:
+        raise argparse.ArgumentTypeError(f"size must be at least {least}x{least}, got {text!r}")
+    return width, height
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """``"800x600,3840x2160"`` -> [(800, 600), (3840, 2160)] (:func:`parse_size` each)."""
+    return [parse_size(item) for item in text.split(",")]
+
+
+def parse_caps(text: str) -> list:
+    """``"none,48,40"`` -> [None, 48, 40]: register caps, None uncapped; an argparse type."""
+    try:
+        return [None if c.strip().lower() == "none" else int(c) for c in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"caps are integers or 'none', comma-separated, got {text!r}") from None
+
+
 def pick_device(name):
     wp.init()
     if name is None:

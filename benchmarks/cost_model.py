@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
-from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
+from common import base_parser, describe_device, parse_size, pick_device, print_table, write_json  # noqa: E402
 from perf import StageClock  # noqa: E402
 
 from hbao_warp import Camera, HBAOParams  # noqa: E402
@@ -56,11 +56,11 @@ def fit(times: dict) -> dict:
 
 def main():
     p = base_parser(__doc__)
-    p.add_argument("--size", default="3840x2160", help="WxH (default 3840x2160)")
+    p.add_argument("--size", type=parse_size, default="3840x2160", help="WxH (default 3840x2160)")
     p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="mesh under DATA_DIR")
     args = p.parse_args()
     dev = pick_device(args.device)
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = args.size
     clock = StageClock(dev, warmup=args.warmup, repeats=args.repeats)
     scene = load_scene(args.data_dir / args.mesh)
     g = Rasterizer(scene, Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0)), device=dev).run()

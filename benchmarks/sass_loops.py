@@ -34,6 +34,8 @@ import warp as wp
 wp.config.enable_backward = False
 wp.config.quiet = True
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import parse_caps  # noqa: E402
 
 INSTRUCTION = re.compile(r"\s*/\*([0-9a-f]{4,})\*/\s+(.*?);")
 
@@ -138,13 +140,12 @@ def main():
                    help="lean: the lean AO kernels; passes: the half-resolution and deinterleave passes; all: both and the exact kernel")
     p.add_argument("--dump", type=Path, default=None, help="also write each kernel's SASS here")
     p.add_argument("--loops", type=int, default=2, help="loops listed per kernel (innermost first)")
-    p.add_argument("--caps", default=None, help="lean kernels at these register caps, e.g. none,48,40")
+    p.add_argument("--caps", type=parse_caps, default=None, help="lean kernels at these register caps, e.g. none,48,40")
     p.add_argument("--module", default="hbao_warp.lean", help="the lean kernels from this module (a copy under trial)")
     args = p.parse_args()
-    caps = None if args.caps is None else [None if c == "none" else int(c) for c in args.caps.split(",")]
     find_tools()
     build = Path(tempfile.mkdtemp(prefix="hbao-sass-"))
-    for name, kernel in kernels(args.kernels, caps, args.module).items():
+    for name, kernel in kernels(args.kernels, args.caps, args.module).items():
         sass, usage = kernel_sass(kernel, args.arch, build)
         count = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line))
         loads = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line) and "LDG" in line)

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
+from common import base_parser, describe_device, parse_size, pick_device, print_table, write_json  # noqa: E402
 
 import warp as wp  # noqa: E402
 
@@ -69,16 +69,6 @@ LIMIT = "limit of 4-step frames"
 SCORED_FRAMES = 4  # the mean is over the last four frames (5..8 of 8)
 
 
-def parse_size(text):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise SystemExit(f"--size must be WIDTHxHEIGHT, e.g. 160x120, got {text!r}")
-    if w < 8 or h < 8:
-        raise SystemExit(f"--size must be at least 8x8, got {text!r}")
-    return w, h
-
-
 def camera_path(scene, last: Camera, frames: int, degrees: float, dolly: float) -> list[Camera]:
     """``frames`` cameras ending at ``last``: frame k is turned ``degrees * (k - frames + 1)`` about
     the vertical axis through the target and pulled back by ``1 + dolly * (frames - 1 - k)``, so the
@@ -103,14 +93,15 @@ def main():
     p = base_parser(__doc__)
     p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="mesh under DATA_DIR (or an absolute path)")
     p.add_argument("--scene", default=None, help="a builtin scene instead of --mesh (e.g. courtyard)")
-    p.add_argument("--size", default="800x600", help="WIDTHxHEIGHT (default 800x600)")
+    p.add_argument("--size", type=lambda text: parse_size(text, least=8), default="800x600",
+                   help="WIDTHxHEIGHT, at least 8x8 (default 800x600)")
     p.add_argument("--frames", type=int, default=8, help="frames of the camera path, >= 1 (default 8)")
     p.add_argument("--rays", type=int, default=512, help="reference rays per pixel (default 512)")
     p.add_argument("--degrees", type=float, default=2.0, help="orbit per frame in degrees (default 2)")
     p.add_argument("--dolly", type=float, default=0.015, help="relative dolly per frame (default 0.015)")
     p.add_argument("--alpha", type=float, default=0.1, help="moving average weight of the current frame")
     args = p.parse_args()
-    width, height = parse_size(args.size)
+    width, height = args.size
     if args.frames < 1 or args.rays < 1:
         raise SystemExit("--frames and --rays must be >= 1")
     dev = pick_device(args.device)

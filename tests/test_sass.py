@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import sass_loops  # noqa: E402
