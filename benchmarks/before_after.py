@@ -154,9 +154,9 @@ def exact_cases(g, radius, capped, clock, dev, add):
                  "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")})
 
 
-def lean_cases(g, radius, before, alts, clock, dev, add, variants):
+def lean_cases(g, radius, before, alts, clock, dev, add, settings):
     """The lean kernels before, after and as in each alternative, with each setting of
-    ``variants`` (:func:`lean_variants`), 8x8 and 16x16; every image against the previous kernel's."""
+    ``settings`` (:func:`lean_variants`), 8x8 and 16x16; every image against the previous kernel's."""
     height, width = g.depth.shape
     mask = g.mask.numpy().astype(bool)
     hq, wq = (height + 3) // 4, (width + 3) // 4
@@ -167,7 +167,6 @@ def lean_cases(g, radius, before, alts, clock, dev, add, variants):
     inv_f, inv_radius = lean.lean_args(g.intrinsics, radius)
     normal, out_flat = g.normal.flatten(), out.flatten()
     depth_in, layers_in = lean.depth_inputs(g.depth), lean.depth_inputs(layers)
-    settings = variants
     variants = [("before", before.lean_kernels(fast), fast, None) for fast in sorted({f for f, _ in settings}, reverse=True)]
     variants += [(lean_tag(*v), lean.lean_kernels(*v), v[0], v) for v in settings]
     for name, module in alts.items():
