@@ -58,7 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 from perf import StageClock  # noqa: E402  (also installs the matplotlib stand-in where needed)
-from common import (describe_device, kernel_properties, parse_caps, parse_sizes, pick_device,  # noqa: E402
+from common import (describe_device, kernel_properties, parse_caps, parse_ints, parse_sizes, pick_device,  # noqa: E402
                     print_table, write_json)
 
 from hbao_warp import Camera, HBAOParams, lean  # noqa: E402
@@ -154,9 +154,10 @@ def exact_cases(g, radius, capped, clock, dev, add):
                  "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")})
 
 
-def lean_cases(g, radius, before, alts, clock, dev, add, settings):
+def lean_cases(g, radius, before, alts, clock, dev, add, settings, blocks=(lean.LAYERED_BLOCK_DIM,)):
     """The lean kernels before, after and as in each alternative, with each setting of
-    ``settings`` (:func:`lean_variants`), 8x8 and 16x16; every image against the previous kernel's."""
+    ``settings`` (:func:`lean_variants`), 8x8 and 16x16, the layered kernel in blocks of each
+    size in ``blocks`` (the baseline in the library's); every image against the previous kernel's."""
     height, width = g.depth.shape
     mask = g.mask.numpy().astype(bool)
     hq, wq = (height + 3) // 4, (width + 3) // 4
@@ -181,28 +182,28 @@ def lean_cases(g, radius, before, alts, clock, dev, add, settings):
             module = before if tag == "before" else alts.get(tag.split(",")[0], lean)
             inter_dim = getattr(module, "packed_launch_dim", lambda w, h: w * h)(width, height)
             layered_dim = module.layered_launch_dim(layers)
-            launches = {
-                "interleaved": lambda: wp.launch(inter, dim=inter_dim, inputs=[
-                    *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
-                    outputs=[out_flat], device=dev),
-                "layered": lambda: wp.launch(layered, dim=layered_dim, inputs=[
+            launches = [("interleaved", None, lambda: wp.launch(inter, dim=inter_dim, inputs=[
+                *depth_in, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s, *tail],
+                outputs=[out_flat], device=dev))]
+            for block in ((lean.LAYERED_BLOCK_DIM,) if tag == "before" else blocks):
+                launches.append(("layered", block, lambda block=block: wp.launch(layered, dim=layered_dim, inputs=[
                     *layers_in, wq, hq, normal, g.intrinsics_wp, inv_f, width, height, radius, inv_radius, max_r, d, s,
-                    *tail], outputs=[out_flat], device=dev, block_dim=128),
-            }
-            for layout, launch in launches.items():
+                    *tail], outputs=[out_flat], device=dev, block_dim=block)))
+            for layout, block, launch in launches:
                 name = f"{layout} {'fast' if fast else 'IEEE'}"
                 launch()
                 image = out.numpy().copy()  # a view on the CPU, overwritten by the next launch
                 kernel = inter if layout == "interleaved" else layered
                 props = kernel_properties(kernel, dev)
-                row = {"case": case, "kernel": f"{name} ({tag})", "ms": clock(launch)["ms"],
+                label = tag if block in (None, lean.LAYERED_BLOCK_DIM) else f"{tag}, block {block}"
+                row = {"case": case, "kernel": f"{name} ({label})", "ms": clock(launch)["ms"],
                        "register_count": props.get("register_count"), "local_memory_size": props.get("local_memory_size")}
                 if tag == "before":
                     images[name], times[name] = image, row["ms"]
                 else:
                     diff = np.abs(image - images[name])[mask]
                     row.update(max_diff=float(diff.max()), mean_diff=float(diff.mean()), speedup=times[name] / row["ms"])
-                    if setting is not None:
+                    if setting is not None and block in (None, lean.LAYERED_BLOCK_DIM):  # best_settings: the library's blocks
                         row["lean"] = [f"{'fast' if fast else 'IEEE'} {layout}", setting[1]]
                 add(row)
 
@@ -220,6 +221,8 @@ def main():
     p.add_argument("--fast-only", action="store_true", help="only the fast-math lean kernels")
     p.add_argument("--before", choices=("files", "current"), default="files",
                    help="the baseline: the git-written _lean_before / _upsample_before (files), or the current modules")
+    p.add_argument("--blocks", type=parse_ints, default=[lean.LAYERED_BLOCK_DIM],
+                   help=f"block sizes of the layered kernel's launches, e.g. 128,96,64 (default {lean.LAYERED_BLOCK_DIM})")
     p.add_argument("--sizes", type=parse_sizes, default=None,
                    help="image sizes, e.g. 3840x2160,1920x1080 (default 800x600,3840x2160; --small 80x60,96x54)")
     args = p.parse_args()
@@ -259,7 +262,7 @@ def main():
         radius = 0.25 * scene.width
 
         if args.lean_only:
-            lean_cases(g, radius, before, alts, clock, dev, add, variants)
+            lean_cases(g, radius, before, alts, clock, dev, add, variants, args.blocks)
             continue
 
         # The blur: the packed depth alone against the mask and depth.
@@ -304,7 +307,7 @@ def main():
                 row["speedup"] = rows[-1]["ms"] / row["ms"]
             add(row)
 
-        lean_cases(g, radius, before, alts, clock, dev, add, variants)
+        lean_cases(g, radius, before, alts, clock, dev, add, variants, args.blocks)
         exact_cases(g, radius, capped_exact, clock, dev, add)
 
     wp.synchronize_device(dev)

@@ -45,6 +45,17 @@ def parse_caps(text: str) -> list:
         raise argparse.ArgumentTypeError(f"caps are integers or 'none', comma-separated, got {text!r}") from None
 
 
+def parse_ints(text: str) -> list:
+    """``"128,96,64"`` -> [128, 96, 64]: positive integers, comma-separated; an argparse type."""
+    try:
+        values = [int(c) for c in text.split(",")]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, comma-separated, got {text!r}")
+    return values
+
+
 def pick_device(name):
     wp.init()
     if name is None:

@@ -30,7 +30,7 @@ import math
 import warp as wp
 
 from ._device import resolve_device
-from .lean import (Deinterleave, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
+from .lean import (LAYERED_BLOCK_DIM, Deinterleave, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
                    lean_layered_gather_floor_kernel, plan_registers)
 from .params import ATTENUATION_CODE, HBAOParams
 
@@ -84,10 +84,8 @@ class DeinterleavedAO:
 
     def run(self) -> wp.array:
         self.deinterleave()
-        # 128-thread blocks: on an H100 at 4K, twice the default radius, 0.319 ms (8x8) and 0.792 ms
-        # (16x16) against 0.331 and 0.817 with 256 threads, 0.337 and 0.836 with 64.
         wp.launch(self.kernel, dim=layered_launch_dim(self.layers), inputs=self.inputs, outputs=[self.out_flat],
-                  device=self.device, block_dim=128)
+                  device=self.device, block_dim=LAYERED_BLOCK_DIM)
         return self.out
 
     def floor(self, out=None, steps: int | None = None) -> wp.array:
@@ -102,7 +100,7 @@ class DeinterleavedAO:
                   inputs=[*depth_inputs(self.layers), self.layer_w, self.layer_h, self.normal.flatten(), self.intr, w, h,
                           self.radius, self.max_radius_px, p.directions, p.steps if steps is None else int(steps),
                           p.seed, int(p.jitter)],
-                  outputs=[out.flatten()], device=self.device, block_dim=128)
+                  outputs=[out.flatten()], device=self.device, block_dim=LAYERED_BLOCK_DIM)
         return out
 
 

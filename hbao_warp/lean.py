@@ -563,6 +563,12 @@ def packed_launch_dim(width: int, height: int) -> int:
     return int(((height + 3) // 4) * ((width + 7) // 8) * 32)
 
 
+# Threads a block of the layered kernel's launch (its register caps were chosen with it): at 4K,
+# twice the default radius, 48 registers, 0.319 ms (8x8) and 0.792 ms (16x16) on an H100 against
+# 0.331 and 0.817 with 256 threads, 0.337 and 0.836 with 64.
+LAYERED_BLOCK_DIM = 128
+
+
 def layered_launch_dim(layers) -> int:
     """The 1-D launch of the layered kernel: each layer's 8 x 4 tiles in turn (:func:`tiled_layer_walk`)."""
     return int(layers.shape[0]) * packed_launch_dim(layers.shape[2], layers.shape[1])

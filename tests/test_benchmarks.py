@@ -118,16 +118,18 @@ def test_benchmark_runs_and_names_its_device(script, extra, expected, data_dir):
 
 def test_before_after_against_the_current_kernels(tmp_path, data_dir):
     # The current modules as their own baseline: every kernel pair it compares gives the same
-    # image (the downsample pairs kernel against the per-texel one, register caps, fast blur).
+    # image (the downsample pairs kernel against the per-texel one, register caps, fast blur,
+    # the layered kernel in blocks of another size).
     out = tmp_path / "before_after.json"
     run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "before_after.py"), str(data_dir), "--small",
-                          "--before", "current", "--caps", "48", "--sizes", "64x48", "--json", str(out)],
+                          "--before", "current", "--caps", "48", "--blocks", "128,64", "--sizes", "64x48", "--json", str(out)],
                          capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert re.search(DEVICE_NAMED, run.stdout)
     rows = json.loads(out.read_text())["rows"]
     compared = [row for row in rows if "max_diff" in row and "alt" not in row["kernel"]]
     assert len(compared) >= 10
+    assert any("block 64" in row["kernel"] for row in compared)
     for row in compared:
         assert row["max_diff"] == 0.0, row
 
