@@ -564,8 +564,8 @@ def packed_launch_dim(width: int, height: int) -> int:
 
 
 # Threads a block of the layered kernel's launch (its register caps were chosen with it): at 4K,
-# twice the default radius, 48 registers, 0.319 ms (8x8) and 0.792 ms (16x16) on an H100 against
-# 0.331 and 0.817 with 256 threads, 0.337 and 0.836 with 64.
+# twice the default radius, 0.319 ms (8x8) and 0.792 ms (16x16) on an H100 against 0.331 and
+# 0.817 with 256 threads, 0.337 and 0.836 with 64 (measured before the 40-register cap at 4K).
 LAYERED_BLOCK_DIM = 128
 
 
