@@ -4,12 +4,14 @@
     git show 2453d08:hbao_warp/upsample.py > hbao_warp/_upsample_before.py
     python benchmarks/before_after.py DATA_DIR [--small] [--lean-only] [--json out.json]
         [--caps none,64,56,48,40] [--fast-only] [--sizes 800x600,3840x2160] [--before current]
+        [--blocks 128,96,64]
 
 (the baseline files are git-ignored: the lean kernels as shipped at that commit, the
 half-resolution downsample and upsample before their register changes; any
 ``hbao_warp/_lean_alt*.py``, a variant under trial with the current arguments, is timed too, with
 the same register caps; ``--caps``, ``--fast-only`` and ``--sizes`` narrow the lean cases to
-what a trial needs, so that it fits one short GPU call; ``--before current`` takes the current
+what a trial needs, so that it fits one short GPU call; ``--blocks`` times the layered kernel's
+launch in blocks of each size; ``--before current`` takes the current
 modules as the baseline, with no files written). On the full Dragon: the lean "horizon"
 kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
