@@ -12,7 +12,8 @@ half-resolution downsample and upsample before their register changes; any
 the same register caps; ``--caps``, ``--fast-only`` and ``--sizes`` narrow the lean cases to
 what a trial needs, so that it fits one short GPU call; ``--blocks`` times the layered kernel's
 launch in blocks of each size; ``--before current`` takes the current
-modules as the baseline, with no files written). On the full Dragon: the lean "horizon"
+modules as the baseline, with no files written; ``--json`` is saved with every row, so that a
+run stopped at a time limit keeps the rows it finished, ``"complete": false`` until its end). On the full Dragon: the lean "horizon"
 kernels (interleaved and layered, fast math and IEEE) as they were, and as they are with the register
 caps of LEAN_VARIANTS, 8x8 and 16x16 at 800x600 and 3840x2160, with each
 image's largest difference from the previous kernel's; unless ``--lean-only``, the exact kernels
@@ -254,8 +255,11 @@ def main():
     print(f"compiled in {time.perf_counter() - t0:.1f} s", flush=True)
 
     def add(row):
+        # Saved with every row, so that a run stopped at its time limit keeps the rows it finished
+        # ("complete" tells them from a whole run's).
         rows.append(row)
         print(row, flush=True)
+        write_json(args.json, {"device": describe_device(dev), "rows": rows, "complete": False})
 
     for width, height in sizes:
         camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
@@ -314,7 +318,7 @@ def main():
 
     wp.synchronize_device(dev)
     best = best_settings(rows, variants)
-    write_json(args.json, {"device": describe_device(dev), "rows": rows, "best": best})
+    write_json(args.json, {"device": describe_device(dev), "rows": rows, "best": best, "complete": True})
     print(f"\ndevice: {describe_device(dev)}")
     print_table("changed kernels against their previous versions (ms: median GPU time of one launch)", rows,
                 ["case", "kernel", "ms", "speedup", "max_diff", "mean_diff", "register_count", "local_memory_size"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -102,6 +103,11 @@ def kernel_properties(kernel, dev) -> dict:
 
 
 def write_json(path, payload) -> None:
+    """Write ``payload`` to ``path`` (nothing for None) whole or not at all: through a temporary
+    file beside it and a rename, so that a run killed while saving keeps the last complete file."""
     if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(payload, indent=2, default=str))
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.name + ".partial")
+        partial.write_text(json.dumps(payload, indent=2, default=str))
+        os.replace(partial, path)

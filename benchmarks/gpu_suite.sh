@@ -11,12 +11,11 @@
 set -u
 data=$1; out=$2; part=$3
 mkdir -p "$out"
-logs=$(mktemp -d)
 export PYTHONUNBUFFERED=1
-run() {  # name, limit in seconds, command...
+run() {  # name, limit in seconds, command...: its log written to OUT as it runs (a call cut off keeps it)
   local name=$1 limit=$2; shift 2
   echo "=== $name"
-  timeout "$limit" "$@" 2>&1 | grep -v "^Warp CUDA warning" | tee "$logs/$name.log" | tail -n 60
+  timeout "$limit" "$@" 2>&1 | grep --line-buffered -v "^Warp CUDA warning" | tee "$out/$name.log" | tail -n 60
   echo "=== $name exit ${PIPESTATUS[0]}"
 }
 if [ "$part" = part1 ]; then
@@ -24,14 +23,12 @@ if [ "$part" = part1 ]; then
   run raster_dragon 60 python3 benchmarks/raster_dragon.py "$data" --json "$out/raster_dragon.json"
   run agreement 90 python3 benchmarks/cpu_cuda_agreement.py "$data" --compare "$data/agreement_cpu.npz" --json "$out/agreement.json"
   run seed_sweep 240 python3 benchmarks/seed_sweep.py "$data" --out "$out/sweep"
-  cp out/sweep_seed_dragon/*.png "$logs/seed_sweep.log" "$out/" 2>/dev/null
+  cp out/sweep_seed_dragon/*.png "$out/" 2>/dev/null
 elif [ "$part" = trials ]; then
   run before_after 300 python3 benchmarks/before_after.py "$data" --before current --lean-only --fast-only \
     --caps "${CAPS:-48,44,40}" --blocks "${BLOCKS:-128}" --sizes 3840x2160,1920x1080 --json "$out/before_after.json"
   run perf 270 python3 benchmarks/perf.py "$data" --quick --json "$out/perf.json"
-  cp "$logs/before_after.log" "$logs/perf.log" "$out/" 2>/dev/null
 else
   run perf 330 python3 benchmarks/perf.py "$data" --json "$out/perf.json"
   run estimators 240 python3 benchmarks/estimators.py "$data" --scenes dragon,room --directions 4,8,16 --steps 4,8,16
-  cp "$logs/perf.log" "$logs/estimators.log" "$out/" 2>/dev/null
 fi

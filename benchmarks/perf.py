@@ -734,7 +734,10 @@ def summarise(results: dict, cfg) -> list[dict]:
 def apply_lean_settings(path: Path) -> dict:
     """Set hbao_warp.lean.DEFAULTS from the "best" entry of a before_after.py JSON, before any lean
     kernel is built, so that this run times the settings that run found fastest."""
-    best = json.loads(path.read_text())["best"]
+    saved = json.loads(path.read_text())
+    if "best" not in saved:  # a run stopped before its end keeps its rows but chose no settings
+        sys.exit(f"--lean-settings: {path} holds no best settings (its run did not finish)")
+    best = saved["best"]
     for name, v in best.items():
         precision, layout = name.split()
         lean.DEFAULTS[(precision == "fast", layout)] = v["max_registers"]

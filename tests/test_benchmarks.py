@@ -11,6 +11,7 @@ import math
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -126,12 +127,39 @@ def test_before_after_against_the_current_kernels(tmp_path, data_dir):
                          capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert re.search(DEVICE_NAMED, run.stdout)
-    rows = json.loads(out.read_text())["rows"]
+    saved = json.loads(out.read_text())
+    assert saved["complete"] is True and saved["best"]
+    rows = saved["rows"]
     compared = [row for row in rows if "max_diff" in row and "alt" not in row["kernel"]]
     assert len(compared) >= 10
     assert any("block 64" in row["kernel"] for row in compared)
     for row in compared:
         assert row["max_diff"] == 0.0, row
+
+
+def test_before_after_stopped_midway_keeps_its_finished_rows(tmp_path, data_dir):
+    # A run stopped at a time limit (as a GPU call is) keeps the rows it finished: its JSON,
+    # saved whole with each row, is stopped after the first one and still reads.
+    out = tmp_path / "before_after.json"
+    command = [sys.executable, str(ROOT / "benchmarks" / "before_after.py"), str(data_dir), "--small", "--lean-only",
+               "--before", "current", "--caps", "48", "--sizes", "64x48", "--repeats", "2", "--json", str(out)]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    deadline = time.monotonic() + 600
+    try:
+        while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        _, stderr = proc.communicate()
+    assert out.exists(), stderr.decode()[-3000:]
+    saved = json.loads(out.read_text())
+    # Stopped before its end (a script that saved only at its end would have finished, or saved
+    # a complete file, by then).
+    assert proc.returncode != 0
+    assert saved["complete"] is False and "best" not in saved
+    assert len(saved["rows"]) >= 1
+    for row in saved["rows"]:
+        assert row["ms"] > 0.0 and row["case"] == "64x48 8x8", row
 
 
 def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path, data_dir):
