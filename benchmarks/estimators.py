@@ -143,6 +143,9 @@ def main():
                 "clock": timing["clock"], "_run": run, "_ref": ref,
             }
             scene_rows.append(row)
+            # Saved with every row: a run stopped at a time limit keeps what it measured.
+            write_json(args.json, {"device": describe_device(dev), "rows": [
+                {k: v for k, v in r.items() if not k.startswith("_")} for r in rows + scene_rows], "complete": False})
             if args.figures is not None and label == figure_label:
                 fig = image_grid(ao, ref.visibility, mask, limit=0.3,
                                  titles=(f"{estimator} {label}", f"reference ({row['reference']})",
@@ -177,7 +180,7 @@ def main():
     print(f"\ntotal {time.perf_counter() - started:.1f} s")
     write_json(args.json, {"device": describe_device(dev), "args": {k: str(v) for k, v in vars(args).items()},
                            "references": references, "rows": rows, "pareto": [
-                               {k: v for k, v in r.items() if not k.startswith("_")} for r in fronts]})
+                               {k: v for k, v in r.items() if not k.startswith("_")} for r in fronts], "complete": True})
 
 
 if __name__ == "__main__":
