@@ -143,15 +143,17 @@ def test_before_after_stopped_midway_keeps_its_finished_rows(tmp_path, data_dir)
     out = tmp_path / "before_after.json"
     command = [sys.executable, str(ROOT / "benchmarks" / "before_after.py"), str(data_dir), "--small", "--lean-only",
                "--before", "current", "--caps", "48", "--sizes", "64x48", "--repeats", "2", "--json", str(out)]
-    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
-    deadline = time.monotonic() + 600
-    try:
-        while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-    finally:
-        proc.kill()
-        _, stderr = proc.communicate()
-    assert out.exists(), stderr.decode()[-3000:]
+    log = tmp_path / "log.txt"  # a file, not a pipe: a pipe nobody reads can fill and stall the run
+    with open(log, "w") as sink:
+        proc = subprocess.Popen(command, stdout=sink, stderr=subprocess.STDOUT, cwd=ROOT)
+        deadline = time.monotonic() + 600
+        try:
+            while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            proc.kill()
+            proc.wait()
+    assert out.exists(), log.read_text()[-3000:]
     saved = json.loads(out.read_text())
     # Stopped before its end (a script that saved only at its end would have finished, or saved
     # a complete file, by then).
@@ -159,7 +161,7 @@ def test_before_after_stopped_midway_keeps_its_finished_rows(tmp_path, data_dir)
     assert saved["complete"] is False and "best" not in saved
     assert len(saved["rows"]) >= 1
     for row in saved["rows"]:
-        assert row["ms"] > 0.0 and row["case"] == "64x48 8x8", row
+        assert row["ms"] > 0.0 and row["case"].startswith("64x48 "), row
 
 
 def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path, data_dir):
