@@ -77,6 +77,9 @@ def main():
             rows.append({"layout": layout, "config": f"{nd}x{ns}", "ao_ms": kernel_ms[(nd, ns)],
                          "floor_ms": floor_ms[(nd, ns)], "ao/floor": kernel_ms[(nd, ns)] / floor_ms[(nd, ns)]})
             print(rows[-1], flush=True)
+            # Saved with every row: a run stopped at a time limit keeps what it measured.
+            write_json(args.json, {"device": describe_device(dev), "size": [width, height], "rows": rows,
+                                   "complete": False})
         k, f = fit(kernel_ms), fit(floor_ms)
         for name, part in (("pass (a)", "a_ms"), ("direction (b)", "b_ms"), ("step (c)", "c_ms")):
             fits.append({"layout": layout, "part": name, "ao_ms": k[part], "floor_ms": f[part],
@@ -86,8 +89,8 @@ def main():
     print_table(f"AO pass and gather floor, {title}", rows, ["layout", "config", "ao_ms", "floor_ms", "ao/floor"])
     print_table(f"T = a + b Nd + c Nd Ns fitted over {len(GRID)} configurations (ms), {title}", fits,
                 ["layout", "part", "ao_ms", "floor_ms", "ao/floor", "ao_residual", "floor_residual"])
-    if args.json:
-        write_json(args.json, {"device": describe_device(dev), "size": [width, height], "rows": rows, "fits": fits})
+    write_json(args.json, {"device": describe_device(dev), "size": [width, height], "rows": rows, "fits": fits,
+                           "complete": True})
 
 
 if __name__ == "__main__":

@@ -67,6 +67,8 @@ def main():
                 "seed_ao_ms": SEED_MS[(d, s)] if form == "split" else None,
                 "mean_A": float(ao.numpy()[mask].mean()),
             })
+            # Saved with every row: a run stopped at a time limit keeps what it measured.
+            write_json(args.json, {"device": describe_device(dev), "rows": rows, "complete": False})
         rows[-1]["split/horizon"] = per_form["split"] / per_form["horizon"]
     print(f"device: {describe_device(dev)}")
     print(f"{args.mesh}: {scene.num_triangles} triangles, {args.width}x{args.height}, radius {radius:.4g} "
@@ -74,7 +76,7 @@ def main():
     print_table("seed experiment (median ms per stage)", rows,
                 ["config", "formulation", "raster_ms", "ao_ms", "blur_ms", "composite_ms", "frame_ms", "graph_frame_ms", "seed_ao_ms",
                  "split/horizon", "mean_A"])
-    write_json(args.json, {"device": describe_device(dev), "rows": rows})
+    write_json(args.json, {"device": describe_device(dev), "rows": rows, "complete": True})
 
 
 if __name__ == "__main__":
