@@ -233,6 +233,7 @@ def main():
     before, upsample_before = baselines(args.before)
     alts = alternatives()
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     clock = StageClock(dev, warmup=3, repeats=args.repeats)
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
     sizes = args.sizes or ([(80, 60), (96, 54)] if args.small else [(800, 600), (3840, 2160)])
@@ -259,7 +260,7 @@ def main():
         # ("complete" tells them from a whole run's).
         rows.append(row)
         print(row, flush=True)
-        write_json(args.json, {"device": describe_device(dev), "rows": rows, "complete": False})
+        write_json(args.json, {"device": device, "rows": rows, "complete": False})
 
     for width, height in sizes:
         camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
@@ -318,8 +319,8 @@ def main():
 
     wp.synchronize_device(dev)
     best = best_settings(rows, variants)
-    write_json(args.json, {"device": describe_device(dev), "rows": rows, "best": best, "complete": True})
-    print(f"\ndevice: {describe_device(dev)}")
+    write_json(args.json, {"device": device, "rows": rows, "best": best, "complete": True})
+    print(f"\ndevice: {device}")
     print_table("changed kernels against their previous versions (ms: median GPU time of one launch)", rows,
                 ["case", "kernel", "ms", "speedup", "max_diff", "mean_diff", "register_count", "local_memory_size"])
     print_table("best setting of each lean kernel (geometric mean over the cases above) against lean.DEFAULTS",

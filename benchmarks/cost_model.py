@@ -60,6 +60,7 @@ def main():
     p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="mesh under DATA_DIR")
     args = p.parse_args()
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     width, height = args.size
     clock = StageClock(dev, warmup=args.warmup, repeats=args.repeats)
     scene = load_scene(args.data_dir / args.mesh)
@@ -78,18 +79,18 @@ def main():
                          "floor_ms": floor_ms[(nd, ns)], "ao/floor": kernel_ms[(nd, ns)] / floor_ms[(nd, ns)]})
             print(rows[-1], flush=True)
             # Saved with every row: a run stopped at a time limit keeps what it measured.
-            write_json(args.json, {"device": describe_device(dev), "size": [width, height], "rows": rows,
+            write_json(args.json, {"device": device, "size": [width, height], "rows": rows,
                                    "complete": False})
         k, f = fit(kernel_ms), fit(floor_ms)
         for name, part in (("pass (a)", "a_ms"), ("direction (b)", "b_ms"), ("step (c)", "c_ms")):
             fits.append({"layout": layout, "part": name, "ao_ms": k[part], "floor_ms": f[part],
                          "ao/floor": k[part] / f[part] if f[part] else None,
                          "ao_residual": k["max_rel_residual"], "floor_residual": f["max_rel_residual"]})
-    title = f"{width}x{height}, the Dragon, fast math; {describe_device(dev)}"
+    title = f"{width}x{height}, the Dragon, fast math; {device}"
     print_table(f"AO pass and gather floor, {title}", rows, ["layout", "config", "ao_ms", "floor_ms", "ao/floor"])
     print_table(f"T = a + b Nd + c Nd Ns fitted over {len(GRID)} configurations (ms), {title}", fits,
                 ["layout", "part", "ao_ms", "floor_ms", "ao/floor", "ao_residual", "floor_residual"])
-    write_json(args.json, {"device": describe_device(dev), "size": [width, height], "rows": rows, "fits": fits,
+    write_json(args.json, {"device": device, "size": [width, height], "rows": rows, "fits": fits,
                            "complete": True})
 
 

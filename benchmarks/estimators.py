@@ -97,6 +97,7 @@ def main():
     if args.repeats < 1 or args.warmup < 0:
         p.error("--repeats must be >= 1 and --warmup >= 0")
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     started = time.perf_counter()
     rows, fronts, references = [], [], []
 
@@ -144,7 +145,7 @@ def main():
             }
             scene_rows.append(row)
             # Saved with every row: a run stopped at a time limit keeps what it measured.
-            write_json(args.json, {"device": describe_device(dev), "rows": [
+            write_json(args.json, {"device": device, "rows": [
                 {k: v for k, v in r.items() if not k.startswith("_")} for r in rows + scene_rows], "complete": False})
             if args.figures is not None and label == figure_label:
                 fig = image_grid(ao, ref.visibility, mask, limit=0.3,
@@ -172,13 +173,13 @@ def main():
 
     for row in rows:
         row.pop("_run"), row.pop("_ref")
-    print(f"\ndevice: {describe_device(dev)}; {args.repeats} timed runs per median after {args.warmup} warm-up")
+    print(f"\ndevice: {device}; {args.repeats} timed runs per median after {args.warmup} warm-up")
     print_table("references (ray-traced, stratified)", references,
                 ["scene", "reference", "samples", "max_stderr", "mean_A", "ms"])
     print_table("Pareto front per scene: time against RMSE over all estimators, each against its own reference",
                 fronts, COLUMNS + ["ssim"] + (["flip"] if args.flip else []))
     print(f"\ntotal {time.perf_counter() - started:.1f} s")
-    write_json(args.json, {"device": describe_device(dev), "args": {k: str(v) for k, v in vars(args).items()},
+    write_json(args.json, {"device": device, "args": {k: str(v) for k, v in vars(args).items()},
                            "references": references, "rows": rows, "pareto": [
                                {k: v for k, v in r.items() if not k.startswith("_")} for r in fronts], "complete": True})
 

@@ -34,6 +34,7 @@ def main():
     p.add_argument("--height", type=int, default=600)
     args = p.parse_args()
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     scene = load_scene(args.data_dir / args.mesh)
     camera = Camera.frame(scene, args.width, args.height, direction=(0.35, 0.3, 1.0))
     radius = 0.25 * scene.width
@@ -68,15 +69,15 @@ def main():
                 "mean_A": float(ao.numpy()[mask].mean()),
             })
             # Saved with every row: a run stopped at a time limit keeps what it measured.
-            write_json(args.json, {"device": describe_device(dev), "rows": rows, "complete": False})
+            write_json(args.json, {"device": device, "rows": rows, "complete": False})
         rows[-1]["split/horizon"] = per_form["split"] / per_form["horizon"]
-    print(f"device: {describe_device(dev)}")
+    print(f"device: {device}")
     print(f"{args.mesh}: {scene.num_triangles} triangles, {args.width}x{args.height}, radius {radius:.4g} "
           f"(a quarter of width {scene.width:.4g}), {int(g.mask.numpy().sum())} covered pixels, {reps} runs per median")
     print_table("seed experiment (median ms per stage)", rows,
                 ["config", "formulation", "raster_ms", "ao_ms", "blur_ms", "composite_ms", "frame_ms", "graph_frame_ms", "seed_ao_ms",
                  "split/horizon", "mean_A"])
-    write_json(args.json, {"device": describe_device(dev), "rows": rows, "complete": True})
+    write_json(args.json, {"device": device, "rows": rows, "complete": True})
 
 
 if __name__ == "__main__":
