@@ -48,6 +48,7 @@ def main():
     p.add_argument("--sizes", default=None, help="e.g. 3840x2160x1,800x600x1 (width x height x radius scale)")
     args = p.parse_args()
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     clock = StageClock(dev, warmup=3, repeats=args.repeats)
     scene = load_scene(args.data_dir / "stanford/dragon_vrip.ply.gz")
     sizes = [(80, 60, 1.0), (160, 90, 1.0)] if args.small else [(800, 600, 1.0), (3840, 2160, 1.0), (3840, 2160, 2.0)]
@@ -149,9 +150,10 @@ def main():
                     row["mean_diff"] = float(diff.mean())
                 rows.append(row)
                 print(row, flush=True)
+                write_json(args.json, {"device": device, "rows": rows, "complete": False})
     wp.synchronize_device(dev)
-    write_json(args.json, {"device": describe_device(dev), "rows": rows})
-    print(f"\ndevice: {describe_device(dev)}; {time.perf_counter() - t0:.0f} s")
+    write_json(args.json, {"device": device, "rows": rows, "complete": True})
+    print(f"\ndevice: {device}; {time.perf_counter() - t0:.0f} s")
     print_table("kernel profile (ms: median GPU time of one launch; registers per thread; local bytes per thread)", rows,
                 ["case", "kernel", "ms", "register_count", "local_memory_size", "max_diff", "mean_diff"])
 

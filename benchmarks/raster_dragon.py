@@ -26,6 +26,7 @@ def main():
     p.add_argument("--height", type=int, default=600)
     args = p.parse_args()
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     t0 = time.perf_counter()
     scene = load_scene(args.data_dir / args.mesh)
     load_s = time.perf_counter() - t0
@@ -37,12 +38,13 @@ def main():
     for name, fn in [("transform", r.transform), ("cover", r.cover), ("resolve", r.resolve), ("raster total", r.run)]:
         t = time_gpu(fn, dev, warmup=args.warmup, repeats=reps)
         rows.append({"pass": name, "median_ms": t["median_ms"], "min_ms": t["min_ms"], "runs": reps})
+        write_json(args.json, {"device": device, "triangles": scene.num_triangles, "rows": rows, "complete": False})
     covered = int(r.gbuffer.mask.numpy().sum())
-    print(f"device: {describe_device(dev)}")
+    print(f"device: {device}")
     print(f"mesh {args.mesh}: {scene.num_triangles} triangles (load {load_s:.1f} s), {args.width}x{args.height}, "
           f"{covered} covered pixels")
     print_table("rasterisation", rows, ["pass", "median_ms", "min_ms", "runs"])
-    write_json(args.json, {"device": describe_device(dev), "triangles": scene.num_triangles, "rows": rows})
+    write_json(args.json, {"device": device, "triangles": scene.num_triangles, "rows": rows, "complete": True})
 
 
 if __name__ == "__main__":

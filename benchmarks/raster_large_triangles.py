@@ -35,6 +35,7 @@ def main():
     p.add_argument("--height", type=int, default=2160)
     args = p.parse_args()
     dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     reps = args.repeats if dev.is_cuda else 3
     floor = floor_scene()
     # Looking down at the floor from 2 units up: every pixel is covered by one of two triangles.
@@ -57,10 +58,11 @@ def main():
             rows.append({"scene": name, "tiled_pass": tiled, "tiles": tiles if tiled else None,
                          "capacity": capacity if tiled else None, "cover_ms": t_cover, "raster_ms": t_all,
                          "covered_px": covered, "big_triangles": int(r.big_count.numpy()[0])})
-    print(f"device: {describe_device(dev)}; {args.width}x{args.height}; {reps} runs per median")
+            write_json(args.json, {"device": device, "rows": rows, "complete": False})
+    print(f"device: {device}; {args.width}x{args.height}; {reps} runs per median")
     print_table("large triangles against a fine mesh", rows,
                 ["scene", "tiled_pass", "tiles", "capacity", "cover_ms", "raster_ms", "covered_px", "big_triangles"])
-    write_json(args.json, {"device": describe_device(dev), "rows": rows})
+    write_json(args.json, {"device": device, "rows": rows, "complete": True})
 
 
 if __name__ == "__main__":

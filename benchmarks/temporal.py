@@ -89,6 +89,20 @@ def rmse(a, b, mask):
     return float(np.sqrt(np.mean((np.asarray(a, np.float64)[mask] - np.asarray(b, np.float64)[mask]) ** 2)))
 
 
+def table_rows(scores, times, restarted):
+    """One row a configuration: its times (those measured so far), and each metric's last and mean value."""
+    rows = []
+    for name, metrics in scores.items():
+        row = {"config": name, **times.get(name, {})}
+        for metric, values in metrics.items():
+            row[f"last_{metric}"] = values[-1]
+            row[f"mean_{metric}"] = float(np.mean(values))
+        if name in restarted:
+            row["restarted"] = restarted[name]
+        rows.append(row)
+    return rows
+
+
 def main():
     p = base_parser(__doc__)
     p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="mesh under DATA_DIR (or an absolute path)")
@@ -162,8 +176,15 @@ def main():
                 scores.setdefault(name, {}).setdefault(metric, []).append(value)
         covered = int(mask.sum())
 
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
+    setup = {"device": device, "scene": scene_name, "size": [width, height], "frames": args.frames,
+             "degrees": args.degrees, "dolly": args.dolly, "alpha": args.alpha, "rays": args.rays,
+             "ref_stderr": ref_stderr, "radius": radius}
+
     # Times on the last frame's G-buffer: the AO pass, and for the temporal rows the reprojection.
+    # The scores are saved first and again with each timed configuration, so a stopped run keeps them.
     times = {}
+    write_json(args.json, {**setup, "rows": table_rows(scores, times, restarted), "complete": False})
     for name, t in temporal.items():
         t_ao = time_gpu(lambda: t.estimate(g), dev, warm, reps)["median_ms"]
         t_reproject = time_gpu(lambda: t.blend(g, camera, t.current), dev, warm, reps)["median_ms"]
@@ -175,20 +196,13 @@ def main():
                 t.step(g, camera)
             graph = capture.graph
             times[name]["ms_graph"] = time_gpu(lambda: wp.capture_launch(graph), dev, warm, reps)["median_ms"]
+        write_json(args.json, {**setup, "rows": table_rows(scores, times, restarted), "complete": False})
     for name, d, s in SINGLE:
         plan = AOPlan(g, base.replace(directions=d, steps=s), radius=radius, device=dev)
         t_ao = time_gpu(plan.run, dev, warm, reps)["median_ms"]
         times[name] = {"ms_ao": t_ao, "ms_frame": t_ao}
 
-    rows = []
-    for name, s in scores.items():
-        row = {"config": name, **times.get(name, {})}
-        for metric, values in s.items():
-            row[f"last_{metric}"] = values[-1]
-            row[f"mean_{metric}"] = float(np.mean(values))
-        if name in restarted:
-            row["restarted"] = restarted[name]
-        rows.append(row)
+    rows = table_rows(scores, times, restarted)
     by = {r["config"]: r for r in rows}
 
     checks = []
@@ -200,7 +214,7 @@ def main():
                            "reached": "yes" if a <= b else "no"})
 
     scored = f"frames {first_scored + 1}..{args.frames}"
-    print(f"\ndevice: {describe_device(dev)}")
+    print(f"\ndevice: {device}")
     print(f"{scene_name}: {scene.num_triangles} triangles, {width}x{height}, {covered} covered pixels in the last "
           f"frame, radius {radius:.4g} (a quarter of the width); {args.frames} frames, orbit {args.degrees} deg and "
           f"dolly {args.dolly} a frame, alpha {args.alpha}")
@@ -210,13 +224,10 @@ def main():
           f"the converged {CONVERGED[0]}x{CONVERGED[1]} screen-space answer; raw / blur = before / after the default "
           f"blur; bias_ref = mean(estimate - reference), raw; restarted = share of covered pixels whose history "
           f"restarted in the last frame (disoccluded); ms_* median of {reps} runs")
-    write_json(args.json, {"device": describe_device(dev), "scene": scene_name, "size": [width, height],
-                           "frames": args.frames, "degrees": args.degrees, "dolly": args.dolly, "alpha": args.alpha,
-                           "rays": args.rays, "ref_stderr": ref_stderr, "radius": radius, "rows": rows,
-                           "target": checks})
+    write_json(args.json, {**setup, "rows": rows, "target": checks, "complete": True})
     print_table("target: temporal (8 frames) <= single-frame 16x16", checks,
                 ["temporal", "metric", "temporal_rmse", "single_16x16_rmse", "reached"])
-    print_table(f"temporal reuse against single frames ({describe_device(dev)})", rows,
+    print_table(f"temporal reuse against single frames ({device})", rows,
                 ["config", "ms_ao", "ms_reproject", "ms_frame", "ms_graph", "last_ref_raw", "last_ref_blur",
                  "mean_ref_raw", "mean_ref_blur", "last_conv_raw", "last_conv_blur", "mean_conv_raw", "mean_conv_blur",
                  "last_bias_ref", "restarted"])
