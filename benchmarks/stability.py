@@ -258,10 +258,11 @@ def main():
     args = p.parse_args()
     for part in (radius_sweep, scale_invariance, rasteriser, sampling_and_sizes, planes, bad_input, reference_extremes):
         part(args.device)
+        write_json(args.json, {"device": args.device, "rows": ROWS, "complete": False})  # kept if a later part dies
     failed = [r for r in ROWS if r["outcome"].startswith("FAIL")]
     print_table(f"Stability at the extremes on {args.device}: {len(ROWS) - len(failed)} of {len(ROWS)} cases ok", ROWS,
                 ["case", "params", "min_A", "max_A", "mean_A", "finite", "in_0_1", "outcome"])
-    write_json(args.json, {"device": args.device, "rows": ROWS})
+    write_json(args.json, {"device": args.device, "rows": ROWS, "complete": True})
     return 1 if failed else 0
 
 
