@@ -9,6 +9,16 @@ the exact view ray through q; the texel centre where the plane is grazing). The 
 and first-step fraction are inputs, so that the Warp noise (hbao_warp.fast.horizon_noise) can be
 passed in and both draw the same. Results agree with Warp to float32 rounding, except where a
 rounding difference moves a step across a texel edge.
+
+Run as a script it checks that agreement, on the CPU or the GPU (PyTorch needed; benchmarks/perf.py
+times the two):
+
+    python benchmarks/torch_hbao.py DATA_DIR [--device cpu] [--size 128x96] [--json F]
+
+two scenes (the Dragon at its second resolution, the built-in courtyard) and parameter sets that
+cover one and many directions and steps, each attenuation, the angle bias, the contrast, a pixel
+cap on the radius and tiny and huge radii, each against hbao_warp.ao.hbao_raw with the same noise;
+it exits 1 where an image differs by more than 1e-3 on more than 0.1% of its covered pixels.
 """
 
 from __future__ import annotations
@@ -115,3 +125,75 @@ def horizon_ao_torch(depth, mask, normal, intrinsics, radius, rotation, first, d
     total = occlusion.sum(0) / (float(directions) * (1.0 - math.sin(bias)))
     a = torch.clamp(1.0 - contrast * total, 0.0, 1.0)
     return torch.where(active, a, torch.ones_like(a))
+
+
+# name, directions, steps, attenuation, angle bias (degrees), max radius (pixels), contrast, radius / scene width
+CHECKS = [
+    ("default", 8, 8, "quadratic", 10.0, None, 1.0, 0.25),
+    ("1 x 1", 1, 1, "quadratic", 10.0, None, 1.0, 0.25),
+    ("16 x 16 linear, no bias", 16, 16, "linear", 0.0, None, 1.0, 0.25),
+    ("4 x 12 none, bias 30, contrast 2", 4, 12, "none", 30.0, None, 2.0, 0.25),
+    ("radius capped at 6 px", 8, 8, "quadratic", 10.0, 6.0, 1.0, 0.25),
+    ("7 x 3, radius 2 W", 7, 3, "quadratic", 10.0, None, 1.0, 2.0),
+    ("radius 0.005 W", 8, 8, "quadratic", 10.0, None, 1.0, 0.005),
+]
+TOLERANCE = 1.0e-3  # a step moved across a texel edge by rounding changes a pixel by more
+TOLERATED_SHARE = 1.0e-3
+
+
+def main() -> int:
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+    import warp as wp
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from common import base_parser, describe_device, parse_size, pick_device, print_table, write_json
+
+    from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene, load_scene
+    from hbao_warp.ao import hbao_raw
+    from hbao_warp.fast import horizon_noise
+    from hbao_warp.raster import Rasterizer
+
+    p = base_parser("PyTorch's horizon estimator against the Warp kernel: the same image?")
+    p.add_argument("--size", type=lambda text: parse_size(text, least=8), default="128x96")
+    args = p.parse_args()
+    dev = pick_device(args.device)
+    device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
+    torch_device = "cuda" if dev.is_cuda else "cpu"
+    width, height = args.size
+    dragon = load_scene(args.data_dir / "stanford/dragon_vrip_res2.ply.gz")
+    courtyard = builtin_scene("courtyard")
+    scenes = [("dragon (res2)", dragon, Camera.frame(dragon, width, height)),
+              ("courtyard", courtyard, builtin_camera("courtyard", width, height))]
+    rows = []
+    for scene_name, scene, camera in scenes:
+        g = Rasterizer(scene, camera, device=dev).run()
+        mask = g.mask.numpy().astype(bool)
+        inputs = [torch.from_numpy(a.numpy().copy()).to(torch_device) for a in (g.depth, g.mask, g.normal)]
+        for name, d, s, attenuation, bias, max_px, contrast, fraction in CHECKS:
+            params = HBAOParams(radius=fraction * scene.width, directions=d, steps=s, attenuation=attenuation,
+                                angle_bias=bias, max_radius_pixels=max_px, contrast=contrast)
+            warp_image = hbao_raw(g, params, device=dev).numpy().copy()  # a view on the CPU: copied
+            rotation, first = horizon_noise(tuple(g.depth.shape), params.seed, d, params.jitter, device=dev)
+            noise = [torch.from_numpy(a.numpy().copy()).to(torch_device) for a in (rotation, first)]
+            torch_image = horizon_ao_torch(*inputs, g.intrinsics, params.radius, *noise, d, s, bias, attenuation,
+                                           contrast, max_px).cpu().numpy()
+            diff = np.abs(torch_image - warp_image)
+            share = float((diff[mask] > TOLERANCE).mean())
+            rows.append({"scene": scene_name, "params": name, "mean_abs_diff": float(diff[mask].mean()),
+                         "max_abs_diff": float(diff[mask].max()), "share_over_1e-3": share,
+                         "background_max_diff": float(diff[~mask].max()) if (~mask).any() else 0.0,
+                         "ok": share <= TOLERATED_SHARE and bool(np.all(diff[~mask] == 0.0))})
+            write_json(args.json, {"device": device, "torch": torch.__version__, "rows": rows, "complete": False})
+    write_json(args.json, {"device": device, "torch": torch.__version__, "rows": rows, "complete": True})
+    print(f"device: {device}; torch {torch.__version__}; {width}x{height}")
+    print_table(f"PyTorch against Warp, the same noise: {sum(r['ok'] for r in rows)} of {len(rows)} images agree", rows,
+                ["scene", "params", "mean_abs_diff", "max_abs_diff", "share_over_1e-3", "background_max_diff", "ok"])
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
