@@ -18,7 +18,8 @@ times the two):
 two scenes (the Dragon at its second resolution, the built-in courtyard) and parameter sets that
 cover one and many directions and steps, each attenuation, the angle bias, the contrast, a pixel
 cap on the radius and tiny and huge radii, each against hbao_warp.ao.hbao_raw with the same noise;
-it exits 1 where an image differs by more than 1e-3 on more than 0.1% of its covered pixels.
+it exits 1 where an image differs by more than 1e-3 on more than 0.1% of its covered pixels, or
+at all on the background.
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ CHECKS = [
     ("4 x 12 none, bias 30, contrast 2", 4, 12, "none", 30.0, None, 2.0, 0.25),
     ("radius capped at 6 px", 8, 8, "quadratic", 10.0, 6.0, 1.0, 0.25),
     ("7 x 3, radius 2 W", 7, 3, "quadratic", 10.0, None, 1.0, 2.0),
-    ("radius 0.005 W", 8, 8, "quadratic", 10.0, None, 1.0, 0.005),
+    ("radius 0.005 W, under a pixel", 8, 8, "quadratic", 10.0, None, 1.0, 0.005),
 ]
 TOLERANCE = 1.0e-3  # a step moved across a texel edge by rounding changes a pixel by more
 TOLERATED_SHARE = 1.0e-3
