@@ -25,7 +25,10 @@ at all on the background.
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
+import numpy as np
 import torch
 
 GRAZING = 1.0e-3
@@ -143,12 +146,6 @@ TOLERATED_SHARE = 1.0e-3
 
 
 def main() -> int:
-    import sys
-    from pathlib import Path
-
-    import numpy as np
-    import warp as wp
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from common import base_parser, describe_device, parse_size, pick_device, print_table, write_json
