@@ -84,10 +84,14 @@ def _add_render(sub):
 def _scene_camera_params(args):
     from .camera import Camera
     from .config import load_config, scene_from_config
-    from .scene import DEFAULT_SCENE, builtin_camera, builtin_scene, load_scene
+    from .scene import BUILTIN_SCENES, DEFAULT_SCENE, builtin_camera, builtin_scene, load_scene
 
     if args.mesh and args.scene:
         raise ValueError("give either a MESH path or --scene, not both")
+    if args.scene and args.scene not in BUILTIN_SCENES and ("." in args.scene or "/" in args.scene):
+        # A mesh file given to --scene: say where it goes rather than only listing the built-ins.
+        raise ValueError(f"--scene takes a built-in scene name ({', '.join(BUILTIN_SCENES)}), got {args.scene!r}; "
+                         f"pass a mesh file as the MESH argument: hbao-warp render {args.scene}")
     base = {}
     if args.config:
         cfg_path = Path(args.config)

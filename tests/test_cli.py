@@ -30,6 +30,7 @@ BAD_RENDER = [
     (["--fov", "0"], ["fov_y", "(0, 180)", "got 0.0"]),
     (["--fov", "180"], ["fov_y", "(0, 180)"]),
     (["--scene", "nowhere"], ["unknown builtin scene 'nowhere'", "courtyard"]),
+    (["--scene", "my_mesh.ply"], ["--scene takes a built-in scene name", "'my_mesh.ply'", "as the MESH argument"]),
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
 ]
 
