@@ -6,7 +6,8 @@
 #   python benchmarks/cpu_cuda_agreement.py DATA_DIR --save DATA_DIR/agreement_cpu.npz
 # part2: performance variants against their floors, then every estimator on one harness.
 # trials: each lean-kernel copy under trial (hbao_warp/_lean_alt*.py) against the current kernels
-#   at the register caps in $CAPS (default 48,44,40), the layered launches in blocks of $BLOCKS threads
+#   at the register caps in $CAPS (default 48,40,32: registers go to a warp in units of 256, so only
+#   multiples of 8 change how many warps fit), the layered launches in blocks of $BLOCKS threads
 #   (default 128), 4K and 1080p, fast math; then perf.py --quick.
 set -u
 data=$1; out=$2; part=$3
@@ -26,7 +27,7 @@ if [ "$part" = part1 ]; then
   cp out/sweep_seed_dragon/*.png "$out/" 2>/dev/null
 elif [ "$part" = trials ]; then
   run before_after 300 python3 benchmarks/before_after.py "$data" --before current --lean-only --fast-only \
-    --caps "${CAPS:-48,44,40}" --blocks "${BLOCKS:-128}" --sizes 3840x2160,1920x1080 --json "$out/before_after.json"
+    --caps "${CAPS:-48,40,32}" --blocks "${BLOCKS:-128}" --sizes 3840x2160,1920x1080 --json "$out/before_after.json"
   run perf 270 python3 benchmarks/perf.py "$data" --quick --json "$out/perf.json"
 else
   run perf 330 python3 benchmarks/perf.py "$data" --json "$out/perf.json"
