@@ -34,6 +34,10 @@ PARAM_FLAGS = {
 }
 
 
+# Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
+MAX_REFERENCE_RAYS = 65536
+
+
 def _add_render(sub):
     p = sub.add_parser(
         "render",
@@ -71,6 +75,11 @@ def _add_render(sub):
     b.add_argument("--sectors", type=int, help=f"bitmask: sectors per slice, 1..32 (default {d.sectors})")
     b.add_argument("--sector-weighting", choices=SECTOR_WEIGHTINGS, help="bitmask: cosine (default) or uniform sectors")
     b.add_argument("--multibounce-albedo", type=float, help="gtao: albedo in [0, 1] for the multi-bounce fit (default off)")
+    r = p.add_argument_group("ground truth")
+    r.add_argument("--reference", type=int, metavar="RAYS",
+                   help=f"also ray trace the reference AO with RAYS rays a pixel, 1..{MAX_REFERENCE_RAYS} (same radius, "
+                   "falloff and weighting), print the error of the raw and blurred AO against it and write "
+                   "PREFIX_reference.png, PREFIX_error.png and reference channels in the EXR")
     c = p.add_argument_group("camera and output")
     c.add_argument("--width", type=int, help="image width in pixels (default 800)")
     c.add_argument("--height", type=int, help="image height in pixels (default 600)")
@@ -120,6 +129,9 @@ def _scene_camera_params(args):
             raise ValueError(f"--radius-fraction must be a finite number > 0, got {args.radius_fraction}")
         changes["radius"] = args.radius_fraction * scene.width
     params = HBAOParams(**{**base, **changes})
+    if args.reference is not None and not 1 <= args.reference <= MAX_REFERENCE_RAYS:
+        raise ValueError(f"--reference takes the rays a pixel of the reference, an integer in [1, {MAX_REFERENCE_RAYS}], "
+                         f"got {args.reference}")
     return scene, camera, params
 
 
@@ -128,6 +140,7 @@ def cmd_render(args) -> int:
 
     scene, camera, params = _scene_camera_params(args)
     result = render(scene, camera, params, device=args.device, smooth_normals=args.smooth_normals)
+    # The frame is written before the reference is traced, so that a failed or stopped trace loses nothing.
     paths = result.save(args.out, prefix=scene.name)
     print(f"scene {scene.name}: {scene.num_triangles} triangles, width {scene.width:.4g}; "
           f"{camera.width}x{camera.height}; radius {result.radius:.4g} ({result.radius / scene.width:.3g} of width)")
@@ -139,10 +152,40 @@ def cmd_render(args) -> int:
         print(f"mean visibility over covered pixels: raw {result.ao_raw[cov].mean():.4f}, blurred {result.ao[cov].mean():.4f}")
     print(result.timing_table())
     print("(the first run of a process includes kernel compilation; see benchmarks/ for warm GPU timings)")
+    if args.reference is not None:
+        paths = _reference_report(scene, camera, params, result, args)
     print("wrote:")
     for p in paths:
         print(f"  {p}")
     return 0
+
+
+def _reference_report(scene, camera, params, result, args) -> list:
+    """Trace the reference of ``result``'s view, print the error of its AO, write the frame again
+    with the reference; returns the paths written."""
+    import numpy as np
+
+    from .baselines import reference_settings
+    from .reference import reference_ao
+
+    settings = reference_settings(params.estimator, params, params.sector_weighting)
+    ref = reference_ao(scene, camera, result.radius, samples=args.reference, gbuffer=result.gbuffer,
+                       device=result.gbuffer.device, **settings)
+    print(f"reference: {ref.samples} rays a pixel, {settings['weighting']} weighting, {settings['attenuation']} "
+          f"falloff, {ref.elapsed_ms / 1e3:.2f} s")
+    mask = result.mask
+    if mask.any():
+        # The reference's own noise adds its mean variance to every squared error below.
+        rms_stderr = float(np.sqrt(np.mean(ref.stderr[mask].astype(np.float64) ** 2)))
+        print(f"its standard error: rms {rms_stderr:.4f}, largest {ref.max_stderr:.4f} (its noise is part of the "
+              f"errors below; more rays lower it)")
+        errors = result.compare(ref)
+        print(f"{'against it':<10} {'rmse':>8} {'bias':>8} {'max':>8} {'ssim':>8} {'psnr dB':>8}")
+        for name, label in (("ao_raw", "raw"), ("ao", "blurred")):
+            e = errors[name]
+            print(f"{label:<10} {e['rmse']:>8.4f} {e['bias']:>+8.4f} {e['max_abs']:>8.4f} {e['ssim']:>8.4f} "
+                  f"{e['psnr']:>8.2f}")
+    return result.save(args.out, prefix=scene.name, reference=ref)
 
 
 def cmd_scenes(args) -> int:

@@ -19,7 +19,7 @@ from ._device import resolve_device
 from .params import FORMULATIONS, HBAOParams
 
 # Colour range of the signed error image: errors beyond it saturate.
-ERROR_LIMIT = 0.25
+ERROR_LIMIT = io.ERROR_LIMIT
 
 
 def _png(rgb: np.ndarray) -> bytes:

@@ -40,6 +40,8 @@ BACKGROUND_RGB = (0.25, 0.35, 0.6)
 NORMAL_BACKGROUND_RGB = (0.0, 0.0, 0.0)
 ERROR_BACKGROUND_RGB = (0.5, 0.5, 0.5)
 ERROR_CMAP = "RdBu_r"
+# Default colour range of a signed AO error image: errors beyond it saturate.
+ERROR_LIMIT = 0.25
 
 
 # --------------------------------------------------------------------------------------- EXR

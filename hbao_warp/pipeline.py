@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from . import io
+from . import io, metrics
 from ._device import StageTimer, resolve_device, time_gpu
 from .ao import hbao, hbao_raw
 from .blur import bilateral_blur
@@ -66,29 +66,60 @@ class RenderResult:
         matplotlib.image.imsave(buf, np.clip(self.preview(), 0, 1), format="png")
         return buf.getvalue()
 
-    def save(self, folder, prefix: str = "hbao") -> list[Path]:
-        """Write ``prefix_ao_raw.png``, ``prefix_ao.png``, ``prefix_composite.png`` and one
-        ``prefix.exr`` holding depth, normal, mask, raw and blurred AO and the composite."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+    def compare(self, reference) -> dict:
+        """Error of the raw (``"ao_raw"``) and the blurred (``"ao"``) AO against ``reference``, a
+        :class:`~hbao_warp.reference.ReferenceResult` of the same view: one
+        :func:`~hbao_warp.metrics.compare` dict each, over the covered pixels."""
+        mask = self._check_reference(reference)
+        return {"ao_raw": metrics.compare(self.ao_raw, reference.visibility, mask),
+                "ao": metrics.compare(self.ao, reference.visibility, mask)}
+
+    def _check_reference(self, reference) -> np.ndarray:
         mask = self.mask
+        visibility = getattr(reference, "visibility", None)
+        if not isinstance(visibility, np.ndarray):
+            raise ValueError(f"reference must be a ReferenceResult, got {type(reference).__name__}")
+        if visibility.shape != mask.shape or not np.array_equal(reference.mask, mask):
+            raise ValueError(f"reference covers another view ({visibility.shape[1]}x{visibility.shape[0]} pixels, "
+                             f"{int(np.count_nonzero(reference.mask))} covered) than this render "
+                             f"({mask.shape[1]}x{mask.shape[0]}, {int(np.count_nonzero(mask))} covered); "
+                             f"trace it from this render's gbuffer")
+        return mask
+
+    def save(self, folder, prefix: str = "hbao", reference=None) -> list[Path]:
+        """Write ``prefix_ao_raw.png``, ``prefix_ao.png``, ``prefix_composite.png`` and one
+        ``prefix.exr`` holding depth, normal, mask, raw and blurred AO and the composite.
+
+        Given ``reference`` (a :class:`~hbao_warp.reference.ReferenceResult` of this render's
+        G-buffer), also ``prefix_reference.png``, ``prefix_error.png`` (blurred AO minus the
+        reference, red where HBAO is too bright, saturating at +-``io.ERROR_LIMIT``) and the EXR
+        channels ``reference`` and ``reference_stderr``.
+        """
+        folder = Path(folder)
+        mask = self.mask if reference is None else self._check_reference(reference)
+        folder.mkdir(parents=True, exist_ok=True)
         g = self.gbuffer.numpy()
         paths = [folder / f"{prefix}_ao_raw.png", folder / f"{prefix}_ao.png", folder / f"{prefix}_composite.png"]
         io.write_png(paths[0], io.ao_preview(self.ao_raw, mask))
         io.write_png(paths[1], io.ao_preview(self.ao, mask))
         io.write_png(paths[2], self.composite)
+        channels = {
+            "depth": g["depth"],
+            "normal": g["normal"],
+            "mask": g["mask"],
+            "ao_raw": self.ao_raw,
+            "ao": self.ao,
+            "composite": self.composite.astype(np.float32),
+        }
+        if reference is not None:
+            paths += [folder / f"{prefix}_reference.png", folder / f"{prefix}_error.png"]
+            io.write_png(paths[-2], io.ao_preview(reference.visibility, mask))
+            io.write_png(paths[-1], io.error_preview(metrics.error_map(self.ao, reference.visibility, mask), mask,
+                                                     io.ERROR_LIMIT))
+            channels["reference"] = reference.visibility.astype(np.float32)
+            channels["reference_stderr"] = reference.stderr.astype(np.float32)
         exr = folder / f"{prefix}.exr"
-        io.write_exr(
-            exr,
-            {
-                "depth": g["depth"],
-                "normal": g["normal"],
-                "mask": g["mask"],
-                "ao_raw": self.ao_raw,
-                "ao": self.ao,
-                "composite": self.composite.astype(np.float32),
-            },
-        )
+        io.write_exr(exr, channels)
         paths.append(exr)
         return paths
 

@@ -32,6 +32,7 @@ BAD_RENDER = [
     (["--scene", "nowhere"], ["unknown builtin scene 'nowhere'", "courtyard"]),
     (["--scene", "my_mesh.ply"], ["--scene takes a built-in scene name", "'my_mesh.ply'", "as the MESH argument"]),
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
+    (["--reference", "0"], ["--reference", "rays a pixel", "[1, 65536]", "got 0"]),
 ]
 
 

@@ -4,6 +4,7 @@ import io as stdio
 
 import matplotlib.image
 import numpy as np
+import pytest
 
 import hbao_warp as hw
 from hbao_warp.cli import main
@@ -57,6 +58,55 @@ def test_cli_render_writes_png_and_exr(tmp_path, capsys):
     assert exr["ao"].shape == (36, 48) and np.all((exr["ao"] >= 0) & (exr["ao"] <= 1))
     # Inside the room every pixel is covered.
     assert exr["mask"].all()
+
+
+def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys):
+    """--reference traces the ground truth of the rendered view with the frame's radius and falloff
+    (linear here, not the default), writes it, and prints the errors metrics.compare gives."""
+    out = tmp_path / "ref"
+    code = main(["render", "--scene", "courtyard", "--width", "40", "--height", "30", "--directions", "3",
+                 "--steps", "3", "--radius", "0.6", "--attenuation", "linear", "--device", "cpu",
+                 "--reference", "24", "--out", str(out)])
+    assert code == 0
+    text = capsys.readouterr().out
+    for name in ("courtyard_reference.png", "courtyard_error.png", "courtyard.exr", "courtyard_ao.png"):
+        assert (out / name).is_file() and str(out / name) in text
+    exr = hw.read_exr(out / "courtyard.exr")
+    mask = exr["mask"] > 0.5
+    assert mask.any() and not mask.all()
+
+    camera = hw.builtin_camera("courtyard", 40, 30)
+    scene = hw.builtin_scene("courtyard")
+    expected = hw.reference_ao(scene, camera, 0.6, attenuation="linear", samples=24,
+                               gbuffer=hw.rasterize(scene, camera, device="cpu"), device="cpu")
+    np.testing.assert_allclose(exr["reference"], expected.visibility, atol=1e-6)
+    np.testing.assert_allclose(exr["reference_stderr"], expected.stderr, atol=1e-6)
+    quadratic = hw.reference_ao(scene, camera, 0.6, samples=24, gbuffer=hw.rasterize(scene, camera, device="cpu"),
+                                device="cpu")
+    assert np.abs(quadratic.visibility - exr["reference"])[mask].max() > 0.01  # the falloff reached it
+
+    for label, channel in (("raw", "ao_raw"), ("blurred", "ao")):
+        e = hw.compare(exr[channel], exr["reference"], mask)
+        row = next(line.split() for line in text.splitlines() if line.startswith(label + " "))
+        assert row[1:3] == [f"{e['rmse']:.4f}", f"{e['bias']:+.4f}"], (row, e)
+        assert 0.0 < e["rmse"] < 0.3
+    # The error image is blurred AO minus the reference: blue (blue > red) where HBAO is too dark.
+    err = exr["ao"] - exr["reference"]
+    png = hw.read_png(out / "courtyard_error.png")
+    dark = mask & (err < -0.05)
+    bright = mask & (err > 0.05)
+    assert dark.any() and bright.any()
+    assert np.all(png[dark][:, 2] > png[dark][:, 0]) and np.all(png[bright][:, 0] > png[bright][:, 2])
+
+
+def test_render_result_refuses_a_reference_of_another_view(tmp_path):
+    scene = hw.builtin_scene("courtyard")
+    result = hw.render(scene, hw.builtin_camera("courtyard", 24, 18), hw.HBAOParams(directions=2, steps=2), device="cpu")
+    other = hw.reference_ao(scene, hw.builtin_camera("courtyard", 20, 18), 1.0, samples=2, device="cpu")
+    for call in (lambda: result.compare(other), lambda: result.save(tmp_path / "x", reference=other)):
+        with pytest.raises(ValueError, match=r"reference covers another view \(20x18 .* than this render \(24x18"):
+            call()
+    assert not (tmp_path / "x").exists()  # refused before anything is written
 
 
 def test_cli_renders_a_mesh_file(tmp_path, data_dir, capsys):
