@@ -6,6 +6,7 @@ Invalid parameters end in a one-line message on stderr and exit status 2, never 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -32,6 +33,17 @@ PARAM_FLAGS = {
     "sector_weighting": "sector_weighting",
     "multibounce_albedo": "multibounce_albedo",
 }
+
+
+def _vec3_arg(text: str) -> tuple:
+    """An X,Y,Z flag value: three finite numbers."""
+    try:
+        value = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        value = ()
+    if len(value) != 3 or not all(math.isfinite(x) for x in value):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,Z, got {text!r}")
+    return value
 
 
 # Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
@@ -83,7 +95,15 @@ def _add_render(sub):
     c = p.add_argument_group("camera and output")
     c.add_argument("--width", type=int, help="image width in pixels (default 800)")
     c.add_argument("--height", type=int, help="image height in pixels (default 600)")
-    c.add_argument("--fov", type=float, help="vertical field of view in degrees (default 40)")
+    c.add_argument("--fov", type=float,
+                   help="vertical field of view in degrees (default: the built-in scene's own, 40 for a mesh)")
+    c.add_argument("--view", type=_vec3_arg, metavar="DX,DY,DZ",
+                   help="frame the whole scene from this direction (from its centre towards the camera; "
+                   "default 0.55,0.45,1 for a mesh, the built-in scene's own view for a built-in)")
+    c.add_argument("--eye", type=_vec3_arg, metavar="X,Y,Z", help="camera position, with --target (a look-at camera)")
+    c.add_argument("--target", type=_vec3_arg, metavar="X,Y,Z", help="point the camera looks at, with --eye")
+    c.add_argument("--up", type=_vec3_arg, metavar="X,Y,Z", help="up direction (default 0,1,0); "
+                   "write a vector that starts with a minus as --eye=-1,2,3")
     c.add_argument("--smooth-normals", action="store_true", help="interpolate vertex normals instead of geometric ones")
     c.add_argument("--device", help="Warp device, e.g. cpu or cuda:0 (default: Warp's default device)")
     c.add_argument("--out", default="out/render", help="output folder (default out/render)")
@@ -91,36 +111,43 @@ def _add_render(sub):
 
 
 def _scene_camera_params(args):
-    from .camera import Camera
-    from .config import load_config, scene_from_config
-    from .scene import BUILTIN_SCENES, DEFAULT_SCENE, builtin_camera, builtin_scene, load_scene
+    from .config import camera_from_table, load_config, params_from_table, scene_from_table
+    from .scene import BUILTIN_SCENES, DEFAULT_SCENE, builtin_scene, load_scene
 
-    if args.mesh and args.scene:
-        raise ValueError("give either a MESH path or --scene, not both")
+    if sum(x is not None for x in (args.mesh, args.scene, args.config)) > 1:
+        raise ValueError("give one of a MESH path, --scene or --config, not several")
     if args.scene and args.scene not in BUILTIN_SCENES and ("." in args.scene or "/" in args.scene):
         # A mesh file given to --scene: say where it goes rather than only listing the built-ins.
         raise ValueError(f"--scene takes a built-in scene name ({', '.join(BUILTIN_SCENES)}), got {args.scene!r}; "
                          f"pass a mesh file as the MESH argument: hbao-warp render {args.scene}")
+    if (args.eye is None) != (args.target is None):
+        raise ValueError("--eye and --target go together: give both or neither")
+    if args.eye is not None and args.view is not None:
+        raise ValueError("give --view (framing the whole scene) or --eye and --target, not both")
+    if args.view is not None and not any(args.view):
+        raise ValueError("--view must be a non-zero direction, got 0,0,0")
     base = {}
     if args.config:
         cfg_path = Path(args.config)
-        scene, camera, params = scene_from_config(load_config(cfg_path), cfg_path.parent)
-        base = params.to_dict()
+        config = load_config(cfg_path)
+        scene = scene_from_table(config["scene"], cfg_path.parent)
+        cam, builtin = dict(config["camera"]), config["scene"].get("builtin")
+        base = params_from_table(scene, config["params"]).to_dict()
     else:
         scene = load_scene(args.mesh) if args.mesh else builtin_scene(args.scene or DEFAULT_SCENE)
-        camera = None
-    # `is None`, not `or`: an explicit 0 must reach the camera's validation, not mean "default".
-    width = args.width if args.width is not None else (camera.width if camera else 800)
-    height = args.height if args.height is not None else (camera.height if camera else 600)
-    fov = args.fov if args.fov is not None else (camera.fov_y if camera else 40.0)
-    if camera is not None:
-        from dataclasses import replace
-
-        camera = replace(camera, width=width, height=height, fov_y=fov)
-    elif args.mesh:
-        camera = Camera.frame(scene, width, height, fov_y=fov)
-    else:
-        camera = builtin_camera(scene.name, width, height, fov_y=fov)
+        cam, builtin = {}, None if args.mesh else scene.name
+    # The flags override the description's camera: a view replaces its eye and target, and the other way round.
+    if args.view is not None:
+        cam.pop("eye", None), cam.pop("target", None)
+        cam["direction"] = args.view
+    if args.eye is not None:
+        cam.pop("direction", None)
+        cam["eye"], cam["target"] = args.eye, args.target
+    # `is not None`: an explicit 0 must reach the camera's validation, not mean "default".
+    for flag, key in (("up", "up"), ("width", "width"), ("height", "height"), ("fov", "fov_y")):
+        if getattr(args, flag) is not None:
+            cam[key] = getattr(args, flag)
+    camera = camera_from_table(scene, cam, builtin, width=800, height=600)
     changes = {field: getattr(args, flag) for flag, field in PARAM_FLAGS.items() if getattr(args, flag) is not None}
     if args.radius_fraction is not None:
         if args.radius is not None:

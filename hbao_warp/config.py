@@ -162,33 +162,48 @@ def load_config(path) -> dict:
 def scene_from_config(config: dict, base_dir=".") -> tuple[Scene, Camera, HBAOParams]:
     """The scene, camera and parameters a description names; mesh paths are relative to ``base_dir``.
 
-    Camera: ``eye``/``target`` give a look-at camera; ``direction`` (or ``up``, or a mesh) frames
-    the scene with :meth:`Camera.frame`; a builtin with neither gets :func:`builtin_camera`.
-    ``near``/``far`` override the automatic depth range.
+    Camera: see :func:`camera_from_table`.
     """
     config = validate_config(config)
-    spec = config["scene"]
-    if "mesh" in spec:
-        scene = load_scene(resolve_mesh_path(spec["mesh"], base_dir))
-    else:
-        scene = builtin_scene(spec["builtin"])
+    scene = scene_from_table(config["scene"], base_dir)
+    camera = camera_from_table(scene, config["camera"], config["scene"].get("builtin"))
+    return scene, camera, params_from_table(scene, config["params"])
 
-    cam = config["camera"]
-    width, height = cam.get("width", DEFAULT_WIDTH), cam.get("height", DEFAULT_HEIGHT)
+
+def scene_from_table(spec: dict, base_dir=".") -> Scene:
+    """The scene of a validated ``[scene]`` table: its ``mesh`` (relative to ``base_dir``) or its builtin."""
+    if "mesh" in spec:
+        return load_scene(resolve_mesh_path(spec["mesh"], base_dir))
+    return builtin_scene(spec.get("builtin", DEFAULT_SCENE))
+
+
+def camera_from_table(scene: Scene, cam: dict, builtin: str | None = None, width: int = DEFAULT_WIDTH,
+                      height: int = DEFAULT_HEIGHT) -> Camera:
+    """The camera of a validated ``[camera]`` table for ``scene`` (the builtin ``builtin``, or None
+    for a mesh). ``eye``/``target`` give a look-at camera; ``direction`` (or ``up``, or a mesh)
+    frames the scene with :meth:`Camera.frame`; a builtin with neither gets :func:`builtin_camera`,
+    with the builtin's own field of view unless ``fov_y`` is given. ``near``/``far`` override the
+    automatic depth range; ``width``/``height`` are used where the table has none.
+    """
+    width, height = cam.get("width", width), cam.get("height", height)
     optional = {k: tuple(cam[k]) if k == "up" else cam[k] for k in ("fov_y", "up") if k in cam}
     if "eye" in cam:
         camera = camera_looking_at(scene, tuple(cam["eye"]), tuple(cam["target"]), width, height, **optional)
-    elif "builtin" in spec and "direction" not in cam and "up" not in cam:
-        camera = builtin_camera(spec["builtin"], width, height, fov_y=cam.get("fov_y"))
+    elif builtin is not None and "direction" not in cam and "up" not in cam:
+        camera = builtin_camera(builtin, width, height, fov_y=cam.get("fov_y"))
     else:
         if "direction" in cam:
             optional["direction"] = tuple(cam["direction"])
         camera = Camera.frame(scene, width, height, **optional)
     if "near" in cam or "far" in cam:
         camera = replace(camera, near=cam.get("near", camera.near), far=cam.get("far", camera.far))
+    return camera
 
-    params = dict(config["params"])
+
+def params_from_table(scene: Scene, table: dict) -> HBAOParams:
+    """The HBAOParams of a validated ``[params]`` table, ``radius_fraction`` taken of ``scene``'s width."""
+    params = dict(table)
     fraction = params.pop("radius_fraction", None)
     if fraction is not None:
         params["radius"] = float(fraction) * scene.width
-    return scene, camera, HBAOParams(**params)
+    return HBAOParams(**params)

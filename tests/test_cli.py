@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from hbao_warp.cli import main
+import hbao_warp as hw
+from hbao_warp.cli import _scene_camera_params, build_parser, main
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,6 +34,12 @@ BAD_RENDER = [
     (["--scene", "my_mesh.ply"], ["--scene takes a built-in scene name", "'my_mesh.ply'", "as the MESH argument"]),
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
     (["--reference", "0"], ["--reference", "rays a pixel", "[1, 65536]", "got 0"]),
+    (["--eye", "0,1,5"], ["--eye and --target go together"]),
+    (["--target", "0,0,0"], ["--eye and --target go together"]),
+    (["--view", "1,0,0", "--eye", "0,1,5", "--target", "0,0,0"], ["--view", "--eye and --target, not both"]),
+    (["--view", "0,0,0"], ["--view must be a non-zero direction"]),
+    (["--eye", "1,1,1", "--target", "1,1,1"], ["eye and target must differ"]),
+    (["--scene", "room", "--config", "data/room.toml"], ["one of a MESH path, --scene or --config"]),
 ]
 
 
@@ -78,7 +85,42 @@ def test_a_mesh_file_with_bad_resolution_is_refused_before_framing(tmp_path, cap
         assert code == 2 and error_lines(err) == [f"hbao-warp: error: {flag[2:]} must be an integer >= 1, got 0"]
 
 
+def camera_of(*argv):
+    return _scene_camera_params(build_parser().parse_args(["render", *argv]))[1]
+
+
+def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
+    from hbao_warp.camera import Camera
+    from hbao_warp.config import load_config
+
+    room = hw.builtin_scene("room")
+    # A built-in keeps its own view and field of view (the room's is 70 degrees, not the mesh default of 40).
+    assert camera_of("--scene", "room", "--width", "48", "--height", "36") == hw.builtin_camera("room", 48, 36)
+    assert hw.builtin_camera("room", 48, 36).fov_y == 70.0
+    assert camera_of("--scene", "room", "--fov", "55").fov_y == 55.0
+    assert camera_of("--scene", "room", "--view", "1,0.5,2") == Camera.frame(room, 800, 600, direction=(1, 0.5, 2))
+    assert camera_of("--scene", "room", "--eye=-1,1.5,2", "--target", "0,1,0", "--fov", "60") == \
+        hw.camera_looking_at(room, (-1, 1.5, 2), (0, 1, 0), 800, 600, fov_y=60.0)
+    tilted = camera_of("--scene", "room", "--eye", "0,1.5,2", "--target", "0,1,0", "--up", "1,1,0")
+    assert tilted == hw.camera_looking_at(room, (0, 1.5, 2), (0, 1, 0), 800, 600, fov_y=40.0, up=(1, 1, 0))
+    # A mesh is framed, from --view if given.
+    mesh = tmp_path / "tri.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    tri = hw.load_scene(mesh)
+    assert camera_of(str(mesh), "--width", "64", "--height", "48") == Camera.frame(tri, 64, 48)
+    assert camera_of(str(mesh), "--view", "0,0,1") == Camera.frame(tri, 800, 600, direction=(0, 0, 1))
+    # Flags override a description's camera: --view replaces its eye and target, --width its width.
+    config = ROOT / "data" / "cornell.toml"
+    table = load_config(config)["camera"]
+    assert "eye" in table and table["width"] == table["height"] == 512
+    box = camera_of("--config", str(config), "--view", "0,0,-1", "--width", "32")
+    assert box == Camera.frame(hw.load_scene(data_dir / "scenes" / "cornell_box.obj"), 32, 512,
+                               direction=(0, 0, -1), fov_y=table["fov_y"])
+
+
 @pytest.mark.parametrize("args,what", [
+    (["render", "--eye", "1,2"], "argument --eye: expected three finite numbers X,Y,Z, got '1,2'"),
+    (["render", "--view", "1,nan,0"], "argument --view: expected three finite numbers X,Y,Z, got '1,nan,0'"),
     (["render", "--formulation", "foo"], "argument --formulation: invalid choice: 'foo'"),
     (["render", "--attenuation", "cubic"], "argument --attenuation: invalid choice: 'cubic'"),
     (["render", "--directions", "two"], "argument --directions: invalid int value: 'two'"),
