@@ -202,16 +202,16 @@ def _reference_report(scene, camera, params, result, args) -> list:
           f"falloff, {ref.elapsed_ms / 1e3:.2f} s")
     mask = result.mask
     if mask.any():
-        # The reference's own noise adds its mean variance to every squared error below.
         rms_stderr = float(np.sqrt(np.mean(ref.stderr[mask].astype(np.float64) ** 2)))
-        print(f"its standard error: rms {rms_stderr:.4f}, largest {ref.max_stderr:.4f} (its noise is part of the "
-              f"errors below; more rays lower it)")
+        print(f"its standard error: rms {rms_stderr:.4f}, largest {ref.max_stderr:.4f}")
         errors = result.compare(ref)
-        print(f"{'against it':<10} {'rmse':>8} {'bias':>8} {'max':>8} {'ssim':>8} {'psnr dB':>8}")
+        print(f"{'against it':<10} {'rmse':>8} {'rmse_cor':>8} {'bias':>8} {'max':>8} {'ssim':>8} {'psnr dB':>8}")
         for name, label in (("ao_raw", "raw"), ("ao", "blurred")):
             e = errors[name]
-            print(f"{label:<10} {e['rmse']:>8.4f} {e['bias']:>+8.4f} {e['max_abs']:>8.4f} {e['ssim']:>8.4f} "
-                  f"{e['psnr']:>8.2f}")
+            print(f"{label:<10} {e['rmse']:>8.4f} {e['rmse_corrected']:>8.4f} {e['bias']:>+8.4f} {e['max_abs']:>8.4f} "
+                  f"{e['ssim']:>8.4f} {e['psnr']:>8.2f}")
+        print("(rmse_cor: the RMSE against a noise-free reference, estimated by taking the reference's "
+              "variance out; the other columns include its noise)")
     return result.save(args.out, prefix=scene.name, reference=ref)
 
 

@@ -107,16 +107,31 @@ def flip_error(ao, ref, mask=None, ppd: float | None = None) -> float:
     return float(np.mean(np.asarray(error).reshape(a.shape)[m]))
 
 
-def compare(ao, ref, mask) -> dict:
+def compare(ao, ref, mask, ref_stderr=None) -> dict:
     """Error of ``ao`` against ``ref`` over covered pixels.
 
     Returns a dict: ``rmse``, ``mae``, ``bias`` (mean of ao - ref), ``max_abs``, ``psnr`` (dB,
     data range 1, capped at 100), ``ssim`` (see :func:`ssim`), ``pixels`` (covered count) and
     ``flip`` (see :func:`flip_error`) when flip-evaluator is installed.
+
+    Given ``ref_stderr``, the (H, W) standard error of each pixel of a Monte Carlo ``ref`` (the
+    reference's ``stderr``), also ``rmse_corrected``: the RMSE against the noise-free reference,
+    estimated. The reference's noise is independent of ``ao``'s, so it adds its variance to the
+    expected squared error of every pixel, and ``sqrt(max(0, MSE - mean(stderr^2)))`` removes it
+    (at 64 rays a pixel that noise is about half of an 8x8 frame's RMSE).
     """
     a, r, m = _check(ao, ref, mask)
     err = (a - r)[m]
     mse = float(np.mean(err**2))
+    noise_var = None
+    if ref_stderr is not None:
+        s = np.asarray(ref_stderr, dtype=np.float64)
+        if s.shape != a.shape:
+            raise ValueError(f"ref_stderr has shape {s.shape}, expected {a.shape} (the shape of ao)")
+        s = s[m]
+        if not np.all(np.isfinite(s) & (s >= 0)):
+            raise ValueError("ref_stderr must be finite and >= 0 at every covered pixel")
+        noise_var = float(np.mean(s**2))
     out = {
         "rmse": math.sqrt(mse),
         "mae": float(np.mean(np.abs(err))),
@@ -126,6 +141,8 @@ def compare(ao, ref, mask) -> dict:
         "ssim": ssim(a, r, m),
         "pixels": int(np.count_nonzero(m)),
     }
+    if noise_var is not None:
+        out["rmse_corrected"] = math.sqrt(max(0.0, mse - noise_var))
     try:
         out["flip"] = flip_error(a, r, m)
     except ImportError:

@@ -69,10 +69,11 @@ class RenderResult:
     def compare(self, reference) -> dict:
         """Error of the raw (``"ao_raw"``) and the blurred (``"ao"``) AO against ``reference``, a
         :class:`~hbao_warp.reference.ReferenceResult` of the same view: one
-        :func:`~hbao_warp.metrics.compare` dict each, over the covered pixels."""
+        :func:`~hbao_warp.metrics.compare` dict each, over the covered pixels, with the reference's
+        noise taken out of ``rmse_corrected``."""
         mask = self._check_reference(reference)
-        return {"ao_raw": metrics.compare(self.ao_raw, reference.visibility, mask),
-                "ao": metrics.compare(self.ao, reference.visibility, mask)}
+        return {name: metrics.compare(image, reference.visibility, mask, ref_stderr=reference.stderr)
+                for name, image in (("ao_raw", self.ao_raw), ("ao", self.ao))}
 
     def _check_reference(self, reference) -> np.ndarray:
         mask = self.mask

@@ -118,3 +118,27 @@ def test_nan_on_background_is_ignored():
     ao, ref, mask = pair()
     ao[~mask] = np.nan  # background may hold anything
     assert compare(ao, ref, mask)["mae"] == pytest.approx(0.1)
+
+
+def test_corrected_rmse_takes_the_reference_noise_out():
+    """A reference with known per-pixel noise: the plain RMSE includes it, the corrected one is
+    the error against the noise-free image (an offset of 0.02 here)."""
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(0.3, 1.0, size=(400, 500))
+    sigma = rng.uniform(0.02, 0.08, size=truth.shape)
+    ref = truth + sigma * rng.standard_normal(truth.shape)
+    ao = truth + 0.02
+    mask = np.ones(truth.shape, dtype=bool)
+    plain = compare(ao, ref, mask)
+    noisy = compare(ao, ref, mask, ref_stderr=sigma)
+    assert plain["rmse"] == pytest.approx(math.sqrt(0.02**2 + np.mean(sigma**2)), rel=0.01)
+    assert noisy["rmse_corrected"] == pytest.approx(0.02, rel=0.03)
+    assert noisy["rmse"] == plain["rmse"] and "rmse_corrected" not in plain
+    # Noise larger than the error leaves nothing: 0, never a NaN.
+    assert compare(truth, truth, mask, ref_stderr=np.full(truth.shape, 0.1))["rmse_corrected"] == 0.0
+    with pytest.raises(ValueError, match="ref_stderr has shape"):
+        compare(ao, ref, mask, ref_stderr=sigma[:, :10])
+    bad = sigma.copy()
+    bad[5, 5] = np.nan
+    with pytest.raises(ValueError, match="ref_stderr must be finite"):
+        compare(ao, ref, mask, ref_stderr=bad)

@@ -86,9 +86,10 @@ def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys
     assert np.abs(quadratic.visibility - exr["reference"])[mask].max() > 0.01  # the falloff reached it
 
     for label, channel in (("raw", "ao_raw"), ("blurred", "ao")):
-        e = hw.compare(exr[channel], exr["reference"], mask)
+        e = hw.compare(exr[channel], exr["reference"], mask, ref_stderr=exr["reference_stderr"])
         row = next(line.split() for line in text.splitlines() if line.startswith(label + " "))
-        assert row[1:3] == [f"{e['rmse']:.4f}", f"{e['bias']:+.4f}"], (row, e)
+        assert row[1:4] == [f"{e['rmse']:.4f}", f"{e['rmse_corrected']:.4f}", f"{e['bias']:+.4f}"], (row, e)
+        assert e["rmse_corrected"] < e["rmse"]
         assert 0.0 < e["rmse"] < 0.3
     # The error image is blurred AO minus the reference: blue (blue > red) where HBAO is too dark.
     err = exr["ao"] - exr["reference"]
@@ -97,6 +98,22 @@ def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys
     bright = mask & (err > 0.05)
     assert dark.any() and bright.any()
     assert np.all(png[dark][:, 2] > png[dark][:, 0]) and np.all(png[bright][:, 0] > png[bright][:, 2])
+
+
+def test_corrected_rmse_against_a_noisy_reference_is_that_against_a_converged_one():
+    """RenderResult.compare takes the reference's noise out: at 32 rays a pixel the plain RMSE is
+    well above the one against a 1024-ray reference, the corrected one agrees with it."""
+    scene = hw.builtin_scene("courtyard")
+    camera = hw.builtin_camera("courtyard", 80, 60)
+    result = hw.render(scene, camera, hw.HBAOParams(directions=4, steps=4), device="cpu")
+    noisy = result.compare(hw.reference_ao(scene, camera, result.radius, samples=32, seed=1, gbuffer=result.gbuffer))
+    converged = result.compare(hw.reference_ao(scene, camera, result.radius, samples=1024, seed=2,
+                                               gbuffer=result.gbuffer))
+    for name in ("ao_raw", "ao"):
+        n, c = noisy[name], converged[name]
+        assert n["rmse"] > c["rmse_corrected"] + 0.008  # the 32-ray noise (about 0.05 rms) shows: 0.013 here
+        assert abs(n["rmse_corrected"] - c["rmse_corrected"]) < 0.003, (name, n, c)
+        assert abs(c["rmse"] - c["rmse_corrected"]) < 0.002
 
 
 def test_render_result_refuses_a_reference_of_another_view(tmp_path):
