@@ -129,8 +129,9 @@ class Explorer:
         if mask.any():
             err = metrics.error_map(result.ao, ref.visibility, mask)
             self.error_image.value = _png(io.error_preview(err, mask, ERROR_LIMIT))
-            rms = math.sqrt(float(np.mean(err[mask].astype(np.float64) ** 2)))
-            score = f"RMSE {rms:.4f}, bias {float(np.mean(err[mask])):+.4f} against the reference ({ref.samples} rays/pixel)"
+            e = metrics.compare(result.ao, ref.visibility, mask, ref_stderr=ref.stderr)
+            score = (f"RMSE {e['rmse']:.4f} ({e['rmse_corrected']:.4f} without the reference's noise), bias "
+                     f"{e['bias']:+.4f} against the reference ({ref.samples} rays/pixel)")
         else:
             score = "no covered pixels"
         t = result.times_ms

@@ -452,6 +452,9 @@ def test_explorer_rerenders_on_change(monkeypatch):
     first = ex.ao_image.value
     assert first[:4] == b"\x89PNG" and ex.error_image.value[:4] == b"\x89PNG"
     assert "RMSE" in ex.status.value and "cpu-wall" in ex.status.value
+    e = metrics.compare(ex.last.ao, ex.reference_for(ex.last.radius, "quadratic").visibility, ex.last.mask,
+                        ref_stderr=ex.reference_for(ex.last.radius, "quadratic").stderr)
+    assert f"RMSE {e['rmse']:.4f} ({e['rmse_corrected']:.4f} without the reference's noise)" in ex.status.value
     ex.controls["directions"].value = 2
     assert ex.renders == 2 and ex.last.params.directions == 2
     assert ex.ao_image.value != first
