@@ -208,10 +208,13 @@ def _reference_report(scene, camera, params, result, args) -> list:
         print(f"{'against it':<10} {'rmse':>8} {'rmse_cor':>8} {'bias':>8} {'max':>8} {'ssim':>8} {'psnr dB':>8}")
         for name, label in (("ao_raw", "raw"), ("ao", "blurred")):
             e = errors[name]
+            ssim = f"{e['ssim']:>8.4f}" if "ssim" in e else f"{'n/a':>8}"
             print(f"{label:<10} {e['rmse']:>8.4f} {e['rmse_corrected']:>8.4f} {e['bias']:>+8.4f} {e['max_abs']:>8.4f} "
-                  f"{e['ssim']:>8.4f} {e['psnr']:>8.2f}")
+                  f"{ssim} {e['psnr']:>8.2f}")
         print("(rmse_cor: the RMSE against a noise-free reference, estimated by taking the reference's "
               "variance out; the other columns include its noise)")
+        if "ssim" not in errors["ao"]:
+            print("(SSIM needs scikit-image: pip install 'hbao-warp[metrics]')")
     return result.save(args.out, prefix=scene.name, reference=ref)
 
 

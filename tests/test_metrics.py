@@ -80,6 +80,24 @@ def test_flip_sees_a_difference():
     assert flip_error(ao, ref) == pytest.approx(flip_error(ao, ref, mask))
 
 
+def test_ssim_without_scikit_image_says_how_to_install_and_compare_goes_on(monkeypatch):
+    real_import = builtins.__import__
+
+    def no_skimage(name, *args, **kwargs):
+        if name.startswith("skimage"):
+            raise ImportError("No module named 'skimage'")
+        return real_import(name, *args, **kwargs)
+
+    ao, ref, mask = pair()
+    full = compare(ao, ref, mask)
+    monkeypatch.setattr(builtins, "__import__", no_skimage)
+    with pytest.raises(ImportError, match=r"pip install 'hbao-warp\[metrics\]'"):
+        ssim(ao, ref, mask)
+    bare = compare(ao, ref, mask)
+    assert "ssim" in full and "ssim" not in bare
+    assert {k: v for k, v in full.items() if k not in ("ssim", "flip")} == {k: v for k, v in bare.items() if k != "flip"}
+
+
 def test_flip_without_the_package_says_how_to_install(monkeypatch):
     real_import = builtins.__import__
 

@@ -100,6 +100,27 @@ def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys
     assert np.all(png[dark][:, 2] > png[dark][:, 0]) and np.all(png[bright][:, 0] > png[bright][:, 2])
 
 
+def test_cli_reference_needs_no_optional_extra(tmp_path, capsys, monkeypatch):
+    """A base install has no scikit-image: the error table still prints, SSIM as n/a, with how to get it."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_skimage(name, *args, **kwargs):
+        if name.startswith("skimage"):
+            raise ImportError("No module named 'skimage'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_skimage)
+    code = main(["render", "--width", "24", "--height", "18", "--directions", "2", "--steps", "2", "--device", "cpu",
+                 "--reference", "4", "--out", str(tmp_path / "out")])
+    assert code == 0
+    text = capsys.readouterr().out
+    row = next(line.split() for line in text.splitlines() if line.startswith("blurred "))
+    assert row[5] == "n/a" and float(row[1]) > 0
+    assert "pip install 'hbao-warp[metrics]'" in text and (tmp_path / "out" / "courtyard_error.png").is_file()
+
+
 def test_corrected_rmse_against_a_noisy_reference_is_that_against_a_converged_one():
     """RenderResult.compare takes the reference's noise out: at 32 rays a pixel the plain RMSE is
     well above the one against a 1024-ray reference, the corrected one agrees with it."""
