@@ -143,6 +143,10 @@ def _scene_camera_params(args):
     if args.eye is not None:
         cam.pop("direction", None)
         cam["eye"], cam["target"] = args.eye, args.target
+    if args.up is not None and builtin is not None and "direction" not in cam and "eye" not in cam:
+        # The built-in view would silently give way to framing the scene (a description's rule for `up`).
+        raise ValueError(f"--up on the built-in scene {builtin!r} needs --view or --eye and --target: "
+                         f"its own view keeps its own up")
     # `is not None`: an explicit 0 must reach the camera's validation, not mean "default".
     for flag, key in (("up", "up"), ("width", "width"), ("height", "height"), ("fov", "fov_y")):
         if getattr(args, flag) is not None:

@@ -38,6 +38,7 @@ BAD_RENDER = [
     (["--target", "0,0,0"], ["--eye and --target go together"]),
     (["--view", "1,0,0", "--eye", "0,1,5", "--target", "0,0,0"], ["--view", "--eye and --target, not both"]),
     (["--view", "0,0,0"], ["--view must be a non-zero direction"]),
+    (["--up", "0,0,1"], ["--up on the built-in scene 'courtyard' needs --view or --eye and --target"]),
     (["--eye", "1,1,1", "--target", "1,1,1"], ["eye and target must differ"]),
     (["--scene", "room", "--config", "data/room.toml"], ["one of a MESH path, --scene or --config"]),
 ]
