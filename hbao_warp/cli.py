@@ -202,8 +202,9 @@ def _reference_report(scene, camera, params, result, args) -> list:
     settings = reference_settings(params.estimator, params, params.sector_weighting)
     ref = reference_ao(scene, camera, result.radius, samples=args.reference, gbuffer=result.gbuffer,
                        device=result.gbuffer.device, **settings)
-    print(f"reference: {ref.samples} rays a pixel, {settings['weighting']} weighting, {settings['attenuation']} "
-          f"falloff, {ref.elapsed_ms / 1e3:.2f} s")
+    falloff = "no falloff" if settings["attenuation"] == "none" else f"{settings['attenuation']} falloff"
+    print(f"reference: {ref.samples} rays a pixel, {settings['weighting']} weighting, {falloff}, "
+          f"{ref.elapsed_ms / 1e3:.2f} s")
     mask = result.mask
     if mask.any():
         rms_stderr = float(np.sqrt(np.mean(ref.stderr[mask].astype(np.float64) ** 2)))
