@@ -220,6 +220,8 @@ def _reference_report(scene, camera, params, result, args) -> list:
               "variance out; the other columns include its noise)")
         if "ssim" not in errors["ao"]:
             print("(SSIM needs scikit-image: pip install 'hbao-warp[metrics]')")
+    else:
+        print("no covered pixels: nothing to compare")
     return result.save(args.out, prefix=scene.name, reference=ref)
 
 

@@ -115,8 +115,9 @@ class RenderResult:
         if reference is not None:
             paths += [folder / f"{prefix}_reference.png", folder / f"{prefix}_error.png"]
             io.write_png(paths[-2], io.ao_preview(reference.visibility, mask))
-            io.write_png(paths[-1], io.error_preview(metrics.error_map(self.ao, reference.visibility, mask), mask,
-                                                     io.ERROR_LIMIT))
+            # error_map refuses a view with nothing covered; its error image is all background.
+            err = metrics.error_map(self.ao, reference.visibility, mask) if mask.any() else np.zeros(mask.shape)
+            io.write_png(paths[-1], io.error_preview(err, mask, io.ERROR_LIMIT))
             channels["reference"] = reference.visibility.astype(np.float32)
             channels["reference_stderr"] = reference.stderr.astype(np.float32)
         exr = folder / f"{prefix}.exr"

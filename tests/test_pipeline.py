@@ -121,6 +121,18 @@ def test_cli_reference_needs_no_optional_extra(tmp_path, capsys, monkeypatch):
     assert "pip install 'hbao-warp[metrics]'" in text and (tmp_path / "out" / "courtyard_error.png").is_file()
 
 
+def test_cli_reference_of_a_view_with_nothing_in_it(tmp_path, capsys):
+    """Looking up into the sky: no covered pixel, nothing to score, every file still written."""
+    out = tmp_path / "sky"
+    code = main(["render", "--eye", "0,5,0", "--target", "0,9,0.1", "--width", "16", "--height", "12",
+                 "--device", "cpu", "--reference", "2", "--out", str(out)])
+    assert code == 0
+    assert "no covered pixels: nothing to compare" in capsys.readouterr().out
+    exr = hw.read_exr(out / "courtyard.exr")
+    assert not exr["mask"].any() and np.all(exr["reference"] == 1.0) and np.all(exr["ao"] == 1.0)
+    assert (out / "courtyard_error.png").is_file()
+
+
 def test_corrected_rmse_against_a_noisy_reference_is_that_against_a_converged_one():
     """RenderResult.compare takes the reference's noise out: at 32 rays a pixel the plain RMSE is
     well above the one against a 1024-ray reference, the corrected one agrees with it."""
