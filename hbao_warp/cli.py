@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 
-from .params import ATTENUATIONS, ESTIMATORS, FORMULATIONS, NORMAL_SOURCES, SECTOR_WEIGHTINGS, HBAOParams
+from .params import AO_RESOLUTIONS, ATTENUATIONS, ESTIMATORS, FORMULATIONS, NORMAL_SOURCES, SECTOR_WEIGHTINGS, HBAOParams
 
 PARAM_FLAGS = {
     # flag dest -> HBAOParams field
@@ -32,6 +33,11 @@ PARAM_FLAGS = {
     "sectors": "sectors",
     "sector_weighting": "sector_weighting",
     "multibounce_albedo": "multibounce_albedo",
+    "falloff_range": "falloff_range",
+    "jitter": "jitter",
+    "ao_resolution": "ao_resolution",
+    "deinterleaved": "deinterleaved",
+    "fast_math": "fast_math",
 }
 
 
@@ -75,6 +81,8 @@ def _add_render(sub):
     g.add_argument("--attenuation", choices=ATTENUATIONS, help=f"distance falloff W(r) (default {d.attenuation})")
     g.add_argument("--max-radius-pixels", type=float, help="cap on the projected radius in pixels (default: none)")
     g.add_argument("--seed", type=int, help=f"noise seed, 0..2^31-1 (default {d.seed})")
+    g.add_argument("--jitter", action=argparse.BooleanOptionalAction,
+                   help="per-pixel random rotation and first step (default on; --no-jitter: one fixed direction set)")
     g.add_argument("--normals", choices=NORMAL_SOURCES, help=f"normal source (default {d.normals})")
     g.add_argument("--blur-radius", type=int, help=f"cross-bilateral blur half-width in pixels, 0 = off (default {d.blur_radius})")
     g.add_argument("--blur-sharpness", type=float, help=f"blur depth-edge sharpness, >= 0 (default {d.blur_sharpness})")
@@ -87,6 +95,17 @@ def _add_render(sub):
     b.add_argument("--sectors", type=int, help=f"bitmask: sectors per slice, 1..32 (default {d.sectors})")
     b.add_argument("--sector-weighting", choices=SECTOR_WEIGHTINGS, help="bitmask: cosine (default) or uniform sectors")
     b.add_argument("--multibounce-albedo", type=float, help="gtao: albedo in [0, 1] for the multi-bounce fit (default off)")
+    b.add_argument("--falloff-range", type=float,
+                   help="gtao: XeGTAO's falloff ramp as a fraction of the radius, (0, 1] (default: --attenuation)")
+    f = p.add_argument_group("speed variants (they pay on a GPU)")
+    f.add_argument("--ao-resolution", choices=AO_RESOLUTIONS,
+                   help=f"'half': AO on a 2x-downsampled G-buffer, upsampled with depth-aware weights (default {d.ao_resolution})")
+    f.add_argument("--deinterleaved", action=argparse.BooleanOptionalAction,
+                   help="'horizon' only: march 4x4 interleaved quarter-resolution layers, one direction set a layer "
+                   "(default off)")
+    f.add_argument("--fast-math", action=argparse.BooleanOptionalAction,
+                   help="'horizon' only: the lean kernels, the same samples, values equal to float32 rounding, fast "
+                   "math on CUDA (default off)")
     r = p.add_argument_group("ground truth")
     r.add_argument("--reference", type=int, metavar="RAYS",
                    help=f"also ray trace the reference AO with RAYS rays a pixel, 1..{MAX_REFERENCE_RAYS} (same radius, "
@@ -177,7 +196,11 @@ def cmd_render(args) -> int:
           f"{camera.width}x{camera.height}; radius {result.radius:.4g} ({result.radius / scene.width:.3g} of width)")
     print(f"{params.formulation}: {params.directions} directions x {params.steps} steps"
           + (f" x {params.normal_rays} normal rays" if params.formulation == "split" else "")
-          + f", blur radius {params.blur_radius}")
+          + f", blur radius {params.blur_radius}"
+          + "".join(f"; {name}" for name, on in (("half resolution", params.ao_resolution == "half"),
+                                                  ("deinterleaved", params.deinterleaved),
+                                                  ("fast math", params.fast_math), ("no jitter", not params.jitter))
+                    if on))
     cov = result.mask
     if cov.any():
         print(f"mean visibility over covered pixels: raw {result.ao_raw[cov].mean():.4f}, blurred {result.ao[cov].mean():.4f}")
@@ -268,6 +291,11 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"hbao-warp: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader of stdout went away (`hbao-warp render | head`): the files are written; end
+        # quietly, with stdout sent nowhere so that the interpreter's final flush does not fail too.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

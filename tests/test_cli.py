@@ -34,6 +34,7 @@ BAD_RENDER = [
     (["--scene", "my_mesh.ply"], ["--scene takes a built-in scene name", "'my_mesh.ply'", "as the MESH argument"]),
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
     (["--reference", "0"], ["--reference", "rays a pixel", "[1, 65536]", "got 0"]),
+    (["--estimator", "gtao", "--falloff-range", "0"], ["falloff_range", "(0.0, 1.0]", "got 0.0"]),
     (["--eye", "0,1,5"], ["--eye and --target go together"]),
     (["--target", "0,0,0"], ["--eye and --target go together"]),
     (["--view", "1,0,0", "--eye", "0,1,5", "--target", "0,0,0"], ["--view", "--eye and --target, not both"]),
@@ -160,3 +161,15 @@ def test_module_entry_point_exits_2_with_one_line_and_no_traceback(args, words, 
     if "--formulation" not in args:  # argparse adds its usage lines; our own errors are one line
         assert len(error_lines(proc.stderr)) == 1, proc.stderr
     assert proc.stdout == "" and not (tmp_path / "out").exists()
+
+
+def test_output_piped_into_a_reader_that_is_gone_ends_without_a_traceback(tmp_path):
+    """`hbao-warp render | head`: a reader that closes the pipe early (here `true`, before the
+    first line) leaves the files written and no BrokenPipeError traceback."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = (f"set -o pipefail; {sys.executable} -m hbao_warp.cli render --width 8 --height 6 --directions 1 "
+           f"--steps 1 --device cpu --out {tmp_path / 'out'} | true; echo rc=$?")
+    proc = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
+    assert proc.stdout.strip() == "rc=1", (proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
+    assert (tmp_path / "out" / "courtyard.exr").is_file()

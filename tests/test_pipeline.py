@@ -159,6 +159,31 @@ def test_render_result_refuses_a_reference_of_another_view(tmp_path):
     assert not (tmp_path / "x").exists()  # refused before anything is written
 
 
+def test_cli_speed_variant_flags_render_what_the_params_do(tmp_path, capsys):
+    """--ao-resolution, --deinterleaved, --fast-math and --no-jitter reach HBAOParams: the EXR is
+    render()'s image with those params, and differs from the plain one."""
+    scene, camera = hw.builtin_scene("courtyard"), hw.builtin_camera("courtyard", 32, 24)
+    base = hw.HBAOParams(directions=3, steps=3)
+    cases = [(["--ao-resolution", "half"], {"ao_resolution": "half"}),
+             (["--deinterleaved", "--fast-math"], {"deinterleaved": True, "fast_math": True}),
+             (["--no-jitter"], {"jitter": False})]
+    plain = hw.render(scene, camera, base, device="cpu").ao_raw
+    for flags, fields in cases:
+        out = tmp_path / flags[0].strip("-")
+        code = main(["render", "--width", "32", "--height", "24", "--directions", "3", "--steps", "3", *flags,
+                     "--device", "cpu", "--out", str(out)])
+        assert code == 0
+        expected = hw.render(scene, camera, base.replace(**fields), device="cpu").ao_raw
+        raw = hw.read_exr(out / "courtyard.exr")["ao_raw"]
+        np.testing.assert_array_equal(raw, expected)
+        assert np.abs(raw - plain).max() > 1e-3, flags
+    text = capsys.readouterr().out
+    assert "; half resolution" in text and "; deinterleaved; fast math" in text and "; no jitter" in text
+    assert main(["render", "--deinterleaved", "--formulation", "split", "--device", "cpu",
+                 "--out", str(tmp_path / "no")]) == 2
+    assert "deinterleaved=True needs formulation 'horizon'" in capsys.readouterr().err
+
+
 def test_cli_renders_a_mesh_file(tmp_path, data_dir, capsys):
     out = tmp_path / "bunny"
     code = main(["render", str(data_dir / "stanford" / "bunny.obj.gz"), "--width", "40", "--height", "40",
