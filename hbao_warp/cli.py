@@ -112,8 +112,8 @@ def _add_render(sub):
                    "falloff and weighting), print the error of the raw and blurred AO against it and write "
                    "PREFIX_reference.png, PREFIX_error.png and reference channels in the EXR")
     c = p.add_argument_group("camera and output")
-    c.add_argument("--width", type=int, help="image width in pixels (default 800)")
-    c.add_argument("--height", type=int, help="image height in pixels (default 600)")
+    c.add_argument("--width", type=int, help="image width in pixels (default 800, or the description's)")
+    c.add_argument("--height", type=int, help="image height in pixels (default 600, or the description's)")
     c.add_argument("--fov", type=float,
                    help="vertical field of view in degrees (default: the built-in scene's own, 40 for a mesh)")
     c.add_argument("--view", type=_vec3_arg, metavar="DX,DY,DZ",
@@ -170,7 +170,9 @@ def _scene_camera_params(args):
     for flag, key in (("up", "up"), ("width", "width"), ("height", "height"), ("fov", "fov_y")):
         if getattr(args, flag) is not None:
             cam[key] = getattr(args, flag)
-    camera = camera_from_table(scene, cam, builtin, width=800, height=600)
+    # A description's own default size (what a sweep of it renders) where it gives none; 800x600 otherwise.
+    size = {} if args.config else {"width": 800, "height": 600}
+    camera = camera_from_table(scene, cam, builtin, **size)
     changes = {field: getattr(args, flag) for flag, field in PARAM_FLAGS.items() if getattr(args, flag) is not None}
     if args.radius_fraction is not None:
         if args.radius is not None:

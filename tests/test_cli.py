@@ -93,7 +93,7 @@ def camera_of(*argv):
 
 def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
     from hbao_warp.camera import Camera
-    from hbao_warp.config import load_config
+    from hbao_warp.config import DEFAULT_WIDTH, load_config, scene_from_config
 
     room = hw.builtin_scene("room")
     # A built-in keeps its own view and field of view (the room's is 70 degrees, not the mesh default of 40).
@@ -118,6 +118,11 @@ def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
     box = camera_of("--config", str(config), "--view", "0,0,-1", "--width", "32")
     assert box == Camera.frame(hw.load_scene(data_dir / "scenes" / "cornell_box.obj"), 32, 512,
                                direction=(0, 0, -1), fov_y=table["fov_y"])
+    # A description without a size renders at its own default, as a sweep of it does.
+    bare = tmp_path / "bare.toml"
+    bare.write_text('[scene]\nbuiltin = "room"\n')
+    assert camera_of("--config", str(bare)) == scene_from_config(load_config(bare), tmp_path)[1]
+    assert camera_of("--config", str(bare)).width == DEFAULT_WIDTH
 
 
 @pytest.mark.parametrize("args,what", [
