@@ -687,7 +687,10 @@ def format_table(rows, columns=None) -> str:
         cells = [str(r.get("scene", "")), f"{r.get('width')}x{r.get('height')}", config_label(r)]
         for c in columns:
             v = r.get(c)
-            cells.append(f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v)))
+            if isinstance(v, float):  # NaN: a score not computed (SSIM without scikit-image, no decomposition)
+                cells.append("n/a" if math.isnan(v) else f"{v:.4g}")
+            else:
+                cells.append("" if v is None else str(v))
         body.append(cells)
     widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(header)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]

@@ -116,6 +116,16 @@ def test_pareto_hand_made_table():
     assert pareto([]) == []
 
 
+def test_format_table_writes_scores_not_computed_as_n_a():
+    from hbao_warp.sweep import format_table
+
+    rows = [{"scene": "courtyard", "width": 8, "height": 6, "formulation": "horizon", "directions": 2, "steps": 4,
+             "blur": True, "ms_total": 1.23456, "rmse_blurred": 0.0712, "rmse": 0.08, "ssim_blurred": math.nan}]
+    header, rule, line = format_table(rows).splitlines()
+    assert header.split() == ["scene", "resolution", "config", "ms_total", "rmse_blurred", "rmse", "ssim_blurred"]
+    assert line.split() == ["courtyard", "8x6", "h", "2x4", "b", "1.235", "0.0712", "0.08", "n/a"]
+
+
 def test_pareto_matches_brute_force_on_random_tables():
     rng = random.Random(7)
     for _ in range(200):
