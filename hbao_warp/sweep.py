@@ -13,9 +13,11 @@ What the columns mean:
   compositing do not depend on the knobs; they are reported (``ms_raster``, ``ms_composite``)
   but not included. ``ms_frame`` is the median of the whole frame. ``clock`` says whether the
   times are GPU time from CUDA events (``"cuda-events"``) or CPU wall clock (``"cpu-wall"``).
-* ``rmse``, ``mae``, ``bias``, ``max_abs``, ``psnr``, ``ssim`` (and ``flip`` when
-  ``flip-evaluator`` is installed) score the raw estimator output; the same names with
-  ``_blurred`` score the blurred output. With ``blur`` off the blurred output is the raw one, so
+* ``rmse``, ``rmse_corrected``, ``mae``, ``bias``, ``max_abs``, ``psnr``, ``ssim`` (with
+  ``scikit-image``) and ``flip`` (with ``flip-evaluator``) score the raw estimator output; the
+  same names with ``_blurred`` score the blurred output. ``rmse_corrected`` is the RMSE with the
+  reference's own noise taken out (:func:`hbao_warp.metrics.compare`): what the error against a
+  noise-free reference is estimated to be. With ``blur`` off the blurred output is the raw one, so
   ``rmse_blurred`` is always the error of what the configuration delivers, and it is what the
   command line ranks by.
 * ``sampling_error`` / ``screen_space_error`` (and ``sampling_error_blurred``) are filled when
@@ -61,7 +63,10 @@ PARAM_FIELDS = tuple(f.name for f in fields(HBAOParams))
 # Order in which grid axes are nested (the last one varies fastest); other axes follow, sorted.
 AXIS_ORDER = ("resolution", "estimator", "formulation", "blur", "radius", "radius_fraction", "directions", "steps")
 
-METRIC_NAMES = ("rmse", "mae", "bias", "max_abs", "psnr", "ssim", "flip")
+METRIC_NAMES = ("rmse", "rmse_corrected", "mae", "bias", "max_abs", "psnr", "ssim", "flip")
+# Columns later versions added: a CSV that lacks only these is migrated (rewritten with them
+# empty), so that a sweep begun by an earlier version still resumes.
+ADDED_COLUMNS = ("rmse_corrected", "rmse_corrected_blurred")
 STAGES = ("raster", "ao", "blur", "composite")
 
 COLUMNS = (
@@ -335,6 +340,10 @@ def _prepare_csv(path: Path) -> list[dict]:
             os.fsync(f.fileno())
         return []
     reader = csv.DictReader(_stdio.StringIO(data.decode("utf-8")))
+    if reader.fieldnames == [c for c in COLUMNS if c not in ADDED_COLUMNS]:
+        rows = [parse_row(r) for r in reader]  # the added scores read as NaN: not computed then
+        _rewrite_without(path, rows)
+        return rows
     if reader.fieldnames != COLUMNS:
         raise ValueError(f"out_csv {str(path)!r} has other columns than a sweep writes; give a new file "
                          f"(its columns: {reader.fieldnames})")
@@ -500,8 +509,8 @@ def _run_configuration(cfg: Configuration, dev, repeats, warmup, ref_for, decomp
         **{f"ms_{s}": ms[s] for s in STAGES},
         "ms_total": ms["ao"] + ms["blur"],
         "ms_frame": float(timing.get("total_ms", math.nan)),
-        **_scores("", metrics.compare(result.ao_raw, ref.visibility, mask)),
-        **_scores("_blurred", metrics.compare(result.ao, ref.visibility, mask)),
+        **_scores("", metrics.compare(result.ao_raw, ref.visibility, mask, ref_stderr=ref.stderr)),
+        **_scores("_blurred", metrics.compare(result.ao, ref.visibility, mask, ref_stderr=ref.stderr)),
         "ref_samples": int(ref.samples),
         "ref_stderr_mean": float(np.mean(ref.stderr[mask])),
         "error": "",

@@ -184,7 +184,7 @@ def test_sweep_rows_are_scored_against_the_reference(courtyard, tmp_path):
         assert next(csv.reader(f)) == COLUMNS
     (ref_file,) = (tmp_path / "cache").glob("*.npz")
     with np.load(ref_file) as z:
-        ref_vis, ref_mask = z["visibility"], z["mask"].astype(bool)
+        ref_vis, ref_mask, ref_stderr = z["visibility"], z["mask"].astype(bool), z["stderr"]
     for r in rows:
         assert r["clock"] == "cpu-wall" and r["device"] == "cpu"
         assert r["ms_total"] == pytest.approx(r["ms_ao"] + r["ms_blur"])
@@ -199,6 +199,12 @@ def test_sweep_rows_are_scored_against_the_reference(courtyard, tmp_path):
         mask = again.mask & ref_mask
         assert r["rmse"] == pytest.approx(metrics.compare(again.ao_raw, ref_vis, mask)["rmse"], rel=1e-9)
         assert r["rmse_blurred"] == pytest.approx(metrics.compare(again.ao, ref_vis, mask)["rmse"], rel=1e-9)
+        # The reference's noise (32 rays) taken out: sqrt(MSE - mean(stderr^2)).
+        noise = float(np.mean(ref_stderr[mask].astype(np.float64) ** 2))
+        for score in ("rmse", "rmse_blurred"):
+            corrected = r[score.replace("rmse", "rmse_corrected")]
+            assert corrected == pytest.approx(math.sqrt(max(0.0, r[score] ** 2 - noise)), rel=1e-6)
+            assert corrected < r[score] - 0.002
     off = [r for r in rows if not r["blur"]]
     assert all(r["rmse_blurred"] == r["rmse"] for r in off)  # no blur: the delivered image is the raw one
     noisiest = next(r for r in rows if r["blur"] and r["directions"] == 2)
@@ -248,6 +254,34 @@ def test_rows_of_an_older_version_count_as_done(courtyard, tmp_path, render_call
     again = sweep([courtyard], grid, out, **SMALL)
     assert render_calls["calls"] == 0 and [r["rmse"] for r in again] == [r["rmse"] for r in rows]
     assert current_key(rows[0]["key"].replace("jitter=True", "jitter=False")) != rows[0]["key"]
+
+
+def test_a_csv_without_the_added_columns_is_migrated_and_resumed(courtyard, tmp_path, render_calls):
+    """A sweep begun before rmse_corrected existed: its rows are kept (the new scores empty), the
+    file gets the current header, and only the missing configurations are rendered."""
+    out = tmp_path / "s.csv"
+    grid = {"directions": [2, 4], "steps": [1], "formulation": ["horizon"], "blur": [False]}
+    rows = sweep([courtyard], grid, out, **SMALL)
+    old_columns = [c for c in COLUMNS if c not in ("rmse_corrected", "rmse_corrected_blurred")]
+    with open(out, newline="") as f:
+        first = list(csv.DictReader(f))[:1]
+    with open(out, "w", newline="") as f:  # what the earlier version wrote: its columns, one row done
+        writer = csv.DictWriter(f, fieldnames=old_columns, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(first)
+    render_calls["calls"] = 0
+    again = sweep([courtyard], grid, out, **SMALL)
+    assert render_calls["calls"] == 1  # the second configuration only
+    with open(out, newline="") as f:
+        assert next(csv.reader(f)) == COLUMNS
+    assert [r["key"] for r in again] == [r["key"] for r in rows] and again[0]["rmse"] == rows[0]["rmse"]
+    assert math.isnan(again[0]["rmse_corrected"]) and again[1]["rmse_corrected"] == rows[1]["rmse_corrected"]
+    assert read_csv(out) == again
+    # Columns of another kind are still refused.
+    with open(out, "w") as f:
+        f.write("scene,width,height,nonsense\n")
+    with pytest.raises(ValueError, match="has other columns than a sweep writes"):
+        sweep([courtyard], grid, out, **SMALL)
 
 
 def test_failing_configuration_is_recorded_and_can_be_retried(courtyard, tmp_path, render_calls):
