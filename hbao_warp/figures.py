@@ -43,6 +43,12 @@ def _method(row) -> str:
     return str(row.get("formulation")) if estimator == "hbao" else str(estimator)
 
 
+def _variant(row) -> str:
+    from .sweep import variant_tag
+
+    return variant_tag(row)
+
+
 def _label(row) -> str:
     from .sweep import config_label
 
@@ -88,7 +94,8 @@ def pareto_plot(rows, frontier=None, x: str = "ms_total", y: str = "rmse", title
                 log: bool = True, label_frontier: bool = True) -> Figure:
     """Error against time of every row, the Pareto frontier as a line, its points labelled.
 
-    Points are coloured by formulation and shaped by blur (circle off, square on); rows whose
+    Points are coloured by formulation, shaped by blur (circle off, square on) and hollow for the
+    speed variants (half resolution, deinterleaved, fast math); rows whose
     ``x`` or ``y`` is missing are left out. ``frontier`` defaults to ``pareto(rows, x, y)``.
     ``log`` uses logarithmic axes (where all values are positive).
     """
@@ -101,11 +108,13 @@ def pareto_plot(rows, frontier=None, x: str = "ms_total", y: str = "rmse", title
     ax = fig.add_subplot()
     groups = {}
     for r in valid:
-        groups.setdefault((_method(r), bool(r.get("blur"))), []).append(r)
-    for (formulation, blur), members in sorted(groups.items()):
+        groups.setdefault((_method(r), _variant(r), bool(r.get("blur"))), []).append(r)
+    for (formulation, variant, blur), members in sorted(groups.items()):
+        color = FORMULATION_COLORS.get(formulation, "tab:gray")
+        # Speed variants (half resolution, deinterleaved, fast math) are drawn hollow.
         ax.scatter([float(r[x]) for r in members], [float(r[y]) for r in members],
-                   c=FORMULATION_COLORS.get(formulation, "tab:gray"), marker=BLUR_MARKERS[blur], s=28,
-                   alpha=0.75, label=f"{formulation}, blur {'on' if blur else 'off'}", zorder=2)
+                   c="none" if variant else color, edgecolors=color, marker=BLUR_MARKERS[blur], s=28, alpha=0.75,
+                   label=f"{formulation}{' ' + variant if variant else ''}, blur {'on' if blur else 'off'}", zorder=2)
     if frontier:
         fx = [float(r[x]) for r in frontier]
         fy = [float(r[y]) for r in frontier]
@@ -166,7 +175,8 @@ def image_grid(ao, ref, mask, titles=("HBAO", "reference", "signed error (HBAO -
 
 def convergence_plot(rows, y: str = "rmse", title: str | None = None) -> Figure:
     """``y`` against samples per pixel (directions x steps) on log-log axes, one line per
-    formulation and blur setting (and per scene and resolution, if the rows hold several).
+    formulation, speed variant and blur setting (and per scene and resolution, if the rows hold
+    several).
 
     Where several configurations share a sample count (2 x 8 and 8 x 2), the line goes through
     the best of them; every configuration is also drawn as a faint point.
@@ -177,15 +187,15 @@ def convergence_plot(rows, y: str = "rmse", title: str | None = None) -> Figure:
     views = sorted({(str(r.get("scene")), r.get("width"), r.get("height")) for r in valid})
     groups = {}
     for r in valid:
-        key = (str(r.get("scene")), r.get("width"), r.get("height"), _method(r), bool(r.get("blur")))
+        key = (str(r.get("scene")), r.get("width"), r.get("height"), _method(r), _variant(r), bool(r.get("blur")))
         groups.setdefault(key, []).append(r)
-    for (scene, w, h, formulation, blur), members in sorted(groups.items()):
+    for (scene, w, h, formulation, variant, blur), members in sorted(groups.items()):
         samples = np.array([float(r["directions"]) * float(r["steps"]) for r in members])
         values = np.array([float(r[y]) for r in members])
         xs = np.unique(samples)
         best = np.array([values[samples == s].min() for s in xs])
         color = FORMULATION_COLORS.get(formulation, "tab:gray")
-        label = f"{formulation}, blur {'on' if blur else 'off'}"
+        label = f"{formulation}{' ' + variant if variant else ''}, blur {'on' if blur else 'off'}"
         if len(views) > 1:
             label = f"{scene} {w}x{h}: {label}"
         ax.plot(xs, best, color=color, linestyle="--" if blur else "-", marker=BLUR_MARKERS[blur], label=label)

@@ -270,13 +270,28 @@ def expand(scenes: list[SweepScene], grid: dict) -> list[Configuration]:
     return configs
 
 
+# The speed variants a sweep can trade (HBAOParams fields with no CSV column of their own; a
+# row's key names them): field, the repr of its value when on, the tag labels show.
+VARIANT_TAGS = (("ao_resolution", "'half'", "half"), ("deinterleaved", "True", "di"), ("fast_math", "True", "fm"))
+
+
+def variant_tag(row) -> str:
+    """The speed variants a row's configuration uses, e.g. ``"half fm"`` ("" for none), read from
+    its ``key``."""
+    head, sep, values = str(row.get("key") or "").rpartition("|")
+    items = dict(part.split("=", 1) for part in values.split(";") if "=" in part) if sep else {}
+    return " ".join(tag for name, on, tag in VARIANT_TAGS if items.get(name) == on)
+
+
 def config_label(row) -> str:
     """Short name of a configuration, e.g. ``"h 8x8 b"``: formulation initial (or the baseline
-    estimator's name), directions x steps, ``b`` when blurred."""
+    estimator's name), directions x steps, ``b`` when blurred, then its speed variants
+    (:func:`variant_tag`: ``half``, ``di`` deinterleaved, ``fm`` fast math)."""
     blur = row.get("blur")
     estimator = row.get("estimator") or "hbao"
     name = str(row.get("formulation", "?"))[:1] if estimator == "hbao" else estimator
-    return f"{name} {row.get('directions')}x{row.get('steps')}" + (" b" if blur else "")
+    tag = variant_tag(row)
+    return f"{name} {row.get('directions')}x{row.get('steps')}" + (" b" if blur else "") + (f" {tag}" if tag else "")
 
 
 # ------------------------------------------------------------------------------------- CSV

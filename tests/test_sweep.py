@@ -18,6 +18,7 @@ from hbao_warp.raster import rasterize
 from hbao_warp.scene import builtin_camera, builtin_scene
 from hbao_warp.sweep import (
     COLUMNS,
+    config_label,
     current_key,
     SWEEP_OPTIONS,
     decompose_error,
@@ -28,6 +29,7 @@ from hbao_warp.sweep import (
     read_csv,
     resolve_scenes,
     sweep,
+    variant_tag,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -459,6 +461,26 @@ def test_convergence_plot_one_line_per_formulation_and_blur():
     h = next(line for line in ax.lines if line.get_label() == "horizon, blur off")
     assert list(h.get_xdata()) == [4, 8, 16, 32, 64]
     assert h.get_ydata()[2] == pytest.approx(0.05 + 1 / 16 + 0.002)
+
+
+def test_a_sweep_over_speed_variants_tells_them_apart(courtyard, tmp_path):
+    """fast_math, deinterleaved and ao_resolution as grid axes: each row scored, its label and
+    its convergence line naming the variant (the CSV has no column of their own; the key does)."""
+    grid = {"directions": [2], "steps": [1, 2], "formulation": ["horizon"], "blur": [False],
+            "fast_math": [False, True], "ao_resolution": ["full", "half"]}
+    rows = sweep([courtyard], grid, tmp_path / "v.csv", **SMALL)
+    assert len(rows) == 8 and not any(r["error"] for r in rows)
+    labels = sorted(config_label(r) for r in rows)
+    assert labels == sorted(f"h 2x{s}{t}" for s in (1, 2) for t in ("", " fm", " half", " half fm"))
+    assert len({r["rmse"] for r in rows}) == 8  # four different images a step count
+    fig = figures.convergence_plot(rows)
+    names = sorted(line.get_label() for line in fig.axes[0].lines)
+    assert names == sorted(f"horizon{t}, blur off" for t in ("", " fm", " half", " half fm"))
+    pareto_fig = figures.pareto_plot(rows)
+    hollow = [c for c in pareto_fig.axes[0].collections if len(c.get_facecolors()) == 0 or
+              c.get_facecolors()[0][3] == 0]
+    assert len(hollow) == 3  # the three variant groups; the plain one is filled
+    assert variant_tag({"key": "x|8x6|deinterleaved=True;fast_math=False"}) == "di" and variant_tag({}) == ""
 
 
 def test_image_grid_shows_signed_error(tmp_path):
