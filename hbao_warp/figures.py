@@ -19,6 +19,9 @@ from . import metrics
 # One colour per method: the two HBAO formulations and the baseline estimators.
 FORMULATION_COLORS = {"horizon": "tab:blue", "split": "tab:orange", "gtao": "tab:green", "bitmask": "tab:purple",
                       "ssao_so": "tab:red"}
+# One colour per speed variant (sweep.variant_tag: half resolution, deinterleaved, fast math).
+VARIANT_COLORS = {"fm": "tab:cyan", "di": "tab:olive", "di fm": "tab:brown", "half": "tab:pink", "half fm": "tab:gray",
+                  "half di": "gold", "half di fm": "navy"}
 BLUR_MARKERS = {False: "o", True: "s"}
 ERROR_CMAP = "RdBu_r"
 
@@ -41,6 +44,10 @@ def _method(row) -> str:
     """The HBAO formulation, or the baseline estimator's name for rows of another estimator."""
     estimator = row.get("estimator") or "hbao"
     return str(row.get("formulation")) if estimator == "hbao" else str(estimator)
+
+
+def _color(method: str, variant: str) -> str:
+    return VARIANT_COLORS.get(variant, "black") if variant else FORMULATION_COLORS.get(method, "tab:gray")
 
 
 def _variant(row) -> str:
@@ -94,8 +101,8 @@ def pareto_plot(rows, frontier=None, x: str = "ms_total", y: str = "rmse", title
                 log: bool = True, label_frontier: bool = True) -> Figure:
     """Error against time of every row, the Pareto frontier as a line, its points labelled.
 
-    Points are coloured by formulation, shaped by blur (circle off, square on) and hollow for the
-    speed variants (half resolution, deinterleaved, fast math); rows whose
+    Points are coloured by formulation, or by speed variant (half resolution, deinterleaved, fast
+    math: :data:`VARIANT_COLORS`), and shaped by blur (circle off, square on); rows whose
     ``x`` or ``y`` is missing are left out. ``frontier`` defaults to ``pareto(rows, x, y)``.
     ``log`` uses logarithmic axes (where all values are positive).
     """
@@ -110,10 +117,11 @@ def pareto_plot(rows, frontier=None, x: str = "ms_total", y: str = "rmse", title
     for r in valid:
         groups.setdefault((_method(r), _variant(r), bool(r.get("blur"))), []).append(r)
     for (formulation, variant, blur), members in sorted(groups.items()):
-        color = FORMULATION_COLORS.get(formulation, "tab:gray")
-        # Speed variants (half resolution, deinterleaved, fast math) are drawn hollow.
+        color = _color(formulation, variant)
+        # A variant of another method than "horizon" (half-resolution "split") is drawn hollow.
+        hollow = bool(variant) and formulation != "horizon"
         ax.scatter([float(r[x]) for r in members], [float(r[y]) for r in members],
-                   c="none" if variant else color, edgecolors=color, marker=BLUR_MARKERS[blur], s=28, alpha=0.75,
+                   c="none" if hollow else color, edgecolors=color, marker=BLUR_MARKERS[blur], s=28, alpha=0.75,
                    label=f"{formulation}{' ' + variant if variant else ''}, blur {'on' if blur else 'off'}", zorder=2)
     if frontier:
         fx = [float(r[x]) for r in frontier]
@@ -194,7 +202,7 @@ def convergence_plot(rows, y: str = "rmse", title: str | None = None) -> Figure:
         values = np.array([float(r[y]) for r in members])
         xs = np.unique(samples)
         best = np.array([values[samples == s].min() for s in xs])
-        color = FORMULATION_COLORS.get(formulation, "tab:gray")
+        color = _color(formulation, variant)
         label = f"{formulation}{' ' + variant if variant else ''}, blur {'on' if blur else 'off'}"
         if len(views) > 1:
             label = f"{scene} {w}x{h}: {label}"

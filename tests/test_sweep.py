@@ -421,6 +421,14 @@ def test_shipped_sweep_configs():
     assert axes["radius_fraction"] == [0.25] and axes["normal_rays"] == [1]
     dragon = load_config(ROOT / "data" / table["scenes"][0])
     assert (dragon["camera"]["width"], dragon["camera"]["height"]) == (800, 600)
+    # The speed variants' sweep: every combination is a valid HBAOParams, 72 in all.
+    table = load_config(ROOT / "data" / "sweep_variants.toml")["sweep"]
+    axes = parse_grid({k: v for k, v in table.items() if k not in SWEEP_OPTIONS})
+    combos = [dict(zip(axes, values)) for values in itertools.product(*axes.values())]
+    assert len(combos) == 72 and axes["resolution"] == [(1920, 1080)]
+    for c in combos:
+        HBAOParams(**{k: v for k, v in c.items() if k not in ("resolution", "blur", "radius_fraction")})
+    assert table["scenes"] == ["dragon.toml"] and table["output"].endswith("sweep_variants.csv")
 
 
 # ------------------------------------------------------------------------------ figures
@@ -477,9 +485,8 @@ def test_a_sweep_over_speed_variants_tells_them_apart(courtyard, tmp_path):
     names = sorted(line.get_label() for line in fig.axes[0].lines)
     assert names == sorted(f"horizon{t}, blur off" for t in ("", " fm", " half", " half fm"))
     pareto_fig = figures.pareto_plot(rows)
-    hollow = [c for c in pareto_fig.axes[0].collections if len(c.get_facecolors()) == 0 or
-              c.get_facecolors()[0][3] == 0]
-    assert len(hollow) == 3  # the three variant groups; the plain one is filled
+    colours = {tuple(c.get_facecolors()[0][:3]) for c in pareto_fig.axes[0].collections if len(c.get_offsets()) == 2}
+    assert len(colours) == 4  # one colour per variant group (two step counts each)
     assert variant_tag({"key": "x|8x6|deinterleaved=True;fast_math=False"}) == "di" and variant_tag({}) == ""
 
 
