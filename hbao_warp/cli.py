@@ -217,8 +217,8 @@ def cmd_render(args) -> int:
 
 
 def _reference_report(scene, camera, params, result, args) -> list:
-    """Trace the reference of ``result``'s view, print the error of its AO, write the frame again
-    with the reference; returns the paths written."""
+    """Trace the reference of ``result``'s view, write the frame again with it, print the error of
+    its AO; returns the paths written."""
     import numpy as np
 
     from .baselines import reference_settings
@@ -227,6 +227,7 @@ def _reference_report(scene, camera, params, result, args) -> list:
     settings = reference_settings(params.estimator, params, params.sector_weighting)
     ref = reference_ao(scene, camera, result.radius, samples=args.reference, gbuffer=result.gbuffer,
                        device=result.gbuffer.device, **settings)
+    paths = result.save(args.out, prefix=scene.name, reference=ref)  # written before anything is printed
     falloff = "no falloff" if settings["attenuation"] == "none" else f"{settings['attenuation']} falloff"
     print(f"reference: {ref.samples} rays a pixel, {settings['weighting']} weighting, {falloff}, "
           f"{ref.elapsed_ms / 1e3:.2f} s")
@@ -247,7 +248,7 @@ def _reference_report(scene, camera, params, result, args) -> list:
             print("(SSIM needs scikit-image: pip install 'hbao-warp[metrics]')")
     else:
         print("no covered pixels: nothing to compare")
-    return result.save(args.out, prefix=scene.name, reference=ref)
+    return paths
 
 
 def cmd_scenes(args) -> int:
@@ -294,8 +295,9 @@ def main(argv=None) -> int:
         print(f"hbao-warp: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:
-        # The reader of stdout went away (`hbao-warp render | head`): the files are written; end
-        # quietly, with stdout sent nowhere so that the interpreter's final flush does not fail too.
+        # The reader of stdout went away (`hbao-warp render | head`): each stage's files are written
+        # before it prints, so end quietly, with stdout sent nowhere so that the interpreter's
+        # final flush does not fail too.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
 
