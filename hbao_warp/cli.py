@@ -111,6 +111,9 @@ def _add_render(sub):
                    help=f"also ray trace the reference AO with RAYS rays a pixel, 1..{MAX_REFERENCE_RAYS} (same radius, "
                    "falloff and weighting), print the error of the raw and blurred AO against it and write "
                    "PREFIX_reference.png, PREFIX_error.png and reference channels in the EXR")
+    r.add_argument("--reference-cache", metavar="DIR",
+                   help="keep each traced reference in DIR and reuse it for the same view, geometry, radius, "
+                   "falloff, weighting and rays (a later render with other HBAO parameters traces nothing)")
     c = p.add_argument_group("camera and output")
     c.add_argument("--width", type=int, help="image width in pixels (default 800, or the description's)")
     c.add_argument("--height", type=int, help="image height in pixels (default 600, or the description's)")
@@ -181,6 +184,8 @@ def _scene_camera_params(args):
             raise ValueError(f"--radius-fraction must be a finite number > 0, got {args.radius_fraction}")
         changes["radius"] = args.radius_fraction * scene.width
     params = HBAOParams(**{**base, **changes})
+    if args.reference_cache and args.reference is None:
+        raise ValueError("--reference-cache keeps the traced references: give --reference RAYS too")
     if args.reference is not None and not 1 <= args.reference <= MAX_REFERENCE_RAYS:
         raise ValueError(f"--reference takes the rays a pixel of the reference, an integer in [1, {MAX_REFERENCE_RAYS}], "
                          f"got {args.reference}")
@@ -222,15 +227,21 @@ def _reference_report(scene, camera, params, result, args) -> list:
     import numpy as np
 
     from .baselines import reference_settings
-    from .reference import reference_ao
+    from .reference import reference_ao, reference_ao_cached, reference_key
 
     settings = reference_settings(params.estimator, params, params.sector_weighting)
-    ref = reference_ao(scene, camera, result.radius, samples=args.reference, gbuffer=result.gbuffer,
-                       device=result.gbuffer.device, **settings)
+    kw = dict(samples=args.reference, gbuffer=result.gbuffer, device=result.gbuffer.device, **settings)
+    cached = False
+    if args.reference_cache:
+        key = reference_key(scene, camera, result.radius, samples=args.reference, gbuffer=result.gbuffer, **settings)
+        cached = (Path(args.reference_cache) / f"{key}.npz").is_file()
+        ref = reference_ao_cached(scene, camera, result.radius, args.reference_cache, **kw)
+    else:
+        ref = reference_ao(scene, camera, result.radius, **kw)
     paths = result.save(args.out, prefix=scene.name, reference=ref)  # written before anything is printed
     falloff = "no falloff" if settings["attenuation"] == "none" else f"{settings['attenuation']} falloff"
     print(f"reference: {ref.samples} rays a pixel, {settings['weighting']} weighting, {falloff}, "
-          f"{ref.elapsed_ms / 1e3:.2f} s")
+          + (f"from the cache {args.reference_cache}" if cached else f"{ref.elapsed_ms / 1e3:.2f} s"))
     mask = result.mask
     if mask.any():
         rms_stderr = float(np.sqrt(np.mean(ref.stderr[mask].astype(np.float64) ** 2)))

@@ -34,6 +34,7 @@ BAD_RENDER = [
     (["--scene", "my_mesh.ply"], ["--scene takes a built-in scene name", "'my_mesh.ply'", "as the MESH argument"]),
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
     (["--reference", "0"], ["--reference", "rays a pixel", "[1, 65536]", "got 0"]),
+    (["--reference-cache", "refs"], ["--reference-cache", "give --reference RAYS too"]),
     (["--estimator", "gtao", "--falloff-range", "0"], ["falloff_range", "(0.0, 1.0]", "got 0.0"]),
     (["--eye", "0,1,5"], ["--eye and --target go together"]),
     (["--target", "0,0,0"], ["--eye and --target go together"]),

@@ -100,6 +100,31 @@ def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys
     assert np.all(png[dark][:, 2] > png[dark][:, 0]) and np.all(png[bright][:, 0] > png[bright][:, 2])
 
 
+def test_cli_reference_cache_traces_a_view_once(tmp_path, capsys, monkeypatch):
+    """--reference-cache: the second render of the same view, with other HBAO parameters, loads
+    the reference instead of tracing it; another radius traces anew."""
+    from hbao_warp import reference
+
+    cache = tmp_path / "refs"
+    args = ["render", "--width", "24", "--height", "18", "--steps", "2", "--device", "cpu", "--reference", "8",
+            "--reference-cache", str(cache)]
+    assert main([*args, "--directions", "2", "--out", str(tmp_path / "a")]) == 0
+    assert len(list(cache.glob("*.npz"))) == 1 and "from the cache" not in capsys.readouterr().out
+
+    def no_tracing(*a, **kw):
+        raise AssertionError("traced again")
+
+    monkeypatch.setattr(reference, "reference_ao", no_tracing)
+    assert main([*args, "--directions", "4", "--out", str(tmp_path / "b")]) == 0
+    assert f"from the cache {cache}" in capsys.readouterr().out
+    first, second = (hw.read_exr(tmp_path / d / "courtyard.exr") for d in "ab")
+    np.testing.assert_array_equal(first["reference"], second["reference"])
+    assert np.abs(first["ao_raw"] - second["ao_raw"]).max() > 1e-3  # another estimate, the same reference
+    monkeypatch.undo()
+    assert main([*args, "--radius", "0.5", "--out", str(tmp_path / "c")]) == 0
+    assert len(list(cache.glob("*.npz"))) == 2
+
+
 def test_cli_reference_needs_no_optional_extra(tmp_path, capsys, monkeypatch):
     """A base install has no scikit-image: the error table still prints, SSIM as n/a, with how to get it."""
     import builtins
