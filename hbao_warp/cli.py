@@ -255,7 +255,7 @@ def _reference_report(scene, camera, params, result, args) -> list:
                   f"{ssim} {e['psnr']:>8.2f}")
         print("(rmse_cor: the RMSE against a noise-free reference, estimated by taking the reference's "
               "variance out; the other columns include its noise)")
-        if "ssim" not in errors["ao"]:
+        if "ssim" not in errors["ao"] and min(mask.shape) >= 3:
             print("(SSIM needs scikit-image: pip install 'hbao-warp[metrics]')")
     else:
         print("no covered pixels: nothing to compare")

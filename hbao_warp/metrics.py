@@ -112,8 +112,8 @@ def compare(ao, ref, mask, ref_stderr=None) -> dict:
 
     Returns a dict: ``rmse``, ``mae``, ``bias`` (mean of ao - ref), ``max_abs``, ``psnr`` (dB,
     data range 1, capped at 100), ``pixels`` (covered count), and where their packages are
-    installed (``pip install 'hbao-warp[metrics]'``) ``ssim`` (scikit-image, see :func:`ssim`) and
-    ``flip`` (flip-evaluator, see :func:`flip_error`).
+    installed (``pip install 'hbao-warp[metrics]'``) ``ssim`` (scikit-image, see :func:`ssim`;
+    images of at least 3x3 pixels) and ``flip`` (flip-evaluator, see :func:`flip_error`).
 
     Given ``ref_stderr``, the (H, W) standard error of each pixel of a Monte Carlo ``ref`` (the
     reference's ``stderr``), also ``rmse_corrected``: the RMSE against the noise-free reference,
@@ -141,10 +141,11 @@ def compare(ao, ref, mask, ref_stderr=None) -> dict:
         "psnr": min(PSNR_CAP_DB, 10.0 * math.log10(1.0 / mse)) if mse > 0 else PSNR_CAP_DB,
         "pixels": int(np.count_nonzero(m)),
     }
-    try:
-        out["ssim"] = ssim(a, r, m)
-    except ImportError:  # an optional extra: the error metrics above need only numpy
-        pass
+    if min(a.shape) >= 3:  # SSIM's smallest window; a smaller image simply has no SSIM score
+        try:
+            out["ssim"] = ssim(a, r, m)
+        except ImportError:  # an optional extra: the error metrics above need only numpy
+            pass
     if noise_var is not None:
         out["rmse_corrected"] = math.sqrt(max(0.0, mse - noise_var))
     try:

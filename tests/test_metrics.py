@@ -160,3 +160,11 @@ def test_corrected_rmse_takes_the_reference_noise_out():
     bad[5, 5] = np.nan
     with pytest.raises(ValueError, match="ref_stderr must be finite"):
         compare(ao, ref, mask, ref_stderr=bad)
+
+
+def test_compare_scores_an_image_too_small_for_ssim_without_it():
+    ao, ref, mask = np.full((2, 5), 0.5), np.full((2, 5), 0.7), np.ones((2, 5), bool)
+    scores = compare(ao, ref, mask)
+    assert "ssim" not in scores and scores["rmse"] == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="at least 3x3"):
+        ssim(ao, ref, mask)
