@@ -227,15 +227,15 @@ def _reference_report(scene, camera, params, result, args) -> list:
     import numpy as np
 
     from .baselines import reference_settings
-    from .reference import reference_ao, reference_ao_cached, reference_key
+    from .reference import reference_ao, reference_ao_cached, reference_cache_path
 
     settings = reference_settings(params.estimator, params, params.sector_weighting)
     kw = dict(samples=args.reference, gbuffer=result.gbuffer, device=result.gbuffer.device, **settings)
     cached = False
     if args.reference_cache:
-        key = reference_key(scene, camera, result.radius, samples=args.reference, gbuffer=result.gbuffer, **settings)
-        cached = (Path(args.reference_cache) / f"{key}.npz").is_file()
-        ref = reference_ao_cached(scene, camera, result.radius, args.reference_cache, **kw)
+        path = reference_cache_path(scene, camera, result.radius, args.reference_cache, **kw)
+        cached = path.is_file()
+        ref = reference_ao_cached(scene, camera, result.radius, args.reference_cache, path=path, **kw)
     else:
         ref = reference_ao(scene, camera, result.radius, **kw)
     paths = result.save(args.out, prefix=scene.name, reference=ref)  # written before anything is printed

@@ -495,17 +495,22 @@ def reference_key(scene, camera: Camera, radius, weighting="uniform", attenuatio
     return h.hexdigest()
 
 
-def reference_ao_cached(scene, camera: Camera, radius, cache_dir, **kw) -> ReferenceResult:
+def reference_cache_path(scene, camera: Camera, radius, cache_dir, **kw) -> Path:
+    """Where :func:`reference_ao_cached` keeps the reference of these :func:`reference_ao` arguments."""
+    keyed = {k: kw[k] for k in ("weighting", "attenuation", "samples", "target_stderr", "batch", "seed",
+                                "gbuffer", "sampler") if k in kw}
+    return Path(cache_dir) / f"{reference_key(scene, camera, radius, **keyed)}.npz"
+
+
+def reference_ao_cached(scene, camera: Camera, radius, cache_dir, path=None, **kw) -> ReferenceResult:
     """:func:`reference_ao`, stored in ``cache_dir`` as ``<key>.npz`` and loaded from there if present.
 
     The key hashes the vertices, faces, camera, radius, weighting, attenuation, samples,
     target_stderr, batch, seed and sampler (and a given G-buffer's contents), not the device.
+    ``path``, if given, is :func:`reference_cache_path` of the same arguments (not hashed again).
     """
-    keyed = {k: kw[k] for k in ("weighting", "attenuation", "samples", "target_stderr", "batch", "seed",
-                                "gbuffer", "sampler") if k in kw}
-    key = reference_key(scene, camera, radius, **keyed)
     cache_dir = Path(cache_dir)
-    path = cache_dir / f"{key}.npz"
+    path = reference_cache_path(scene, camera, radius, cache_dir, **kw) if path is None else Path(path)
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             return ReferenceResult(

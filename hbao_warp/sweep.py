@@ -226,15 +226,21 @@ def config_key(scene_name: str, width: int, height: int, params: HBAOParams) -> 
     return f"{scene_name}|{width}x{height}|{values}"
 
 
+def _key_items(key: str) -> dict:
+    """The ``field: repr`` pairs of a :func:`config_key` ({} for a key without them)."""
+    _, sep, values = key.rpartition("|")
+    return dict(part.split("=", 1) for part in values.split(";") if "=" in part) if sep else {}
+
+
 def current_key(key: str) -> str:
     """A key read from a CSV written by another version, in this version's terms: parameters that
     HBAOParams no longer has are dropped, and those it has gained get their defaults, so the rows
     of an older sweep still count as done. (A dropped parameter never changed the image: only
     options that give the same estimate, such as an equivalent kernel, are ever removed.)"""
-    head, sep, values = key.rpartition("|")
+    head, sep, _ = key.rpartition("|")
     if not sep:
         return key
-    items = dict(part.split("=", 1) for part in values.split(";") if "=" in part)
+    items = _key_items(key)
     if set(items) == set(PARAM_FIELDS):
         return key
     defaults = HBAOParams().to_dict()
@@ -278,8 +284,7 @@ VARIANT_TAGS = (("ao_resolution", "'half'", "half"), ("deinterleaved", "True", "
 def variant_tag(row) -> str:
     """The speed variants a row's configuration uses, e.g. ``"half fm"`` ("" for none), read from
     its ``key``."""
-    head, sep, values = str(row.get("key") or "").rpartition("|")
-    items = dict(part.split("=", 1) for part in values.split(";") if "=" in part) if sep else {}
+    items = _key_items(str(row.get("key") or ""))
     return " ".join(tag for name, on, tag in VARIANT_TAGS if items.get(name) == on)
 
 
