@@ -6,7 +6,7 @@
     python benchmarks/temporal.py DATA_DIR --scene courtyard --size 160x120 --rays 128  # a builtin scene
 
 The full Stanford Dragon (``--mesh``, or a builtin ``--scene``) seen by a camera that orbits
-``--degrees`` a frame about the vertical axis through its target and dollies in by ``--dolly``
+``--degrees`` a frame about the up axis through its target and dollies in by ``--dolly``
 (relative) a frame, ending at the seed's view of the Dragon (the view of dragon.toml for the
 Dragon, the builtin camera for a builtin scene). Radius a quarter of the scene's width, the
 default estimator settings otherwise. For the last frame, and averaged over the last four, every
@@ -32,7 +32,6 @@ alone costs at this resolution). Times: the AO pass and the reprojection of one 
 temporal step replayed from a CUDA graph. Prints the target check and the table last.
 """
 
-import math
 import sys
 from pathlib import Path
 
@@ -50,7 +49,7 @@ from hbao_warp.blur import bilateral_blur  # noqa: E402
 from hbao_warp.fast import AOPlan  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
 from hbao_warp.reference import reference_ao  # noqa: E402
-from hbao_warp.scene import builtin_camera, builtin_scene, camera_looking_at, load_scene  # noqa: E402
+from hbao_warp.scene import builtin_camera, builtin_scene, camera_orbit, load_scene  # noqa: E402
 from hbao_warp.temporal import TemporalAO  # noqa: E402
 
 TEMPORAL = [  # name, directions, steps, noise
@@ -67,22 +66,6 @@ CONVERGED = (32, 32)
 LIMIT_DIRECTIONS, LIMIT_STEPS, LIMIT_SEEDS = 16, 4, 16
 LIMIT = "limit of 4-step frames"
 SCORED_FRAMES = 4  # the mean is over the last four frames (5..8 of 8)
-
-
-def camera_path(scene, last: Camera, frames: int, degrees: float, dolly: float) -> list[Camera]:
-    """``frames`` cameras ending at ``last``: frame k is turned ``degrees * (k - frames + 1)`` about
-    the vertical axis through the target and pulled back by ``1 + dolly * (frames - 1 - k)``, so the
-    camera orbits and moves in; near and far bracket the scene from every eye."""
-    target = np.asarray(last.target, dtype=np.float64)
-    offset = np.asarray(last.eye, dtype=np.float64) - target
-    cameras = []
-    for k in range(frames):
-        a = math.radians(degrees * (k - frames + 1))
-        c, s = math.cos(a), math.sin(a)
-        turned = np.array([c * offset[0] + s * offset[2], offset[1], -s * offset[0] + c * offset[2]])
-        eye = target + turned * (1.0 + dolly * (frames - 1 - k))
-        cameras.append(camera_looking_at(scene, tuple(eye), tuple(target), last.width, last.height, last.fov_y, last.up))
-    return cameras
 
 
 def rmse(a, b, mask):
@@ -131,7 +114,7 @@ def main():
         scene = load_scene(mesh if mesh.is_absolute() else args.data_dir / mesh)
         last = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))  # the view of dragon.toml
         scene_name = mesh.name
-    cameras = camera_path(scene, last, args.frames, args.degrees, args.dolly)
+    cameras = camera_orbit(scene, last, args.frames, args.degrees, args.dolly)
     base = HBAOParams()
     radius = base.resolve_radius(scene.width)
     temporal = {name: TemporalAO(width, height, base.replace(directions=d, steps=s), radius=radius, alpha=args.alpha,

@@ -45,6 +45,7 @@ from .scene import (
     builtin_camera,
     builtin_scene,
     camera_looking_at,
+    camera_orbit,
     load_scene,
     vgroove_scene,
 )

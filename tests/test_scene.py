@@ -1,6 +1,7 @@
 """Mesh loading, built-in procedural scenes, cameras for them, and TOML scene descriptions."""
 
 import gzip
+import itertools
 import math
 import re
 from pathlib import Path
@@ -21,6 +22,7 @@ from hbao_warp.scene import (
     _torus,
     builtin_camera,
     builtin_scene,
+    camera_orbit,
     load_scene,
     vgroove_scene,
 )
@@ -445,3 +447,48 @@ def test_every_shipped_description_is_valid():
         cfg = load_config(DATA_FILES / f"{name}.toml")
         assert set(cfg) == {"scene", "camera", "params"}
         assert ("mesh" in cfg["scene"]) != ("builtin" in cfg["scene"])
+
+
+def test_camera_orbit_ends_at_the_last_view_and_turns_about_up():
+    scene = builtin_scene("courtyard")
+    last = builtin_camera("courtyard", 64, 48)
+    cameras = camera_orbit(scene, last, frames=5, degrees=3.0, dolly=0.02)
+    assert len(cameras) == 5
+    np.testing.assert_allclose(cameras[-1].eye, last.eye, atol=1e-12)
+    target, offset = np.asarray(last.target), np.asarray(last.eye) - np.asarray(last.target)
+    for k, cam in enumerate(cameras):
+        # Frame k by hand: the up axis is +y, so the turn by a is x' = c x + s z, z' = -s x + c z.
+        a = math.radians(3.0 * (k - 4))
+        c, s = math.cos(a), math.sin(a)
+        eye = target + np.array([c * offset[0] + s * offset[2], offset[1], -s * offset[0] + c * offset[2]]) * (
+            1.0 + 0.02 * (4 - k))
+        np.testing.assert_allclose(cam.eye, eye, atol=1e-12)
+        assert (cam.target, cam.up, cam.fov_y, cam.width, cam.height) == (
+            last.target, last.up, last.fov_y, last.width, last.height)
+        # Its depth range brackets the scene from its own eye: every corner of the bounds fits.
+        corners = np.array(list(itertools.product(*zip(*scene.bounds))), dtype=np.float64)
+        depth = -cam.to_view(corners)[:, 2]
+        assert depth.max() < cam.far
+    # A tilted up axis turns the eye about that axis: its component along up stays.
+    tilted = Camera(last.eye, last.target, (0.3, 1.0, 0.2), last.fov_y, 64, 48, last.near, last.far)
+    up = np.asarray(tilted.up) / np.linalg.norm(tilted.up)
+    for cam in camera_orbit(scene, tilted, frames=4, degrees=20.0, dolly=0.0):
+        off = np.asarray(cam.eye) - np.asarray(cam.target)
+        assert off @ up == pytest.approx(offset @ up, abs=1e-9)
+        assert np.linalg.norm(off) == pytest.approx(np.linalg.norm(offset), rel=1e-12)
+    assert camera_orbit(scene, last, frames=1)[0].eye == pytest.approx(last.eye)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"frames": 0}, "frames must be an integer >= 1"),
+    ({"frames": 2.5}, "frames must be an integer >= 1"),
+    ({"degrees": float("nan")}, "degrees must be a finite number"),
+    ({"dolly": float("inf")}, "dolly must be a finite number"),
+    ({"dolly": -0.1}, "dolly must be >= 0"),
+])
+def test_camera_orbit_errors(kwargs, message):
+    scene = builtin_scene("courtyard")
+    with pytest.raises(ValueError, match=message):
+        camera_orbit(scene, builtin_camera("courtyard", 16, 12), **kwargs)
+    with pytest.raises(ValueError, match="last must be a hbao_warp.Camera"):
+        camera_orbit(scene, "camera")
