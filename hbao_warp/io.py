@@ -26,6 +26,8 @@ import matplotlib
 import matplotlib.image
 import numpy as np
 
+from .raster import GBuffer
+
 if TYPE_CHECKING:
     import OpenEXR
 
@@ -308,6 +310,9 @@ def save_gbuffer(gbuffer, folder, prefix: str = "gbuffer") -> list[Path]:
 
     The intrinsics (and the scene width, if known) go into the EXR header. Returns the paths.
     """
+    if not isinstance(gbuffer, GBuffer):
+        raise ValueError(f"gbuffer must be a hbao_warp.GBuffer (the first argument; the folder is the second), "
+                         f"got {type(gbuffer).__name__}")
     data = gbuffer.numpy()
     folder = Path(folder)
     attributes = {"intrinsics": [float(v) for v in gbuffer.intrinsics]}

@@ -10,6 +10,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .camera import Camera, project, view_ray
+from .scene import check_scene_and_camera
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
 wp.set_module_options({"enable_backward": False})
@@ -581,6 +582,7 @@ class Rasterizer:
         for name, value, hi in (("big_tiles", big_tiles, 256), ("big_capacity", big_capacity, 65536)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= hi:
                 raise ValueError(f"{name} must be an integer in [1, {hi}], got {value!r}")
+        check_scene_and_camera(scene, camera)
         self.big_tiles = int(big_tiles)
         self.device = resolve_device(device)
         self.scene = scene

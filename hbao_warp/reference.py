@@ -52,6 +52,7 @@ import warp as wp
 from ._device import resolve_device
 from .camera import Camera, unproject
 from .params import ATTENUATION_CODE, ATTENUATIONS
+from .scene import check_scene_and_camera
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
 wp.set_module_options({"enable_backward": False})
@@ -347,6 +348,7 @@ class RayTracer:
 
     def __init__(self, scene, camera: Camera, radius: float, weighting: str = "uniform",
                  attenuation: str = "quadratic", gbuffer=None, device=None):
+        check_scene_and_camera(scene, camera)
         _validate(radius, weighting, attenuation, 1, None, 1, 0)
         if device is None and gbuffer is not None:
             device = gbuffer.device
@@ -480,6 +482,7 @@ def reference_ao(
 def reference_key(scene, camera: Camera, radius, weighting="uniform", attenuation="quadratic", samples=256,
                   target_stderr=None, batch=32, seed=0, gbuffer=None, sampler="random") -> str:
     """Hex digest identifying a reference image: geometry, camera, estimator settings (and G-buffer)."""
+    check_scene_and_camera(scene, camera)
     h = hashlib.sha256()
     h.update(f"hbao-warp-reference-v{CACHE_VERSION}".encode())
     h.update(np.ascontiguousarray(scene.vertices, dtype=np.float32).tobytes())

@@ -73,6 +73,16 @@ class Scene:
         return Scene(v.astype(np.float32), self.faces, self.name)
 
 
+def check_scene_and_camera(scene, camera) -> None:
+    """ValueError unless ``scene`` is a :class:`Scene` and ``camera`` a :class:`~hbao_warp.Camera`:
+    the stages read their arrays and matrices, and anything else would fail deep inside them."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a hbao_warp.Scene (load_scene, builtin_scene or Scene(vertices, faces)), "
+                         f"got {type(scene).__name__}")
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a hbao_warp.Camera, got {type(camera).__name__}")
+
+
 # -------------------------------------------------------------------------------------------------
 # Loading meshes from files
 

@@ -278,3 +278,23 @@ def test_baseline_estimators_run_through_render_sweep_and_cli(tmp_path, monkeypa
     assert code == 0 and (tmp_path / "cli" / "courtyard.exr").is_file()
     assert main(["render", "--estimator", "bitmask", "--sectors", "40", "--device", "cpu"]) == 2
     assert "sectors must be an integer in [1, 32]" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("what", ["scene", "camera"])
+def test_a_scene_or_camera_of_another_type_is_named(what, tmp_path):
+    """Not a crash inside the rasteriser or the ray tracer: the argument and what it must be."""
+    scene = hw.builtin_scene("courtyard")
+    camera = hw.builtin_camera("courtyard", 16, 12)
+    args = {"scene": scene, "camera": camera} | {what: None}
+    message = f"{what} must be a hbao_warp.{what.capitalize()}"
+    for call in (lambda: hw.render(args["scene"], args["camera"], device="cpu"),
+                 lambda: hw.rasterize(args["scene"], args["camera"], device="cpu"),
+                 lambda: hw.reference_ao(args["scene"], args["camera"], 0.5, samples=1, device="cpu"),
+                 lambda: hw.reference_key(args["scene"], args["camera"], 0.5)):
+        with pytest.raises(ValueError, match=message):
+            call()
+    gbuffer = hw.rasterize(scene, camera, device="cpu")
+    with pytest.raises(ValueError, match=message):  # the G-buffer given, the scene and camera still traced
+        hw.reference_ao(args["scene"], args["camera"], 0.5, samples=1, gbuffer=gbuffer, device="cpu")
+    with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
+        hw.save_gbuffer(tmp_path, gbuffer)
