@@ -556,6 +556,9 @@ def _gbuffer_arrays(gbuffer: GBuffer, device):
 def resolve_ao_radius(gbuffer: GBuffer, params: HBAOParams, radius: float | None = None) -> float:
     """World radius: ``radius`` if given, else ``params.resolve_radius(gbuffer.scene_width)``, else a
     quarter of the largest extent of the covered view-space positions."""
+    _check_gbuffer(gbuffer)
+    if not isinstance(params, HBAOParams):
+        raise ValueError(f"params must be an HBAOParams, got {type(params).__name__}")
     if radius is not None:
         ok = isinstance(radius, (int, float, np.floating)) and not isinstance(radius, bool)
         if not (ok and 0 < radius <= FLOAT32_MAX):  # also refuses nan and inf

@@ -173,6 +173,8 @@ class Frame:
 
     def __init__(self, scene, camera: Camera, params: HBAOParams | None = None, device=None, smooth_normals=False):
         self.params = HBAOParams() if params is None else params
+        if not isinstance(self.params, HBAOParams):
+            raise ValueError(f"params must be an HBAOParams, got {type(self.params).__name__}")
         self.device = resolve_device(device)
         self.rasterizer = Rasterizer(scene, camera, device=self.device, smooth_normals=smooth_normals)
         self.gbuffer = self.rasterizer.gbuffer

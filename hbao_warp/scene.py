@@ -535,6 +535,8 @@ _BUILTIN_VIEWS = {
 def camera_looking_at(scene: Scene, eye, target, width: int = 640, height: int = 480,
                       fov_y: float = 40.0, up=(0.0, 1.0, 0.0)) -> Camera:
     """A look-at camera whose near and far planes bracket ``scene``'s bounding sphere as seen from ``eye``."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a hbao_warp.Scene, got {type(scene).__name__}")
     lo, hi = (np.asarray(b, dtype=np.float64) for b in scene.bounds)
     radius = 0.5 * float(np.linalg.norm(hi - lo))
     distance = float(np.linalg.norm(np.asarray(eye, dtype=np.float64) - 0.5 * (lo + hi)))

@@ -298,3 +298,18 @@ def test_a_scene_or_camera_of_another_type_is_named(what, tmp_path):
         hw.reference_ao(args["scene"], args["camera"], 0.5, samples=1, gbuffer=gbuffer, device="cpu")
     with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
         hw.save_gbuffer(tmp_path, gbuffer)
+    with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
+        hw.converged_ao(None, hw.HBAOParams())
+    if what == "scene":
+        for call in (lambda: hw.Camera.frame(None), lambda: hw.camera_looking_at(None, (0, 0, 1), (0, 0, 0)),
+                     lambda: hw.camera_orbit(None, camera)):
+            with pytest.raises(ValueError, match="scene must be a hbao_warp.Scene"):
+                call()
+
+
+def test_frame_names_parameters_of_another_type():
+    from hbao_warp.pipeline import Frame
+
+    scene = hw.builtin_scene("courtyard")
+    with pytest.raises(ValueError, match="params must be an HBAOParams, got str"):
+        Frame(scene, hw.builtin_camera("courtyard", 16, 12), "8x8", device="cpu")
