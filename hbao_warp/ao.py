@@ -643,6 +643,26 @@ def hbao_raw(
     return out
 
 
+def ao_input(ao, gbuffer: GBuffer, device) -> wp.array:
+    """``ao``, (H, W) float32 ambient visibility over ``gbuffer`` (numpy or Warp), as a Warp array
+    on ``device``; ValueError if it is not one of the G-buffer's shape, or if a numpy array holds
+    non-finite values at covered pixels. A Warp array is not read back (that would cost a copy a
+    frame): whatever it holds, the blur and the composite write finite values."""
+    shape = tuple(gbuffer.depth.shape)
+    if isinstance(ao, np.ndarray):
+        host = np.asarray(ao)
+        if host.shape == shape and np.issubdtype(host.dtype, np.number):
+            covered = gbuffer.mask.numpy().astype(bool)
+            bad = int(np.count_nonzero(~np.isfinite(host[covered])))
+            if bad:
+                raise ValueError(f"ao has {bad} covered pixels that are not finite (ambient visibility is in [0, 1])")
+        ao = wp.array(np.ascontiguousarray(ao, dtype=np.float32), dtype=wp.float32, device=device)
+    if not isinstance(ao, wp.array) or tuple(ao.shape) != shape or ao.dtype != wp.float32:
+        raise ValueError(f"ao must be a float32 array of shape {shape} (the gbuffer's), "
+                         f"got {getattr(ao, 'dtype', type(ao))} {getattr(ao, 'shape', '')}")
+    return _on_device(ao, device)
+
+
 def output_array(out, shape, dtype, device) -> wp.array:
     """``out`` checked against the shape, dtype and device a stage writes, or a new array.
 

@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import _check_gbuffer, _on_device, output_array
+from .ao import _check_gbuffer, _on_device, ao_input, output_array
 from .lean import load_word, mask_words_fit, store_word, word_byte_set, words_aligned
 from .raster import GBuffer
 
@@ -387,7 +387,7 @@ def checked_blur_input(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, d
     if not (ok and math.isfinite(sharpness) and sharpness >= 0):
         raise ValueError(f"sharpness must be a finite number >= 0, got {sharpness!r}")
     dev = gbuffer.device if device is None else resolve_device(device)
-    return shape, dev, _check_blur_input(ao, shape, dev)
+    return shape, dev, ao_input(ao, gbuffer, dev)
 
 
 def blur_pass_args(gbuffer: GBuffer, radius_px: int, sharpness: float, device) -> list:
@@ -408,11 +408,3 @@ def flat(a: wp.array, output: str | None = None) -> wp.array:
     if output is not None:
         raise ValueError(f"{output} must be a contiguous array")
     return wp.clone(a).flatten()
-
-
-def _check_blur_input(ao, shape, dev) -> wp.array:
-    if isinstance(ao, np.ndarray):
-        ao = wp.array(np.ascontiguousarray(ao, dtype=np.float32), dtype=wp.float32, device=dev)
-    if not isinstance(ao, wp.array) or tuple(ao.shape) != shape or ao.dtype != wp.float32:
-        raise ValueError(f"ao must be a float32 array of shape {shape} (the gbuffer's), got {getattr(ao, 'dtype', type(ao))} {getattr(ao, 'shape', '')}")
-    return _on_device(ao, dev)

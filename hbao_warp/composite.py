@@ -8,7 +8,7 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import AOResult, _check_gbuffer, _on_device, output_array
+from .ao import AOResult, _check_gbuffer, _on_device, ao_input, output_array
 from .blur import bilateral_at, blur_pass_args, checked_blur_input, flat, launch_pass
 from .raster import GBuffer
 
@@ -133,15 +133,12 @@ def composite(
     dev = gbuffer.device if device is None else resolve_device(device)
     if isinstance(ao, AOResult):
         ao = ao.blurred
-    if isinstance(ao, np.ndarray):
-        ao = wp.array(np.ascontiguousarray(ao, dtype=np.float32), dtype=wp.float32, device=dev)
-    if not isinstance(ao, wp.array) or tuple(ao.shape) != shape or ao.dtype != wp.float32:
-        raise ValueError(f"ao must be a float32 array of shape {shape} (the gbuffer's), got {getattr(ao, 'dtype', type(ao))} {getattr(ao, 'shape', '')}")
+    ao = ao_input(ao, gbuffer, dev)
     shading = shading_args(light_dir_view, albedo, ambient, diffuse, background)
     out = output_array(out, shape, wp.vec3, dev)
     out_flat = flat(out, "out")  # checked before anything is launched
     wp.launch(composite_kernel, dim=shape[0] * shape[1],
-              inputs=[flat(_on_device(ao, dev)), flat(_on_device(gbuffer.normal, dev)), flat(_on_device(gbuffer.mask, dev)),
+              inputs=[flat(ao), flat(_on_device(gbuffer.normal, dev)), flat(_on_device(gbuffer.mask, dev)),
                       *shading],
               outputs=[out_flat], device=dev)
     return out

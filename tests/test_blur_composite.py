@@ -257,6 +257,31 @@ def test_composite_is_finite_on_nan_background_and_rejects_bad_input():
         composite(a[:3], gb)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_host_ao_image_with_non_finite_covered_pixels_is_refused(bad):
+    """A numpy AO image is checked where it is covered (not where it is background); a Warp array
+    is not read back, and the stages still write finite values from it."""
+    from hbao_warp.composite import blur_composite
+
+    gb, _, _ = corner_scene(32, 24)
+    mask = gb.mask.numpy().astype(bool)
+    a = np.full((24, 32), 0.5, np.float32)
+    a[~mask] = np.nan  # background: never read
+    assert np.isfinite(to_numpy_rgb(composite(a, gb))).all()
+    assert np.isfinite(bilateral_blur(a, gb, 2, 40.0, device=DEVICE).numpy()).all()
+    j, i = np.argwhere(mask)[7]
+    a[j, i] = bad
+    scratch = [wp.empty((24, 32), dtype=float, device=DEVICE) for _ in range(2)]
+    image = wp.empty((24, 32), dtype=wp.vec3, device=DEVICE)
+    for call in (lambda ao: composite(ao, gb), lambda ao: bilateral_blur(ao, gb, 2, 40.0, device=DEVICE),
+                 lambda ao: blur_composite(ao, gb, 2, 40.0, *scratch, image, device=DEVICE)):
+        with pytest.raises(ValueError, match="ao has 1 covered pixels that are not finite"):
+            call(a)
+        out = call(wp.array(a, device=DEVICE))
+        values = to_numpy_rgb(out) if out.dtype == wp.vec3 else out.numpy()
+        assert np.isfinite(values).all() and values.min() >= 0.0 and values.max() <= 1.0
+
+
 def test_composite_of_a_strided_view_and_a_strided_output():
     # The kernel reads flat views: a strided AO is copied first (the same image); a strided
     # output cannot be written through a flat view and is refused by name, before any launch.
