@@ -650,10 +650,9 @@ def ao_input(ao, gbuffer: GBuffer, device) -> wp.array:
     frame): whatever it holds, the blur and the composite write finite values."""
     shape = tuple(gbuffer.depth.shape)
     if isinstance(ao, np.ndarray):
-        host = np.asarray(ao)
-        if host.shape == shape and np.issubdtype(host.dtype, np.number):
+        if ao.shape == shape and np.issubdtype(ao.dtype, np.number):
             covered = gbuffer.mask.numpy().astype(bool)
-            bad = int(np.count_nonzero(~np.isfinite(host[covered])))
+            bad = int(np.count_nonzero(~np.isfinite(ao[covered])))
             if bad:
                 raise ValueError(f"ao has {bad} covered pixels that are not finite (ambient visibility is in [0, 1])")
         ao = wp.array(np.ascontiguousarray(ao, dtype=np.float32), dtype=wp.float32, device=device)
