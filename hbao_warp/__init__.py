@@ -30,7 +30,7 @@ from .io import (
     write_png,
 )
 from .params import HBAOParams
-from .pipeline import RenderResult, render
+from .pipeline import Frame, RenderResult, render
 from .raster import GBuffer, Rasterizer, rasterize
 from .reference import RayTracer, ReferenceResult, reference_ao, reference_ao_cached, reference_ao_embree, reference_key
 from .metrics import compare, error_map, flip_error, ssim
