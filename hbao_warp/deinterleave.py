@@ -17,7 +17,10 @@ position q reads the layer texel whose centre is nearest, ``floor((q - a - 0.5) 
 the sample is reconstructed as in :func:`~hbao_warp.ao.surface_at`: the texel's height above the
 tangent plane, placed on the exact view ray through q. Open planes stay at A = 1. The texel can
 lie up to 2 pixels from q on each axis, so the height field is read more coarsely than by the
-interleaved kernel. Results go straight to their full-resolution pixels (no reinterleave pass).
+interleaved kernel; on small images that shows as a darker image (the courtyard's view, 8 x 8,
+blurred, against a 64-ray reference: a bias 0.009 below the interleaved kernel's at 160 x 120,
+0.003 at 320 x 240, 0.001 at 640 x 480, the same RMSE within 0.0012). Results go straight to
+their full-resolution pixels (no reinterleave pass).
 
 The kernel is the lean one of :mod:`hbao_warp.lean` (runtime loops, one division per sample),
 compiled with fast math when ``HBAOParams.fast_math`` is set and with IEEE arithmetic otherwise.
