@@ -546,16 +546,19 @@ def camera_looking_at(scene: Scene, eye, target, width: int = 640, height: int =
 
 
 def camera_orbit(scene: Scene, last: Camera, frames: int = 8, degrees: float = 2.0, dolly: float = 0.015) -> list[Camera]:
-    """A moving camera for previous-frame reuse: ``frames`` cameras that end at ``last``'s pose.
+    """A moving camera for previous-frame reuse: ``frames`` cameras, the last of them ``last``.
 
     Frame ``k`` (0-based) is ``last`` turned by ``degrees * (k - frames + 1)`` about the axis
     through its target along its ``up``, and pulled back from the target by the factor
-    ``1 + dolly * (frames - 1 - k)``: the camera orbits and moves in, reaching ``last`` on the final
-    frame. Each camera keeps ``last``'s target, up, field of view and resolution; its near and far
-    planes bracket ``scene`` from its own eye (:func:`camera_looking_at`), so the pulled-back
-    frames do not clip the scene. ``degrees`` is any finite angle (negative turns the other way),
-    ``dolly`` a finite number >= 0 (0: orbit only).
+    ``1 + dolly * (frames - 1 - k)``: the camera orbits and moves in, and the final frame is
+    ``last`` itself (so its reference is the one of ``last``). The others keep ``last``'s target,
+    up, field of view and resolution, with near and far planes that bracket ``scene`` from their
+    own eye (:func:`camera_looking_at`), so the pulled-back frames do not clip the scene.
+    ``degrees`` is any finite angle (negative turns the other way), ``dolly`` a finite number >= 0
+    (0: orbit only).
     """
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a hbao_warp.Scene, got {type(scene).__name__}")
     if not isinstance(last, Camera):
         raise ValueError(f"last must be a hbao_warp.Camera, got {type(last).__name__}")
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
@@ -571,14 +574,14 @@ def camera_orbit(scene: Scene, last: Camera, frames: int = 8, degrees: float = 2
     axis = np.asarray(last.up, dtype=np.float64)
     axis = axis / np.linalg.norm(axis)
     cameras = []
-    for k in range(int(frames)):
+    for k in range(int(frames) - 1):
         a = math.radians(float(degrees) * (k - frames + 1))
         c, s = math.cos(a), math.sin(a)
         # Rodrigues' rotation of the eye's offset about the up axis.
         turned = offset * c + np.cross(axis, offset) * s + axis * (axis @ offset) * (1.0 - c)
         eye = target + turned * (1.0 + float(dolly) * (frames - 1 - k))
         cameras.append(camera_looking_at(scene, tuple(eye), tuple(target), last.width, last.height, last.fov_y, last.up))
-    return cameras
+    return cameras + [last]
 
 
 def builtin_camera(

@@ -302,7 +302,7 @@ def test_a_scene_or_camera_of_another_type_is_named(what, tmp_path):
         hw.converged_ao(None, hw.HBAOParams())
     if what == "scene":
         for call in (lambda: hw.Camera.frame(None), lambda: hw.camera_looking_at(None, (0, 0, 1), (0, 0, 0)),
-                     lambda: hw.camera_orbit(None, camera)):
+                     lambda: hw.camera_orbit(None, camera), lambda: hw.camera_orbit(None, camera, frames=1)):
             with pytest.raises(ValueError, match="scene must be a hbao_warp.Scene"):
                 call()
 

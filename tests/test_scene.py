@@ -453,10 +453,9 @@ def test_camera_orbit_ends_at_the_last_view_and_turns_about_up():
     scene = builtin_scene("courtyard")
     last = builtin_camera("courtyard", 64, 48)
     cameras = camera_orbit(scene, last, frames=5, degrees=3.0, dolly=0.02)
-    assert len(cameras) == 5
-    np.testing.assert_allclose(cameras[-1].eye, last.eye, atol=1e-12)
+    assert len(cameras) == 5 and cameras[-1] == last
     target, offset = np.asarray(last.target), np.asarray(last.eye) - np.asarray(last.target)
-    for k, cam in enumerate(cameras):
+    for k, cam in enumerate(cameras[:-1]):
         # Frame k by hand: the up axis is +y, so the turn by a is x' = c x + s z, z' = -s x + c z.
         a = math.radians(3.0 * (k - 4))
         c, s = math.cos(a), math.sin(a)
@@ -476,7 +475,7 @@ def test_camera_orbit_ends_at_the_last_view_and_turns_about_up():
         off = np.asarray(cam.eye) - np.asarray(cam.target)
         assert off @ up == pytest.approx(offset @ up, abs=1e-9)
         assert np.linalg.norm(off) == pytest.approx(np.linalg.norm(offset), rel=1e-12)
-    assert camera_orbit(scene, last, frames=1)[0].eye == pytest.approx(last.eye)
+    assert camera_orbit(scene, last, frames=1) == [last]
 
 
 @pytest.mark.parametrize("kwargs, message", [
