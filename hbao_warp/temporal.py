@@ -359,8 +359,8 @@ class TemporalAO:
 
 def hbao_sequence(scene, cameras, params: HBAOParams | None = None, alpha: float = 0.1, depth_tolerance: float = 0.05,
                   device=None, noise: str | None = None, clamp_frames: bool = False) -> list[np.ndarray]:
-    """Raw AO of every camera of ``cameras`` (all of one resolution) with previous-frame reuse.
-    (:func:`~hbao_warp.scene.camera_orbit` makes a moving camera that ends at a given view.)
+    """Raw AO of every camera of ``cameras`` (all of one resolution) with previous-frame reuse;
+    :func:`~hbao_warp.scene.camera_orbit` makes such a sequence, a camera moving to a given view.
 
     The radius is the one ``params`` gives for ``scene``. ``alpha`` in (0, 1] is the moving
     average's weight of the current frame (1 turns reuse off); ``depth_tolerance`` in (0, 1] is

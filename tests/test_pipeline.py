@@ -281,7 +281,7 @@ def test_baseline_estimators_run_through_render_sweep_and_cli(tmp_path, monkeypa
 
 
 @pytest.mark.parametrize("what", ["scene", "camera"])
-def test_a_scene_or_camera_of_another_type_is_named(what, tmp_path):
+def test_a_scene_or_camera_of_another_type_is_named(what):
     """Not a crash inside the rasteriser or the ray tracer: the argument and what it must be."""
     scene = hw.builtin_scene("courtyard")
     camera = hw.builtin_camera("courtyard", 16, 12)
@@ -296,10 +296,6 @@ def test_a_scene_or_camera_of_another_type_is_named(what, tmp_path):
     gbuffer = hw.rasterize(scene, camera, device="cpu")
     with pytest.raises(ValueError, match=message):  # the G-buffer given, the scene and camera still traced
         hw.reference_ao(args["scene"], args["camera"], 0.5, samples=1, gbuffer=gbuffer, device="cpu")
-    with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
-        hw.save_gbuffer(tmp_path, gbuffer)
-    with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
-        hw.converged_ao(None, hw.HBAOParams())
     if what == "scene":
         for call in (lambda: hw.Camera.frame(None), lambda: hw.camera_looking_at(None, (0, 0, 1), (0, 0, 0)),
                      lambda: hw.camera_orbit(None, camera), lambda: hw.camera_orbit(None, camera, frames=1)):
@@ -307,9 +303,15 @@ def test_a_scene_or_camera_of_another_type_is_named(what, tmp_path):
                 call()
 
 
-def test_frame_names_parameters_of_another_type():
-    from hbao_warp.pipeline import Frame
-
+def test_frame_params_and_gbuffer_arguments_of_another_type_are_named(tmp_path):
     scene = hw.builtin_scene("courtyard")
+    camera = hw.builtin_camera("courtyard", 16, 12)
     with pytest.raises(ValueError, match="params must be an HBAOParams, got str"):
-        Frame(scene, hw.builtin_camera("courtyard", 16, 12), "8x8", device="cpu")
+        hw.Frame(scene, camera, "8x8", device="cpu")
+    gbuffer = hw.rasterize(scene, camera, device="cpu")
+    with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
+        hw.save_gbuffer(tmp_path, gbuffer)  # the folder first: the arguments swapped
+    with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
+        hw.converged_ao(None, hw.HBAOParams())
+    with pytest.raises(ValueError, match="params must be an HBAOParams, got NoneType"):
+        hw.resolve_ao_radius(gbuffer, None)
