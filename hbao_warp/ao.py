@@ -597,8 +597,7 @@ def hbao_raw(
     (see :func:`resolve_ao_radius`).
     """
     params = _check_params(params)
-    _check_gbuffer(gbuffer)
-    world_radius = resolve_ao_radius(gbuffer, params, radius)
+    world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
     if params.estimator != "hbao":
         from .baselines import estimate  # baselines imports this module
 

@@ -80,7 +80,6 @@ from .ao import (
     HALF_PI,
     REL_EPS,
     TWO_PI,
-    _check_gbuffer,
     _check_params,
     _gbuffer_arrays,
     covered_depth,
@@ -576,8 +575,7 @@ def bitmask_thickness(radius: float, thickness: float | None = None) -> float:
 
 def _prepare(gbuffer, params, radius, device):
     params = _check_params(params)
-    _check_gbuffer(gbuffer)
-    world_radius = resolve_ao_radius(gbuffer, params, radius)
+    world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
     dev, depth, normal, mask = _gbuffer_arrays(gbuffer, device)
     if params.normals == "depth":
         normal = depth_normals(gbuffer, device=dev)

@@ -176,10 +176,9 @@ class Camera:
 
         ``near`` and ``far`` bracket the bounding sphere, so depth precision is spent on the scene.
         """
-        from .scene import Scene  # scene.py builds on this module
+        from .scene import check_scene  # scene.py builds on this module
 
-        if not isinstance(scene, Scene):
-            raise ValueError(f"scene must be a hbao_warp.Scene, got {type(scene).__name__}")
+        check_scene(scene)
         _check_image(width, height, fov_y)  # before they divide anything
         d = _vec3("direction", direction)
         if np.linalg.norm(d) == 0.0:

@@ -73,12 +73,17 @@ class Scene:
         return Scene(v.astype(np.float32), self.faces, self.name)
 
 
-def check_scene_and_camera(scene, camera) -> None:
-    """ValueError unless ``scene`` is a :class:`Scene` and ``camera`` a :class:`~hbao_warp.Camera`:
-    the stages read their arrays and matrices, and anything else would fail deep inside them."""
+def check_scene(scene) -> None:
+    """ValueError unless ``scene`` is a :class:`Scene`: the stages read its arrays and bounds, and
+    anything else would fail deep inside them."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a hbao_warp.Scene (load_scene, builtin_scene or Scene(vertices, faces)), "
                          f"got {type(scene).__name__}")
+
+
+def check_scene_and_camera(scene, camera) -> None:
+    """:func:`check_scene`, and ValueError unless ``camera`` is a :class:`~hbao_warp.Camera`."""
+    check_scene(scene)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a hbao_warp.Camera, got {type(camera).__name__}")
 
@@ -535,8 +540,7 @@ _BUILTIN_VIEWS = {
 def camera_looking_at(scene: Scene, eye, target, width: int = 640, height: int = 480,
                       fov_y: float = 40.0, up=(0.0, 1.0, 0.0)) -> Camera:
     """A look-at camera whose near and far planes bracket ``scene``'s bounding sphere as seen from ``eye``."""
-    if not isinstance(scene, Scene):
-        raise ValueError(f"scene must be a hbao_warp.Scene, got {type(scene).__name__}")
+    check_scene(scene)
     lo, hi = (np.asarray(b, dtype=np.float64) for b in scene.bounds)
     radius = 0.5 * float(np.linalg.norm(hi - lo))
     distance = float(np.linalg.norm(np.asarray(eye, dtype=np.float64) - 0.5 * (lo + hi)))
@@ -557,8 +561,7 @@ def camera_orbit(scene: Scene, last: Camera, frames: int = 8, degrees: float = 2
     ``degrees`` is any finite angle (negative turns the other way), ``dolly`` a finite number >= 0
     (0: orbit only).
     """
-    if not isinstance(scene, Scene):
-        raise ValueError(f"scene must be a hbao_warp.Scene, got {type(scene).__name__}")
+    check_scene(scene)
     if not isinstance(last, Camera):
         raise ValueError(f"last must be a hbao_warp.Camera, got {type(last).__name__}")
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
