@@ -37,7 +37,7 @@ import warp as wp
 
 from ._device import resolve_device
 from .camera import project, unproject, view_ray
-from .params import ATTENUATION_CODE, FLOAT32_MAX, HBAOParams
+from .params import ATTENUATION_CODE, FLOAT32_MAX, HBAOParams, params_or_default
 from .raster import GBuffer
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
@@ -596,7 +596,7 @@ def hbao_raw(
     ``radius`` (world units) overrides the one ``params`` and the G-buffer give
     (see :func:`resolve_ao_radius`).
     """
-    params = _check_params(params)
+    params = params_or_default(params)
     world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
     if params.estimator != "hbao":
         from .baselines import estimate  # baselines imports this module
@@ -674,14 +674,6 @@ def output_array(out, shape, dtype, device) -> wp.array:
     return out
 
 
-def _check_params(params) -> HBAOParams:
-    if params is None:
-        return HBAOParams()
-    if not isinstance(params, HBAOParams):
-        raise ValueError(f"params must be an HBAOParams or None, got {type(params).__name__}")
-    return params
-
-
 def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device=None, timer=None) -> AOResult:
     """HBAO of a G-buffer: raw visibility, its cross-bilateral blur and the radius used.
 
@@ -692,7 +684,7 @@ def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device
     """
     from .blur import bilateral_blur
 
-    params = _check_params(params)
+    params = params_or_default(params)
     height, width = _check_gbuffer(gbuffer)
     if camera is not None:
         if (getattr(camera, "width", None), getattr(camera, "height", None)) != (width, height) or not np.allclose(

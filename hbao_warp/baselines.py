@@ -80,7 +80,6 @@ from .ao import (
     HALF_PI,
     REL_EPS,
     TWO_PI,
-    _check_params,
     _gbuffer_arrays,
     covered_depth,
     depth_normals,
@@ -94,7 +93,7 @@ from .ao import (
     surface_at,
 )
 from .camera import unproject
-from .params import ATTENUATION_CODE, HBAOParams
+from .params import ATTENUATION_CODE, HBAOParams, params_or_default
 from .raster import GBuffer
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
@@ -553,7 +552,7 @@ def reference_settings(estimator: str, params: HBAOParams | None = None, sector_
     for ``"none"``), nor is S-O's ``W(d)`` per sphere: with a falloff their scores include that
     difference.
     """
-    params = _check_params(params)
+    params = params_or_default(params)
     attenuation = "none" if estimator == "bitmask" else params.attenuation
     return {"weighting": weighting_of(estimator, sector_weighting), "attenuation": attenuation}
 
@@ -574,7 +573,7 @@ def bitmask_thickness(radius: float, thickness: float | None = None) -> float:
 
 
 def _prepare(gbuffer, params, radius, device):
-    params = _check_params(params)
+    params = params_or_default(params)
     world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
     dev, depth, normal, mask = _gbuffer_arrays(gbuffer, device)
     if params.normals == "depth":
@@ -661,7 +660,7 @@ def estimate(
     _check_estimator(estimator)
     _check_extras(thickness, sectors, sector_weighting, multibounce_albedo, falloff_range)
     if estimator in ("hbao",) + HBAO_ALIASES:
-        params = _check_params(params)
+        params = params_or_default(params)
         if estimator in HBAO_ALIASES:
             params = params.replace(formulation=estimator)
         return hbao_raw(gbuffer, params, radius=radius, device=device)

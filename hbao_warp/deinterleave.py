@@ -35,7 +35,7 @@ import warp as wp
 from ._device import resolve_device
 from .lean import (LAYERED_BLOCK_DIM, Deinterleave, depth_inputs, layered_launch_dim, lean_args, lean_kernels,
                    lean_layered_gather_floor_kernel, plan_registers)
-from .params import ATTENUATION_CODE, HBAOParams
+from .params import ATTENUATION_CODE, HBAOParams, params_or_default
 
 wp.set_module_options({"enable_backward": False})
 
@@ -112,8 +112,7 @@ def hbao_deinterleaved(gbuffer, params: HBAOParams | None = None, radius: float 
     """Raw "horizon" AO (H, W) float32 computed on 4x4 deinterleaved layers (see the module
     docstring); ``params.deinterleaved`` is taken as True, its other fields apply (half resolution
     included). ``radius`` as in :func:`~hbao_warp.ao.hbao_raw`; ``out`` is written in place if given."""
-    from .ao import _check_params
     from .fast import AOPlan
 
-    params = _check_params(params)
+    params = params_or_default(params)
     return AOPlan(gbuffer, params.replace(deinterleaved=True), radius=radius, device=device, out=out).run()

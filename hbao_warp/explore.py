@@ -16,7 +16,7 @@ import numpy as np
 from . import io, metrics, pipeline
 from . import reference as _reference
 from ._device import resolve_device
-from .params import FORMULATIONS, HBAOParams
+from .params import FORMULATIONS, HBAOParams, params_or_default
 
 # Colour range of the signed error image: errors beyond it saturate.
 ERROR_LIMIT = io.ERROR_LIMIT
@@ -46,9 +46,7 @@ class Explorer:
 
         self.scene, self.camera = scene, camera
         self.device = resolve_device(device)
-        self.params = HBAOParams() if params is None else params
-        if not isinstance(self.params, HBAOParams):
-            raise ValueError(f"params must be an HBAOParams or None, got {type(self.params).__name__}")
+        self.params = params_or_default(params)
         if isinstance(reference_samples, bool) or not isinstance(reference_samples, int) or reference_samples < 1:
             raise ValueError(f"reference_samples must be an integer >= 1, got {reference_samples!r}")
         self.reference_samples = reference_samples

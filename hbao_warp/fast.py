@@ -32,7 +32,6 @@ from ._device import resolve_device, time_gpu
 from .ao import (
     TWO_PI,
     _check_gbuffer,
-    _check_params,
     _gbuffer_arrays,
     covered_depth,
     depth_normals_kernel,
@@ -44,7 +43,7 @@ from .ao import (
     split_kernel,
 )
 from .lean import depth_inputs, lean_args, lean_gather_floor_kernel, lean_kernels, packed_launch_dim, plan_registers
-from .params import ATTENUATION_CODE, HBAOParams
+from .params import ATTENUATION_CODE, HBAOParams, params_or_default
 from .raster import GBuffer
 
 wp.set_module_options({"enable_backward": False})
@@ -299,7 +298,7 @@ class AOPlan:
 
     def __init__(self, gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None,
                  device=None, out=None):
-        self.params = params = _check_params(params)
+        self.params = params = params_or_default(params)
         self.shape = _check_gbuffer(gbuffer)
         self.radius = resolve_ao_radius(gbuffer, params, radius)
         self.device, depth, normal, mask = _gbuffer_arrays(gbuffer, device)

@@ -198,3 +198,13 @@ class HBAOParams:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def params_or_default(params) -> HBAOParams:
+    """``params``, or the documented defaults for None; anything else is refused by name (every
+    public entry point that takes optional parameters goes through here)."""
+    if params is None:
+        return HBAOParams()
+    if not isinstance(params, HBAOParams):
+        raise ValueError(f"params must be an HBAOParams or None, got {type(params).__name__}")
+    return params

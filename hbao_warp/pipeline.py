@@ -16,7 +16,7 @@ from .blur import bilateral_blur
 from .camera import Camera
 from .composite import blur_composite, composite, to_numpy_rgb
 from .fast import AOPlan, uses_ao_plan
-from .params import HBAOParams
+from .params import HBAOParams, params_or_default
 from .raster import GBuffer, Rasterizer, rasterize
 
 
@@ -138,9 +138,7 @@ def render(
 
     ``params`` defaults to :class:`HBAOParams` (radius a quarter of the scene width).
     """
-    params = HBAOParams() if params is None else params
-    if not isinstance(params, HBAOParams):
-        raise ValueError(f"params must be an HBAOParams, got {type(params).__name__}")
+    params = params_or_default(params)
     dev = resolve_device(device)
     timer = StageTimer(dev)
     if gbuffer is None:
@@ -172,9 +170,7 @@ class Frame:
     """
 
     def __init__(self, scene, camera: Camera, params: HBAOParams | None = None, device=None, smooth_normals=False):
-        self.params = HBAOParams() if params is None else params
-        if not isinstance(self.params, HBAOParams):
-            raise ValueError(f"params must be an HBAOParams, got {type(self.params).__name__}")
+        self.params = params_or_default(params)
         self.device = resolve_device(device)
         self.rasterizer = Rasterizer(scene, camera, device=self.device, smooth_normals=smooth_normals)
         self.gbuffer = self.rasterizer.gbuffer

@@ -47,9 +47,9 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import _check_gbuffer, _check_params, covered_depth, hbao_raw, horizon_visibility, resolve_ao_radius
+from .ao import _check_gbuffer, covered_depth, hbao_raw, horizon_visibility, resolve_ao_radius
 from .camera import Camera, project, unproject
-from .params import ATTENUATION_CODE, HBAOParams
+from .params import ATTENUATION_CODE, HBAOParams, params_or_default
 from .raster import GBuffer, Rasterizer
 
 wp.set_module_options({"enable_backward": False})
@@ -241,7 +241,7 @@ class TemporalAO:
         for name, value in (("width", width), ("height", height)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        self.params = params = _check_params(params)
+        self.params = params = params_or_default(params)
         _check_number("alpha", alpha, 0.0, 1.0)
         _check_number("depth_tolerance", depth_tolerance, 0.0, 1.0)
         if noise not in NOISES:
@@ -370,7 +370,7 @@ def hbao_sequence(scene, cameras, params: HBAOParams | None = None, alpha: float
     allows it and "independent" elsewhere; ``clamp_frames``: see :class:`TemporalAO`. Returns one
     (H, W) float32 array per frame, the accumulated visibility in [0, 1] (background 1).
     """
-    params = _check_params(params)
+    params = params_or_default(params)
     cameras = list(cameras)
     if not cameras or not all(isinstance(c, Camera) for c in cameras):
         raise ValueError("cameras must be a non-empty sequence of hbao_warp.Camera")

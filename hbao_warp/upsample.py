@@ -29,11 +29,11 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import (GRAZING, _check_gbuffer, _check_params, _on_device, covered_depth_at, facing_normal, mask_depth,
+from .ao import (GRAZING, _check_gbuffer, _on_device, covered_depth_at, facing_normal, mask_depth,
                  tangent_plane_depth)
 from .camera import unproject, view_ray
 from .lean import load_word, mask_words_fit, store_word, word_byte_set, word_depth, words_aligned
-from .params import HBAOParams
+from .params import HBAOParams, params_or_default
 from .raster import GBuffer
 
 wp.set_module_options({"enable_backward": False})
@@ -712,5 +712,5 @@ def hbao_half(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float 
     """
     from .fast import AOPlan
 
-    params = _check_params(params)
+    params = params_or_default(params)
     return AOPlan(gbuffer, params.replace(ao_resolution="half"), radius=radius, device=device, out=out).run()

@@ -306,7 +306,7 @@ def test_a_scene_or_camera_of_another_type_is_named(what):
 def test_frame_params_and_gbuffer_arguments_of_another_type_are_named(tmp_path):
     scene = hw.builtin_scene("courtyard")
     camera = hw.builtin_camera("courtyard", 16, 12)
-    with pytest.raises(ValueError, match="params must be an HBAOParams, got str"):
+    with pytest.raises(ValueError, match="params must be an HBAOParams or None, got str"):
         hw.Frame(scene, camera, "8x8", device="cpu")
     gbuffer = hw.rasterize(scene, camera, device="cpu")
     with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
