@@ -1,53 +1,53 @@
-"""hbao-warp: screen-space horizon-based ambient occlusion in NVIDIA Warp, measured against ground truth.
+"""hbao-warp: screen-space ambient occlusion in NVIDIA Warp, measured against ray-traced ground truth.
 
-The pipeline, one module a stage: ``scene`` -> ``camera`` -> ``raster`` (G-buffer) -> ``ao``
-(HBAO, both formulations) -> ``blur`` -> ``composite``; ``reference`` is the ray-traced ground
-truth, ``metrics`` scores against it, ``sweep`` trades time for accuracy, ``io`` reads and writes
-images and ``cli`` is the ``hbao-warp`` command. ``render`` runs the whole frame in one call.
+The pipeline, one stage a module: ``scene`` -> ``camera`` -> ``raster`` (G-buffer) -> ``ao`` (every
+estimator, one kernel family) -> ``blur`` -> ``composite``; beside it ``reference`` (the ray-traced
+ground truth), ``metrics`` (scores against it) and ``sweep`` (time against accuracy). ``render``
+runs a whole frame in one call; ``cli`` is the ``hbao-warp`` command.
+
+The figures and the interactive explorer import matplotlib and ipywidgets, so they load when first
+used: ``hbao_warp.figures``, ``hbao_warp.explore``.
 """
 
-from ._device import StageTimer, resolve_device, time_gpu
-from .ao import AOResult, depth_normals, hbao, hbao_raw, resolve_ao_radius
-from .baselines import ESTIMATORS, bent_normals, estimate, gtao, reference_settings, weighting_of
+from .ao import AOPlan, AOResult, Estimator, hbao_raw, register_estimator
+from .ao.temporal import TemporalAO
 from .blur import bilateral_blur
-from .deinterleave import hbao_deinterleaved
-from .fast import AOPlan, fp32_rate
-from .temporal import TemporalAO, hbao_sequence
-from .upsample import hbao_half
 from .camera import Camera
-from .composite import composite, to_numpy_rgb
-from .config import data_dir, load_config, resolve_mesh_path, scene_from_config, validate_config
-from .io import (
-    ao_preview,
-    depth_preview,
-    error_preview,
-    load_gbuffer_exr,
-    normal_preview,
-    read_exr,
-    read_png,
-    save_gbuffer,
-    write_exr,
-    write_png,
-)
+from .composite import composite
+from .config import load_config
+from .io import read_exr, write_exr, write_png
+from .metrics import compare
 from .params import HBAOParams
-from .pipeline import Frame, RenderResult, render
-from .raster import GBuffer, Rasterizer, rasterize
-from .reference import RayTracer, ReferenceResult, reference_ao, reference_ao_cached, reference_ao_embree, reference_key
-from .metrics import compare, error_map, flip_error, ssim
-from .sweep import converged_ao, decompose_error, load_sweep_config, pareto, read_csv, sweep
-from .explore import explore
-from . import figures
-from .scene import (
-    BUILTIN_SCENES,
-    DEFAULT_SCENE,
-    MESH_EXTENSIONS,
-    Scene,
-    builtin_camera,
-    builtin_scene,
-    camera_looking_at,
-    camera_orbit,
-    load_scene,
-    vgroove_scene,
-)
+from .pipeline import Frame, RenderResult, hbao, render
+from .raster import GBuffer, rasterize
+from .reference import reference_ao
+from .scene import Scene, builtin_camera, builtin_scene, camera_orbit, load_scene
+from .sweep import decompose_error, pareto, sweep
 
 __version__ = "0.1.0"
+
+__all__ = [
+    # the pipeline
+    "Scene", "load_scene", "builtin_scene", "builtin_camera", "Camera", "camera_orbit", "GBuffer", "rasterize", "HBAOParams",
+    "hbao", "hbao_raw", "AOResult", "AOPlan", "TemporalAO", "bilateral_blur", "composite", "render", "Frame",
+    "RenderResult",
+    # ground truth, scores, studies
+    "reference_ao", "compare", "sweep", "pareto", "decompose_error",
+    # your own estimator
+    "Estimator", "register_estimator",
+    # files
+    "load_config", "read_exr", "write_exr", "write_png",
+    # loaded when used
+    "figures", "explore",
+]
+
+
+def __getattr__(name):
+    # matplotlib and ipywidgets only when a figure or the explorer is asked for.
+    import importlib
+
+    if name == "figures":
+        return importlib.import_module(".figures", __name__)
+    if name == "explore":
+        return importlib.import_module(".explorer", __name__).explore
+    raise AttributeError(f"module 'hbao_warp' has no attribute {name!r}")

@@ -9,8 +9,8 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import _check_gbuffer, _on_device, ao_input, output_array
-from .lean import load_word, mask_words_fit, store_word, word_byte_set, words_aligned
+from ._memory import (ao_input, check_gbuffer, load_word, mask_words_fit, on_device, output_array, store_word,
+                      word_byte_set, words_aligned)
 from .raster import GBuffer
 
 # No gradients are taken through these kernels: no backward code (half the compile time).
@@ -380,7 +380,7 @@ def checked_blur_input(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, d
     """``(shape, device, ao)`` for a blur of ``ao`` over ``gbuffer``: the arguments of
     :func:`bilateral_blur` checked (``ao`` a float32 array of the G-buffer's shape, numpy or Warp,
     on the device), so that a bad one raises before anything is launched."""
-    shape = _check_gbuffer(gbuffer)
+    shape = check_gbuffer(gbuffer)
     if isinstance(radius_px, bool) or not isinstance(radius_px, (int, np.integer)) or not 0 <= radius_px <= MAX_BLUR_RADIUS:
         raise ValueError(f"radius_px must be an integer in [0, {MAX_BLUR_RADIUS}], got {radius_px!r}")
     ok = isinstance(sharpness, (int, float, np.floating)) and not isinstance(sharpness, bool)
@@ -396,7 +396,7 @@ def blur_pass_args(gbuffer: GBuffer, radius_px: int, sharpness: float, device) -
     :func:`bilateral_blur`)."""
     sigma = 0.5 * (radius_px + 1)
     height, width = gbuffer.depth.shape
-    return [flat(_on_device(gbuffer.depth, device)), flat(_on_device(gbuffer.mask, device)), int(width), int(height),
+    return [flat(on_device(gbuffer.depth, device)), flat(on_device(gbuffer.mask, device)), int(width), int(height),
             int(radius_px), 1.0 / (2.0 * sigma * sigma), float(sharpness), 0 if gbuffer.depth_is_packed else 1]
 
 

@@ -226,7 +226,7 @@ def _reference_report(scene, camera, params, result, args) -> list:
     its AO; returns the paths written."""
     import numpy as np
 
-    from .baselines import reference_settings
+    from .params import reference_settings
     from .reference import reference_ao, reference_ao_cached, reference_cache_path
 
     settings = reference_settings(params.estimator, params, params.sector_weighting)

@@ -8,7 +8,8 @@ import numpy as np
 import warp as wp
 
 from ._device import resolve_device
-from .ao import AOResult, _check_gbuffer, _on_device, ao_input, output_array
+from ._memory import ao_input, check_gbuffer, on_device, output_array
+from .ao.api import AOResult
 from .blur import bilateral_at, blur_pass_args, checked_blur_input, flat, launch_pass
 from .raster import GBuffer
 
@@ -129,7 +130,7 @@ def composite(
     [0, 1]; ``ambient`` and ``diffuse`` are >= 0. Background pixels get ``background``.
     Returns an (H, W) ``wp.vec3`` array.
     """
-    shape = _check_gbuffer(gbuffer)
+    shape = check_gbuffer(gbuffer)
     dev = gbuffer.device if device is None else resolve_device(device)
     if isinstance(ao, AOResult):
         ao = ao.blurred
@@ -138,7 +139,7 @@ def composite(
     out = output_array(out, shape, wp.vec3, dev)
     out_flat = flat(out, "out")  # checked before anything is launched
     wp.launch(composite_kernel, dim=shape[0] * shape[1],
-              inputs=[flat(ao), flat(_on_device(gbuffer.normal, dev)), flat(_on_device(gbuffer.mask, dev)),
+              inputs=[flat(ao), flat(on_device(gbuffer.normal, dev)), flat(on_device(gbuffer.mask, dev)),
                       *shading],
               outputs=[out_flat], device=dev)
     return out
@@ -190,7 +191,7 @@ def blur_composite(ao, gbuffer: GBuffer, radius_px: int, sharpness: float, blurr
     pass_args = blur_pass_args(gbuffer, int(radius_px), sharpness, dev)
     launch_pass(flat(ao), pass_args, True, horizontal, bool(fast_math), "auto", dev)
     wp.launch(fused_kernel(bool(fast_math)), dim=shape[0] * shape[1],
-              inputs=[horizontal, *pass_args, flat(_on_device(gbuffer.normal, dev)), *args],
+              inputs=[horizontal, *pass_args, flat(on_device(gbuffer.normal, dev)), *args],
               outputs=outputs, device=dev)
     return out
 

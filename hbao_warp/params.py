@@ -7,9 +7,17 @@ from dataclasses import asdict, dataclass, replace
 
 FORMULATIONS = ("horizon", "split")
 # "hbao" is this toolkit's subject; the others are baselines and successors in the same harness
-# (hbao_warp.baselines), each scored against the reference with its own weighting.
+# (hbao_warp.ao.estimators), each scored against the reference with its own weighting.
 ESTIMATORS = ("hbao", "gtao", "bitmask", "ssao_so")
+# Names that select HBAO with a given formulation.
+HBAO_ALIASES = FORMULATIONS
 SECTOR_WEIGHTINGS = ("cosine", "uniform")
+# The weighting of the reference each estimator is scored against, and whether its reference
+# uses HBAOParams.attenuation ("params") or none; register_estimator_name adds a user's.
+_WEIGHTING = {"hbao": "uniform", "horizon": "uniform", "split": "uniform", "gtao": "cosine", "bitmask": "cosine",
+              "ssao_so": "cosine"}
+_ATTENUATION = {"bitmask": "none"}
+_USER_ESTIMATORS: list[str] = []
 ATTENUATIONS = ("quadratic", "linear", "none")
 NORMAL_SOURCES = ("gbuffer", "depth")
 AO_RESOLUTIONS = ("full", "half")
@@ -167,7 +175,7 @@ class HBAOParams:
         _check_int("blur_radius", self.blur_radius, 0, 32)
         _check_float("blur_sharpness", self.blur_sharpness, 0.0, 1e6)
         _check_float("contrast", self.contrast, 0.0, 16.0, lo_open=True)
-        _check_choice("estimator", self.estimator, ESTIMATORS)
+        _check_choice("estimator", self.estimator, estimator_names())
         if self.thickness is not None:
             _check_float("thickness", self.thickness, 0.0, FLOAT32_MAX, lo_open=True)
         _check_int("sectors", self.sectors, 1, 32)
@@ -208,3 +216,43 @@ def params_or_default(params) -> HBAOParams:
     if not isinstance(params, HBAOParams):
         raise ValueError(f"params must be an HBAOParams or None, got {type(params).__name__}")
     return params
+
+
+def estimator_names() -> tuple[str, ...]:
+    """Every name ``HBAOParams.estimator`` accepts: the built-ins, then registered ones."""
+    return ESTIMATORS + tuple(_USER_ESTIMATORS)
+
+
+def register_estimator_name(name: str, weighting: str, attenuation: str = "params") -> None:
+    """Let ``HBAOParams(estimator=name)`` through, scored against the ``weighting`` reference
+    (:func:`hbao_warp.ao.register_estimator` calls this)."""
+    if name not in _USER_ESTIMATORS:
+        _USER_ESTIMATORS.append(name)
+    _WEIGHTING[name] = weighting
+    _ATTENUATION[name] = attenuation
+
+
+def weighting_of(estimator: str, sector_weighting: str = "cosine") -> str:
+    """``"uniform"`` or ``"cosine"``: the weighting ``estimator`` integrates (the bitmask's is its
+    ``sector_weighting``)."""
+    if estimator not in _WEIGHTING:
+        allowed = ", ".join(map(repr, estimator_names() + HBAO_ALIASES))
+        raise ValueError(f"estimator must be one of {allowed}; got {estimator!r}")
+    if estimator == "bitmask":
+        _check_choice("sector_weighting", sector_weighting, SECTOR_WEIGHTINGS)
+        return sector_weighting
+    return _WEIGHTING[estimator]
+
+
+def reference_settings(estimator: str, params: HBAOParams | None = None, sector_weighting: str = "cosine") -> dict:
+    """``weighting`` and ``attenuation`` of the ray-traced reference that ``estimator`` is scored
+    against, as keywords for :func:`hbao_warp.reference_ao`.
+
+    The attenuation is ``params.attenuation`` except for an estimator without falloff (the
+    bitmask), whose reference has none. GTAO's horizon-blending falloff is not the reference's
+    ``W(r)`` per ray (they agree for ``"none"``), nor is S-O's ``W(d)`` per sphere: with a falloff
+    their scores include that difference.
+    """
+    params = params_or_default(params)
+    attenuation = "none" if _ATTENUATION.get(estimator) == "none" else params.attenuation
+    return {"weighting": weighting_of(estimator, sector_weighting), "attenuation": attenuation}

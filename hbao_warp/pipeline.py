@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import io as _stdio
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,11 +13,13 @@ import warp as wp
 
 from . import io, metrics
 from ._device import StageTimer, resolve_device, time_gpu
-from .ao import hbao, hbao_raw
+from .ao.api import AOResult, hbao_raw
+from .ao.gbuffer import resolve_ao_radius
 from .blur import bilateral_blur
 from .camera import Camera
 from .composite import blur_composite, composite, to_numpy_rgb
-from .fast import AOPlan, uses_ao_plan
+from .ao.plan import AOPlan, uses_ao_plan
+from ._memory import check_gbuffer
 from .params import HBAOParams, params_or_default
 from .raster import GBuffer, Rasterizer, rasterize
 
@@ -124,6 +128,34 @@ class RenderResult:
         io.write_exr(exr, channels)
         paths.append(exr)
         return paths
+
+
+
+def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device=None, timer=None) -> AOResult:
+    """AO of a G-buffer: raw visibility, its cross-bilateral blur and the radius used.
+
+    ``camera`` is optional (the intrinsics come from the G-buffer); if given it must match the
+    G-buffer's resolution and intrinsics. ``blur_radius`` 0 makes ``blurred`` a copy of ``raw``.
+    ``timer``, a :class:`~hbao_warp._device.StageTimer`, records the stages "ao" (normals from
+    depth included) and "blur".
+    """
+    params = params_or_default(params)
+    height, width = check_gbuffer(gbuffer)
+    if camera is not None:
+        if (getattr(camera, "width", None), getattr(camera, "height", None)) != (width, height) or not np.allclose(
+            camera.intrinsics, gbuffer.intrinsics, rtol=1e-5
+        ):
+            raise ValueError("camera must match the gbuffer's resolution and intrinsics (or be None)")
+    world_radius = resolve_ao_radius(gbuffer, params)
+    with timer.stage("ao") if timer is not None else nullcontext():
+        raw = hbao_raw(gbuffer, params, radius=world_radius, device=device)
+    with timer.stage("blur") if timer is not None else nullcontext():
+        if params.blur_radius == 0:
+            blurred = wp.clone(raw)
+        else:
+            blurred = bilateral_blur(raw, gbuffer, params.blur_radius, params.blur_sharpness, device=raw.device,
+                                     fast_math=params.fast_math)
+    return AOResult(raw=raw, blurred=blurred, radius=world_radius)
 
 
 def render(

@@ -54,7 +54,7 @@ from . import ao as _ao
 from . import metrics, pipeline, reference
 from ._device import resolve_device
 from .camera import Camera
-from .baselines import reference_settings
+from .params import reference_settings
 from .params import HBAOParams
 
 # Keys of a grid that are not HBAOParams fields.
@@ -468,7 +468,7 @@ def decompose_error(scene, camera, params: HBAOParams, reference, device=None, *
     if not mask.any():
         raise ValueError("the G-buffer has no covered pixels: nothing to decompose")
     if estimate is None:
-        result = _ao.hbao(gbuffer, camera, params, device=dev)
+        result = pipeline.hbao(gbuffer, camera, params, device=dev)
         estimate = (result.raw.numpy(), result.blurred.numpy())
     raw, blurred = (np.asarray(e) for e in estimate)
     if converged is None:

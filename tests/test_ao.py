@@ -12,7 +12,8 @@ import warp as wp
 
 from hbao_warp import Camera, HBAOParams
 from hbao_warp._device import StageTimer
-from hbao_warp.ao import AOResult, depth_normals, hbao, hbao_raw
+from hbao_warp import hbao
+from hbao_warp.ao import AOResult, depth_normals, hbao_raw
 from hbao_warp.raster import GBuffer
 
 DEVICE = "cpu"

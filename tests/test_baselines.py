@@ -11,17 +11,11 @@ import pytest
 
 from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene
 from hbao_warp.ao import hbao_raw
-from hbao_warp.baselines import (
-    MAX_SECTORS,
-    THICKNESS_FRACTION,
-    WEIGHTING,
-    bent_normals,
-    bitmask_thickness,
-    estimate,
-    gtao,
-    reference_settings,
-    weighting_of,
-)
+from hbao_warp.ao import bent_normals, estimate, gtao
+from hbao_warp.ao.kernels import THICKNESS_FRACTION, bitmask_thickness
+from hbao_warp.params import reference_settings, weighting_of
+
+MAX_SECTORS = 32
 from hbao_warp.raster import rasterize
 from hbao_warp.reference import reference_ao
 from hbao_warp.scene import _box, _quad, _scene
@@ -33,7 +27,7 @@ BASELINES = [("gtao", {}), ("bitmask", {}), ("bitmask", {"sector_weighting": "un
 
 
 def run(gb, estimator, radius=1.0, extras=None, **kw):
-    return estimate(gb, HBAOParams(**kw), estimator, radius=radius, device=DEVICE, **(extras or {})).numpy()
+    return estimate(gb, HBAOParams(**kw, **(extras or {})), estimator, radius=radius, device=DEVICE).numpy()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,8 +322,9 @@ def test_estimate_dispatches_hbao_and_names_the_weighting():
     for name, formulation in (("hbao", "split"), ("horizon", "horizon"), ("split", "split")):
         expected = hbao_raw(gb, params.replace(formulation=formulation), radius=1.0, device=DEVICE).numpy()
         np.testing.assert_array_equal(estimate(gb, params, name, radius=1.0, device=DEVICE).numpy(), expected)
-    assert WEIGHTING == {"hbao": "uniform", "horizon": "uniform", "split": "uniform", "gtao": "cosine",
-                         "bitmask": "cosine", "ssao_so": "cosine"}
+    weightings = {"hbao": "uniform", "horizon": "uniform", "split": "uniform", "gtao": "cosine",
+                  "bitmask": "cosine", "ssao_so": "cosine"}
+    assert {name: weighting_of(name) for name in weightings} == weightings
     assert weighting_of("bitmask", "uniform") == "uniform"
     params = HBAOParams(attenuation="quadratic")
     assert reference_settings("gtao", params) == {"weighting": "cosine", "attenuation": "quadratic"}
@@ -420,15 +415,17 @@ def test_bad_input_raises_value_error():
         (dict(estimator="gtao", radius=-1.0), "radius"),
         (dict(estimator="ssao_so", device="tpu:3"), "device"),
     ]
+    call = ("radius", "device")
     for kw, name in cases:
         with pytest.raises(ValueError, match=name):
-            estimate(gb, params, **kw)
+            settings = {k: v for k, v in kw.items() if k not in call}
+            estimate(gb, params.replace(**settings), **{k: v for k, v in kw.items() if k in call})
     with pytest.raises(ValueError, match="params"):
         estimate(gb, {"directions": 4}, "gtao")
     with pytest.raises(ValueError, match="gbuffer"):
         estimate(np.zeros((4, 4)), params, "bitmask")
     with pytest.raises(ValueError, match="estimator"):
         weighting_of("hbao+")
-    # The extras are checked for every estimator, also where they play no part.
+    # The options are checked for every estimator, also where they play no part.
     with pytest.raises(ValueError, match="sectors"):
-        estimate(gb, params, "gtao", sectors=64)
+        estimate(gb, params.replace(sectors=64), "gtao")

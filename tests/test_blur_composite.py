@@ -8,7 +8,8 @@ import pytest
 import warp as wp
 
 from hbao_warp import HBAOParams
-from hbao_warp.ao import hbao, hbao_raw
+from hbao_warp import hbao
+from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.composite import DEFAULT_LIGHT_DIR, SKY, composite, to_numpy_rgb
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 import hbao_warp as hw
+from hbao_warp.scene import camera_looking_at
 from hbao_warp.cli import _scene_camera_params, build_parser, main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -103,9 +104,9 @@ def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
     assert camera_of("--scene", "room", "--fov", "55").fov_y == 55.0
     assert camera_of("--scene", "room", "--view", "1,0.5,2") == Camera.frame(room, 800, 600, direction=(1, 0.5, 2))
     assert camera_of("--scene", "room", "--eye=-1,1.5,2", "--target", "0,1,0", "--fov", "60") == \
-        hw.camera_looking_at(room, (-1, 1.5, 2), (0, 1, 0), 800, 600, fov_y=60.0)
+        camera_looking_at(room, (-1, 1.5, 2), (0, 1, 0), 800, 600, fov_y=60.0)
     tilted = camera_of("--scene", "room", "--eye", "0,1.5,2", "--target", "0,1,0", "--up", "1,1,0")
-    assert tilted == hw.camera_looking_at(room, (0, 1.5, 2), (0, 1, 0), 800, 600, fov_y=40.0, up=(1, 1, 0))
+    assert tilted == camera_looking_at(room, (0, 1.5, 2), (0, 1, 0), 800, 600, fov_y=40.0, up=(1, 1, 0))
     # A mesh is framed, from --view if given.
     mesh = tmp_path / "tri.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")

@@ -11,19 +11,16 @@ import warp as wp
 from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
-from hbao_warp.deinterleave import hbao_deinterleaved, layer_shape
-from hbao_warp import lean
-from hbao_warp.lean import SIZE_REGISTERS, Deinterleave, deinterleave_depth, lean_kernels, plan_registers
-from hbao_warp.fast import (
-    FMA_CHAINS,
-    AOPlan,
-    fp32_rate,
-    gather_floor_kernel,
-    horizon_noise,
-)
+from hbao_warp.ao.deinterleave import layer_shape
+from hbao_warp.ao.plan import hbao_deinterleaved
+from hbao_warp.ao import lean
+from hbao_warp.ao.lean import SIZE_REGISTERS, Deinterleave, deinterleave_depth, lean_kernels, plan_registers
+from hbao_warp._device import FMA_CHAINS, fp32_rate
+from hbao_warp.ao.estimators import HORIZON
+from hbao_warp.ao.kernels import ao_constants, gbuffer_view, launch_ao, make_kernel
+from hbao_warp.ao.plan import AOPlan, hbao_half, horizon_noise
 from hbao_warp.pipeline import Frame
-from hbao_warp.upsample import (Upsample, depth_aware_upsample, downsample_gbuffer, hbao_half, upsample_inputs,
-                               upsample_kernel)
+from hbao_warp.ao.upsample import Upsample, depth_aware_upsample, downsample_gbuffer, upsample_inputs, upsample_kernel
 
 from test_ao import DEVICE, height_field_scene, plate_scene, planes_gbuffer
 
@@ -275,7 +272,7 @@ def test_downsample_pairs_give_the_texel_kernels_bits(fast_math):
     thread: bit for bit the texel-a-thread kernel's depth, normal and mask, with junk under the
     background, a covered pixel of NaN depth, an odd height (a last row of half blocks) and
     words of every mix; odd widths keep the texel kernel."""
-    from hbao_warp.upsample import Downsample, half_res_kernels, half_shape
+    from hbao_warp.ao.upsample import Downsample, half_res_kernels, half_shape
 
     gb = rasterize(builtin_scene("courtyard"), builtin_camera("courtyard", 68, 45), device=DEVICE)
     depth, mask = gb.depth.numpy().copy(), covered(gb)
@@ -379,7 +376,7 @@ def test_small_divide_is_exact_division():
     """The tiled launches' index arithmetic divides with a float estimate and integer
     corrections: the exact quotient and remainder at multiples of d, one below and one above,
     for small and large d, up to 2^30."""
-    from hbao_warp.lean import small_divide
+    from hbao_warp.ao.lean import small_divide
 
     @wp.kernel
     def divide(n: wp.array(dtype=int), d: wp.array(dtype=int), out: wp.array(dtype=wp.vec2i)):
@@ -618,7 +615,7 @@ def test_deinterleaved_keeps_open_planes_open_and_matches_interleaved():
 # ---------------------------------------------------------------------------------------------
 # Floors and the FP32 rate
 # ---------------------------------------------------------------------------------------------
-def test_gather_floor_reads_the_horizon_kernels_texels():
+def test_generated_floor_reads_the_horizon_kernels_texels():
     """Fronto-parallel plane at depth 3 with a hole, no jitter: each pixel's floor is its depth,
     its normal's components and 3 per covered texel that a step lands on, counted here in numpy
     with the kernel's addressing."""
@@ -628,9 +625,10 @@ def test_gather_floor_reads_the_horizon_kernels_texels():
     directions, steps, radius = 4, 3, 0.5
     fx = gb.intrinsics[0]
     h, w = mask.shape
-    common = [gb.intrinsics_wp, radius, 0.0, directions, steps, 0, 0]
     out = wp.empty((h, w), dtype=float, device=DEVICE)
-    wp.launch(gather_floor_kernel, dim=(h, w), inputs=[gb.depth, gb.normal, gb.mask, *common], outputs=[out], device=DEVICE)
+    params = HBAOParams(directions=directions, steps=steps, jitter=False)
+    constants = ao_constants(params, (h, w), gb.intrinsics, radius)
+    launch_ao(make_kernel(HORIZON, floor=True), gbuffer_view(gb.depth, gb.normal, gb.mask), constants, out, DEVICE)
 
     step = np.float32(radius) * np.float32(fx) / np.float32(3.0) / np.float32(steps + 1)  # as the kernel, in float32
     expected = np.zeros((h, w))

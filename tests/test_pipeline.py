@@ -7,6 +7,12 @@ import numpy as np
 import pytest
 
 import hbao_warp as hw
+from hbao_warp.ao import estimate, resolve_ao_radius
+from hbao_warp.composite import to_numpy_rgb
+from hbao_warp.io import read_png, save_gbuffer
+from hbao_warp.reference import reference_key
+from hbao_warp.scene import camera_looking_at
+from hbao_warp.sweep import converged_ao
 from hbao_warp.cli import main
 
 
@@ -35,7 +41,7 @@ def test_render_result_saves_readable_images(tmp_path):
     np.testing.assert_array_equal(exr["ao"], result.ao)
     np.testing.assert_array_equal(exr["depth"], result.gbuffer.depth.numpy())
     np.testing.assert_allclose(exr["composite"], result.composite, atol=1e-7)
-    png = hw.read_png(tmp_path / "c_ao_raw.png")
+    png = read_png(tmp_path / "c_ao_raw.png")
     assert png.shape == (48, 64, 3)
     np.testing.assert_allclose(png[..., 0][mask], result.ao_raw[mask], atol=1 / 255 + 1e-6)
 
@@ -93,7 +99,7 @@ def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys
         assert 0.0 < e["rmse"] < 0.3
     # The error image is blurred AO minus the reference: blue (blue > red) where HBAO is too dark.
     err = exr["ao"] - exr["reference"]
-    png = hw.read_png(out / "courtyard_error.png")
+    png = read_png(out / "courtyard_error.png")
     dark = mask & (err < -0.05)
     bright = mask & (err > 0.05)
     assert dark.any() and bright.any()
@@ -232,10 +238,10 @@ def test_frame_reuses_its_buffers_and_matches_render():
     np.testing.assert_array_equal(frame.raw.numpy(), result.ao_raw)
     np.testing.assert_array_equal(frame.blurred.numpy(), result.ao)
     # The frame fuses the blur's vertical pass with the composite; render() runs them apart.
-    np.testing.assert_array_equal(hw.to_numpy_rgb(frame.image), result.composite)
+    np.testing.assert_array_equal(to_numpy_rgb(frame.image), result.composite)
     frame.image.zero_()
     frame.stage_composite()  # the stand-alone pass on the fused pass's blurred image
-    np.testing.assert_array_equal(hw.to_numpy_rgb(frame.image), result.composite)
+    np.testing.assert_array_equal(to_numpy_rgb(frame.image), result.composite)
     assert frame.capture() is False  # graphs are a CUDA feature; the CPU keeps launching
     t = time_frame(scene, camera, params, device="cpu", repeats=2, warmup=0)
     assert set(t["stages"]) == {"raster", "ao", "blur", "composite"} and t["clock"] == "cpu-wall"
@@ -248,7 +254,7 @@ def test_baseline_estimators_run_through_render_sweep_and_cli(tmp_path, monkeypa
     scene = hw.builtin_scene("courtyard")
     camera = hw.builtin_camera("courtyard", 32, 24)
     gtao = hw.render(scene, camera, hw.HBAOParams(estimator="gtao", directions=4, steps=4, radius=0.5), device="cpu")
-    direct = hw.estimate(gtao.gbuffer, hw.HBAOParams(directions=4, steps=4), "gtao", radius=0.5, device="cpu")
+    direct = estimate(gtao.gbuffer, hw.HBAOParams(directions=4, steps=4), "gtao", radius=0.5, device="cpu")
     np.testing.assert_array_equal(gtao.ao_raw, direct.numpy())
     hbao = hw.render(scene, camera, hw.HBAOParams(directions=4, steps=4, radius=0.5), device="cpu")
     assert not np.array_equal(gtao.ao_raw, hbao.ao_raw)
@@ -290,14 +296,14 @@ def test_a_scene_or_camera_of_another_type_is_named(what):
     for call in (lambda: hw.render(args["scene"], args["camera"], device="cpu"),
                  lambda: hw.rasterize(args["scene"], args["camera"], device="cpu"),
                  lambda: hw.reference_ao(args["scene"], args["camera"], 0.5, samples=1, device="cpu"),
-                 lambda: hw.reference_key(args["scene"], args["camera"], 0.5)):
+                 lambda: reference_key(args["scene"], args["camera"], 0.5)):
         with pytest.raises(ValueError, match=message):
             call()
     gbuffer = hw.rasterize(scene, camera, device="cpu")
     with pytest.raises(ValueError, match=message):  # the G-buffer given, the scene and camera still traced
         hw.reference_ao(args["scene"], args["camera"], 0.5, samples=1, gbuffer=gbuffer, device="cpu")
     if what == "scene":
-        for call in (lambda: hw.Camera.frame(None), lambda: hw.camera_looking_at(None, (0, 0, 1), (0, 0, 0)),
+        for call in (lambda: hw.Camera.frame(None), lambda: camera_looking_at(None, (0, 0, 1), (0, 0, 0)),
                      lambda: hw.camera_orbit(None, camera), lambda: hw.camera_orbit(None, camera, frames=1)):
             with pytest.raises(ValueError, match="scene must be a hbao_warp.Scene"):
                 call()
@@ -310,8 +316,8 @@ def test_frame_params_and_gbuffer_arguments_of_another_type_are_named(tmp_path):
         hw.Frame(scene, camera, "8x8", device="cpu")
     gbuffer = hw.rasterize(scene, camera, device="cpu")
     with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
-        hw.save_gbuffer(tmp_path, gbuffer)  # the folder first: the arguments swapped
+        save_gbuffer(tmp_path, gbuffer)  # the folder first: the arguments swapped
     with pytest.raises(ValueError, match="gbuffer must be a hbao_warp.GBuffer"):
-        hw.converged_ao(None, hw.HBAOParams())
+        converged_ao(None, hw.HBAOParams())
     with pytest.raises(ValueError, match="params must be an HBAOParams, got NoneType"):
-        hw.resolve_ao_radius(gbuffer, None)
+        resolve_ao_radius(gbuffer, None)

@@ -21,7 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hbao_warp import Camera, HBAOParams, render
-from hbao_warp.ao import depth_normals, hbao, hbao_raw
+from hbao_warp import hbao
+from hbao_warp.ao import depth_normals, hbao_raw
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.composite import SKY, composite, to_numpy_rgb
 from hbao_warp.raster import GBuffer, rasterize

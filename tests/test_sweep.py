@@ -512,7 +512,7 @@ def test_image_grid_shows_signed_error(tmp_path):
 
 
 def test_explorer_rerenders_on_change(monkeypatch):
-    from hbao_warp.explore import explore
+    from hbao_warp import explore
 
     scene = builtin_scene("courtyard")
     camera = builtin_camera("courtyard", W, H)
@@ -540,7 +540,7 @@ def test_explorer_rerenders_on_change(monkeypatch):
 
 
 def test_explorer_without_ipywidgets_says_how_to_install(monkeypatch):
-    from hbao_warp.explore import explore
+    from hbao_warp import explore
 
     monkeypatch.setitem(sys.modules, "ipywidgets", None)
     with pytest.raises(ImportError, match=r"pip install hbao-warp\[explore\]"):

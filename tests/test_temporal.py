@@ -11,13 +11,13 @@ import warp as wp
 from hbao_warp import HBAOParams, builtin_camera, builtin_scene, rasterize
 from hbao_warp.ao import hbao_raw
 from hbao_warp.blur import bilateral_blur
-from hbao_warp.params import ATTENUATION_CODE
+from hbao_warp.ao.estimators import HORIZON
+from hbao_warp.ao.kernels import ao_constants, gbuffer_view, launch_ao, make_kernel
 from hbao_warp.reference import reference_ao
-from hbao_warp.temporal import (
+from hbao_warp.ao.temporal import (
     TemporalAO,
     frame_shifts,
     hbao_sequence,
-    horizon_shifted_kernel,
     radical_inverse2,
     reproject_blend_kernel,
 )
@@ -55,12 +55,9 @@ def shifted(g, params, frame, radius=None, clamp=True):
     radius = params.resolve_radius(g.scene_width) if radius is None else radius
     rotation, first = frame_shifts(frame)
     out = wp.empty(g.depth.shape, dtype=float, device=DEVICE)
-    wp.launch(horizon_shifted_kernel, dim=g.depth.shape, device=DEVICE,
-              inputs=[g.depth, g.normal, g.mask, g.intrinsics_wp, float(radius), math.hypot(*g.depth.shape),
-                      params.directions, params.steps, math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation],
-                      float(params.contrast),
-                      params.seed, int(params.jitter), rotation, first, int(clamp)],
-              outputs=[out])
+    constants = ao_constants(params, g.depth.shape, g.intrinsics, float(radius), clamp_output=clamp,
+                             rotation_shift=rotation, first_shift=first)
+    launch_ao(make_kernel(HORIZON), gbuffer_view(g.depth, g.normal, g.mask), constants, out, DEVICE)
     return out.numpy()
 
 

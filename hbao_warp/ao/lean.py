@@ -37,7 +37,9 @@ from __future__ import annotations
 
 import warp as wp
 
-from .ao import REL_EPS, TWO_PI, facing_normal, mask_depth, projected_radius, slice_noise
+from .._memory import load_word, mask_depth, mask_words_fit, store_word, word_depth, words_aligned
+from .device import REL_EPS, TWO_PI, facing_normal, projected_radius, slice_noise
+from .tuning import DEFAULTS, LAYERED_BLOCK_DIM, SIZE_REGISTERS
 
 GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 
@@ -96,13 +98,9 @@ FLOOR_SHIFT = wp.constant(12582912.0)  # 1.5 * 2^23: floats in [2^23, 2^24) are 
 # The texel coordinates of a step without a float-to-int conversion. F2I runs on the same
 # quarter-rate unit as the step's reciprocal (one a step) and square roots; a float add rounded
 # down runs on the FMA pipe. floor(x) + 1.5 * 2^23 is exact for |x| < 2^22, its float value less
-# the shift is floor(x) as a float and its bits less the shift's are floor(x) as an integer. On an
-# H100 (the Dragon, fast math): the layered kernel 0.7009 ms against 0.7105 at 4K 16x16, 0.2608
-# against 0.2630 at 8x8 (1% slower at 800x600); the interleaved one 0.0305 against 0.0312 at
-# 800x600 8x8, 0.0913 against 0.0939 at 16x16, 0.2567 against 0.2653 at 1920x1080 16x16, the same
-# at 4K; the gather floors the same at 4K and 1080p, 2-4% faster at 800x600. Same images bit for
-# bit (a step's position is never negative, bar rounding at the image's edge, where floor and the
-# truncation int() did differ: its texel is then clamped into the buffer either way).
+# the shift is floor(x) as a float and its bits less the shift's are floor(x) as an integer. Same
+# images bit for bit as int() (a step's position is never negative, bar rounding at the image's
+# edge, where its texel is then clamped into the buffer either way).
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 return __fadd_rd(x, 12582912.0f);
@@ -455,55 +453,8 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
 
 _KERNELS: dict[tuple, tuple] = {}
 
-# The registers per thread each lean kernel is capped at on CUDA by default, by (fast math,
-# layout); None leaves the choice to the compiler. Measured on an H100 with the 8 x 4 warp tiles
-# (benchmarks/before_after.py: the full Dragon, 8x8 and 16x16 at 800x600 and 4K; it reports the
-# best setting of each by geometric mean). Left to itself the compiler takes 71-72 (fast) and
-# 78-80 (IEEE) registers; fewer leave room for more resident warps, which hide the loads' latency
-# better, until the spills cost more than that buys. Against the compiler's own choice: fast
-# interleaved is fastest uncapped (56 registers: 0.84-0.97x); fast layered at 48, 1.14-1.15x at
-# 4K, 0.85-0.95x at 800x600 (64 ties it on the geometric mean, 0.94x at 4K); IEEE interleaved
-# at 64, 1.32-1.41x; IEEE layered at 64, 1.25-1.31x. Fast layered at 4K, H100, with twice the
-# default radius too: 48 registers 0.311 ms (8x8) and 0.785 (16x16), against 0.318 / 0.813 at 56,
-# 0.326 / 0.787 at 40, 0.328 / 0.857 at 64 (deinterleave pass included). With the later step
-# loop (the texel coordinates without F2I), still so at 4K: 48 0.7013 ms (16x16) against 0.7258
-# at 44, 0.7299 at 52, 0.7302 at 56. The fast interleaved kernel uncapped (68) against 64 / 56:
-# 0.4021 / 0.4013 / 0.422 ms at 4K 8x8, 0.0308 / 0.0337 / 0.0362 at 800x600. Where the image's
-# size changes the fastest cap, the plans take it from SIZE_REGISTERS.
-# Tried and dropped: reading each step's texel one step ahead (0.71-0.98x), and marching two
-# directions in one loop, two independent chains of loads and arithmetic a step (its fastest cap
-# against the plain loop's fastest, case by case: 0.92-1.08x); and launch blocks of 64 or 128
-# threads in place of 256 (interleaved) and 128 (layered): 0.95-1.13x, none faster everywhere;
-# two steps a loop iteration, both loads first (with the tiles: 1.01-1.11x for fast interleaved
-# uncapped, 0.91-1.01x for the others at their best caps).
-DEFAULTS = {
-    (True, "interleaved"): None,
-    (True, "layered"): 48,
-    (False, "interleaved"): 64,
-    (False, "layered"): 64,
-}
 LAYOUTS = ("interleaved", "layered")
 
-# Where the fastest cap depends on the image: (fast math, layout) -> ((fewest pixels, most
-# pixels, cap), ...), both ends included; :func:`plan_registers` reads it, DEFAULTS holds
-# elsewhere. Measured on an H100 with the Dragon (fast math, the whole pass, 8x8 / 16x16):
-# * layered, below 1920x1080 pixels: too few warps for the extra residency of 48 registers to pay
-#   for its spills. 800x600 at 64: 0.0307 / 0.0896 ms, against 0.0317 / 0.0950 at 56 and 0.0331 /
-#   0.0993 at 48; 48 is the fastest of 40-64 at 1920x1080 (0.0727 / 0.1988; 64 0.0757 / 0.2168).
-#   From 3840x2160 up 40, since the step ray serves the texel centres (fewer spills; see the
-#   layered kernel): 0.2400 / 0.6452 ms (the kernel alone) against 0.2441 / 0.6724 at 48, where
-#   at 1920x1080 40 is slower (0.0734 / 0.2039 against 0.0727 / 0.1997); 48 between them and
-#   above 4K, neither measured.
-# * interleaved, from 1280x720 to 1920x1080 pixels, 56 against uncapped: 1280x720 0.0381 /
-#   0.1135 ms against 0.0497 / 0.147; 1920x1080 0.0806 / 0.211 against 0.0859 / 0.2521; but
-#   800x600 0.0344 / 0.1053 against 0.0303 / 0.0911, 2560x1440 0.1753 / 0.4187 against 0.1723 /
-#   0.4408 (64: 0.1662 / 0.3973), 3840x2160 0.4072 / 1.126 against 0.4025 / 1.094. Not monotonic
-#   in the size (how many blocks fit at once against how many there are): a measured band. The
-#   half-resolution pass's AO takes the interleaved rule by its own texel count.
-SIZE_REGISTERS = {
-    (True, "interleaved"): ((1280 * 720, 1920 * 1080, 56),),
-    (True, "layered"): ((0, 1920 * 1080 - 1, 64), (3840 * 2160, 1 << 40, 40)),
-}
 
 
 def plan_registers(fast_math: bool, layout: str, shape) -> int | str:
@@ -528,11 +479,9 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
     stride the compiler then knows. Each warp takes an 8 x 4 tile of pixels (or of one layer's
     texels): at a silhouette fewer warps are part covered than with 32 pixels of a row, and a
     warp's loads still touch four 32-byte sectors. They are compiled without Warp's grid-stride
-    loop (``grid_stride=False``: a thread per launch index, no 64-bit loop counter in the prologue;
-    the fast interleaved kernel keeps 68 registers, not 76): on an H100, 1.02x at 4K (8x8, both
-    layouts, at twice the radius 1.015x) and 1.06x (interleaved) and 1.02x (layered) at 800x600,
-    the image the same bit for bit. Their gather floors and the deinterleave pass are launched the
-    same way (the deinterleave 0.0176 ms against 0.0181 at 4K), so a floor is timed as its kernel.
+    loop (``grid_stride=False``: a thread per launch index, no 64-bit loop counter in the prologue,
+    fewer registers). Their gather floors and the deinterleave pass are launched the same way, so a
+    floor is timed as its kernel.
 
     interleaved, over :func:`packed_launch_dim` threads: ``(packed, packed.ptr, normal, intr,
     inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
@@ -545,7 +494,7 @@ def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
     spills); None leaves the choice to the compiler, "auto" takes each kernel's cap from
-    :data:`DEFAULTS`. It does not change the image; benchmarks/before_after.py measures it.
+    :data:`~hbao_warp.ao.tuning.DEFAULTS`. It does not change the image.
     """
     kernels = []
     for index, layout in enumerate(LAYOUTS):
@@ -563,10 +512,6 @@ def packed_launch_dim(width: int, height: int) -> int:
     return int(((height + 3) // 4) * ((width + 7) // 8) * 32)
 
 
-# Threads a block of the layered kernel's launch (its register caps were chosen with it): at 4K,
-# twice the default radius, 0.319 ms (8x8) and 0.792 ms (16x16) on an H100 against 0.331 and
-# 0.817 with 256 threads, 0.337 and 0.836 with 64 (measured before the 40-register cap at 4K).
-LAYERED_BLOCK_DIM = 128
 
 
 def layered_launch_dim(layers) -> int:
@@ -957,44 +902,13 @@ def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(
         layers[texel + a * layer_size] = z
 
 
-# A 16-byte load or store of four floats (``ptr`` + 16 ``word`` bytes, which must be 16-byte
-# aligned): one instruction where a vec4 element, whose type is only 4-byte aligned, takes four.
-@wp.func_native("""
-float* p = reinterpret_cast<float*>(ptr) + 4 * (size_t)word;
-#if defined(__CUDA_ARCH__)
-*reinterpret_cast<float4*>(p) = make_float4(v0, v1, v2, v3);
-#else
-p[0] = v0; p[1] = v1; p[2] = v2; p[3] = v3;
-#endif
-""")
-def store_word(ptr: wp.uint64, word: int, v0: float, v1: float, v2: float, v3: float):
-    ...
 
 
-@wp.func_native("""
-const float* p = reinterpret_cast<const float*>(ptr) + 4 * (size_t)word;
-#if defined(__CUDA_ARCH__)
-float4 v = *reinterpret_cast<const float4*>(p);
-return wp::vec4(v.x, v.y, v.z, v.w);
-#else
-return wp::vec4(p[0], p[1], p[2], p[3]);
-#endif
-""")
-def load_word(ptr: wp.uint64, word: int) -> wp.vec4:
-    ...
 
 
 # A float at ``ptr`` + 4 ``index`` bytes of global memory: one ``ld.global``, opaque to the
-# compiler, whose code around it came out shorter (the floors' step loops, unrolled by 4: 14
-# instructions a step against 17). The gather floors load this way, being the fastest gather of
-# their texels found: on an H100 at 4K, 16x16, the layered floor took 0.309 ms so from its
-# layer's own address, 0.324 with a typed array there (or __ldg) and 0.341 as before (a typed
-# array over all 16 layers); 0.140 / 0.148 / 0.149 at 8x8. The AO kernel took the same time
-# every way (0.7115, 0.7112, 0.7141 ms), so it keeps its typed array. The interleaved floor,
-# loading this way against its typed array: 0.0203 ms against 0.0217 at 800x600 (8x8), the same
-# at 1920x1080, but 0.3974 against 0.3953 and 1.173 against 1.146 at 4K (8x8, 16x16): there it
-# is up to 2.4% looser, where the interleaved kernel runs at or below its floor either way
-# (0.93-1.01x).
+# compiler, whose code around it comes out shorter; the gather floors load this way, the fastest
+# gather of their texels found (docs/performance.md).
 @wp.func_native("""
 const float* p = reinterpret_cast<const float*>(ptr) + index;
 #if defined(__CUDA_ARCH__)
@@ -1009,16 +923,8 @@ def load_global(ptr: wp.uint64, index: int) -> float:
     ...
 
 
-@wp.func
-def word_byte_set(word: int, byte: int) -> bool:
-    """Whether byte ``byte`` of a 32-bit mask word (four ``wp.bool``, 0 or 1) is set."""
-    return ((word >> (8 * byte)) & 255) != 0
 
 
-@wp.func
-def word_depth(word: int, byte: int, z: float) -> float:
-    """Depth ``z`` if byte ``byte`` of the mask word is set and ``z`` is a usable depth, else 0."""
-    return mask_depth(word_byte_set(word, byte), z)
 
 
 @wp.kernel(enable_backward=False, grid_stride=False)
@@ -1058,16 +964,8 @@ def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height:
     layers[texel + 3 * layer_size] = z3
 
 
-def mask_words_fit(width: int, mask) -> bool:
-    """Whether the (H, ``width``) ``mask`` can be read a 32-bit word, four pixels of a row, at a
-    time: the width a multiple of 4, the mask contiguous and its address a multiple of 4."""
-    return width % 4 == 0 and mask.is_contiguous and mask.ptr is not None and mask.ptr % 4 == 0
 
 
-def words_aligned(*arrays) -> bool:
-    """Whether every float array can be read or written four floats at a time
-    (:func:`load_word`, :func:`store_word`): contiguous, its address a multiple of 16."""
-    return all(a.is_contiguous and a.ptr is not None and a.ptr % 16 == 0 for a in arrays)
 
 
 class Deinterleave:

@@ -46,11 +46,16 @@ import math
 import numpy as np
 import warp as wp
 
-from ._device import resolve_device
-from .ao import _check_gbuffer, covered_depth, hbao_raw, horizon_visibility, resolve_ao_radius
-from .camera import Camera, project, unproject
-from .params import ATTENUATION_CODE, HBAOParams, params_or_default
-from .raster import GBuffer, Rasterizer
+from .._device import resolve_device
+from .._memory import check_gbuffer
+from ..camera import Camera, project, unproject
+from ..params import HBAOParams, params_or_default
+from ..raster import GBuffer, Rasterizer
+from .api import hbao_raw
+from .device import covered_depth
+from .estimators import HORIZON
+from .gbuffer import resolve_ao_radius
+from .kernels import ao_constants, gbuffer_view, launch_ao, make_kernel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -75,36 +80,6 @@ def frame_shifts(frame: int) -> tuple[float, float]:
     return radical_inverse2(frame), math.fmod(frame * GOLDEN_FRACTION, 1.0)
 
 
-@wp.kernel
-def horizon_shifted_kernel(
-    depth: wp.array2d(dtype=float),
-    normal: wp.array2d(dtype=wp.vec3),
-    mask: wp.array2d(dtype=wp.bool),
-    intr: wp.vec4,
-    radius: float,
-    max_radius_px: float,
-    directions: int,
-    steps: int,
-    bias: float,
-    attenuation: int,
-    contrast: float,
-    seed: int,
-    jitter: int,
-    rotation_shift: float,
-    first_shift: float,
-    clamp_output: int,
-    out: wp.array2d(dtype=float),
-):
-    """:data:`hbao_warp.ao.horizon_kernel` with the pixel's two draws shifted by the frame's
-    ``rotation_shift`` and ``first_shift`` (fractions, wrapped into [0, 1)), through the same
-    :func:`~hbao_warp.ao.horizon_visibility`: with both shifts 0 the image is the same bit for bit
-    (tests/test_temporal.py checks it). ``clamp_output`` 0 keeps the value before the clamp."""
-    j, i = wp.tid()
-    visibility = horizon_visibility(depth, normal, mask, intr, radius, max_radius_px, directions, steps, bias,
-                                    attenuation, contrast, seed, jitter, rotation_shift, first_shift, i, j)
-    if clamp_output != 0:
-        visibility = wp.clamp(visibility, 0.0, 1.0)
-    out[j, i] = visibility
 
 
 @wp.kernel
@@ -293,7 +268,7 @@ class TemporalAO:
         return self._count[1 - self._write]
 
     def _check_frame(self, gbuffer, camera):
-        shape = _check_gbuffer(gbuffer)
+        shape = check_gbuffer(gbuffer)
         if shape != self.shape:
             raise ValueError(f"gbuffer is {shape[1]}x{shape[0]}, this TemporalAO is {self.shape[1]}x{self.shape[0]}")
         if not isinstance(camera, Camera):
@@ -316,14 +291,12 @@ class TemporalAO:
         if self.noise == "independent":
             return hbao_raw(gbuffer, self.frame_params(), radius=self.radius, device=self.device, out=self.current)
         rotation_shift, first_shift = frame_shifts(self.frame)
-        wp.launch(horizon_shifted_kernel, dim=self.shape, device=self.device,
-                  inputs=[gbuffer.depth, gbuffer.normal, gbuffer.mask, gbuffer.intrinsics_wp, self.radius,
-                          # The image diagonal caps the projected radius, as in hbao_raw.
-                          min(float(p.max_radius_pixels or math.inf), math.hypot(*self.shape)),
-                          p.directions, p.steps, math.radians(p.angle_bias), ATTENUATION_CODE[p.attenuation],
-                          float(p.contrast), p.seed, int(p.jitter), float(rotation_shift), float(first_shift),
-                          int(self.clamp_frames)],
-                  outputs=[self.current])
+        # The horizon kernel with the pixel's two draws shifted by the frame's fractions: with both
+        # shifts 0 the image is the single-frame one bit for bit.
+        constants = ao_constants(p, self.shape, gbuffer.intrinsics, self.radius, clamp_output=self.clamp_frames,
+                                 rotation_shift=rotation_shift, first_shift=first_shift)
+        launch_ao(make_kernel(HORIZON), gbuffer_view(gbuffer.depth, gbuffer.normal, gbuffer.mask), constants,
+                  self.current, self.device)
         return self.current
 
     def blend(self, gbuffer: GBuffer, camera: Camera, current: wp.array) -> wp.array:

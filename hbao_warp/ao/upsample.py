@@ -28,13 +28,14 @@ import math
 import numpy as np
 import warp as wp
 
-from ._device import resolve_device
-from .ao import (GRAZING, _check_gbuffer, _on_device, covered_depth_at, facing_normal, mask_depth,
-                 tangent_plane_depth)
-from .camera import unproject, view_ray
-from .lean import load_word, mask_words_fit, store_word, word_byte_set, word_depth, words_aligned
-from .params import HBAOParams, params_or_default
-from .raster import GBuffer
+from .._device import resolve_device
+from .._memory import (check_gbuffer, load_word, mask_depth, mask_words_fit, on_device, store_word, word_byte_set,
+                       word_depth, words_aligned)
+from ..camera import unproject, view_ray
+from ..raster import GBuffer
+from .device import GRAZING, covered_depth_at, facing_normal, tangent_plane_depth
+from .tuning import (DOWNSAMPLE_PAIRS_MIN_PIXELS, FAST_UPSAMPLE_REGISTERS, FAST_UPSAMPLE_WORDS_REGISTERS,
+                     UPSAMPLE_LARGE_BLOCK, UPSAMPLE_LARGE_PIXELS)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -269,9 +270,6 @@ def downsample_inputs(depth, normal, mask, intr, background_normals: bool = True
             half_shape(depth.shape)[1], int(bool(background_normals))]
 
 
-# The pair kernel from this many full-resolution pixels up on CUDA (:data:`downsample_pairs_kernel`
-# has the measurements), wherever it fits on the CPU (one thread: fewer, longer threads are faster).
-DOWNSAMPLE_PAIRS_MIN_PIXELS = 1920 * 1080
 
 
 class Downsample:
@@ -553,24 +551,7 @@ class Upsample:
 
 _FAST: dict[str, wp.Kernel] = {}
 
-# Registers per thread of the fast upsamples on CUDA: more resident warps hide the loads'
-# latency, until the spills cost more. On an H100 (the Dragon), the per-pixel kernel: 32 registers
-# 0.042 ms at 4K (uncapped, which is 40: 0.048), 0.0054 at 800x600 (uncapped 0.0049); the word kernel, its
-# eight texels in registers: 64 registers 0.0303 ms at 4K and 0.0051 at 800x600, uncapped (72)
-# 0.0335 / 0.0048, 56 0.0338 / 0.0055, 80 0.0354 / 0.0047.
-FAST_UPSAMPLE_REGISTERS = 32
-FAST_UPSAMPLE_WORDS_REGISTERS = 64
 
-# A launch setting of the half-resolution pass that pays only on large images, measured on an
-# H100 with the Dragon, fast math, 8x8 (medians of CUDA-graph replays): the word upsample in
-# blocks of 128 threads (256 by default) from 1920x1080 pixels up: at 4K 0.0285 ms against
-# 0.0300; at 1920x1080 (with its 16-byte loads and stores, which alone changed nothing at 4K:
-# 0.0284 against 0.0284) 0.0085 against 0.0101 for the scalar kernel in blocks of 256; at 800x600
-# 0.0050 against 0.0048. (The half-resolution AO's register cap follows the interleaved kernel's
-# rule, hbao_warp.lean.plan_registers, by its texel count: 56 at half of 3840x2160, 0.0876
-# ms against 0.0912 uncapped; uncapped at half of 800x600, 0.0257 against 0.0272.)
-UPSAMPLE_LARGE_PIXELS = 1920 * 1080
-UPSAMPLE_LARGE_BLOCK = 128
 
 
 def fast_math_kernels() -> tuple[wp.Kernel, wp.Kernel, wp.Kernel, wp.Kernel]:
@@ -606,62 +587,12 @@ def _check_sharpness(sharpness) -> float:
     return float(sharpness)
 
 
-class HalfResAO:
-    """Downsample, AO at half resolution (interleaved or deinterleaved, exact or fast math,
-    as ``params`` says), upsample into ``out``; every buffer allocated once. ``max_radius_px`` is
-    the cap in full-resolution pixels (``inf`` for none)."""
-
-    def __init__(self, depth, normal, mask, intrinsics, params: HBAOParams, radius: float, device,
-                 max_radius_px: float = math.inf, out=None, sharpness: float = UPSAMPLE_SHARPNESS):
-        from .fast import FullResAO
-
-        self.device = dev = resolve_device(device)
-        self.shape = tuple(depth.shape)
-        self.depth, self.normal, self.mask = depth, normal, mask
-        self.intr = wp.vec4(*[float(v) for v in intrinsics])
-        hshape = half_shape(self.shape)
-        self.half_intrinsics = half_intrinsics(intrinsics)
-        self.half_intr = wp.vec4(*self.half_intrinsics)
-        self.half_depth = wp.zeros(hshape, dtype=float, device=dev)
-        self.half_normal = wp.zeros(hshape, dtype=wp.vec3, device=dev)
-        self.half_mask = wp.zeros(hshape, dtype=wp.bool, device=dev)
-        self.half_ao = wp.empty(hshape, dtype=float, device=dev)
-        self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
-        self.sharpness = _check_sharpness(sharpness)
-        # Flat views and launches made once, so that a replay only launches.
-        self._upsample = Upsample(self.half_ao, self.half_depth, self.half_normal, self.half_intr, depth, mask, self.intr,
-                                  self.sharpness, self.out, params.fast_math, dev)
-        # Background normals are not written (see downsample_kernel): self.half_normal starts at 0
-        # and later holds finite normals only.
-        self._downsample = Downsample(depth, normal, mask, self.intr, self.half_depth, self.half_normal, self.half_mask,
-                                      params.fast_math, dev, background_normals=False)
-        inner_params = params.replace(ao_resolution="full")
-        args = (self.half_depth, self.half_normal, self.half_mask, self.half_intrinsics, inner_params, radius, dev)
-        if params.deinterleaved:
-            from .deinterleave import DeinterleavedAO
-
-            self.inner = DeinterleavedAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
-        else:
-            # The half-resolution depth is 0 wherever nothing is covered: it is already packed.
-            self.inner = FullResAO(*args, max_radius_px=0.5 * max_radius_px, out=self.half_ao, depth_is_packed=True)
-
-    def downsample(self):
-        self._downsample.run()
-
-    def upsample(self):
-        self._upsample.run()
-
-    def run(self) -> wp.array:
-        self.downsample()
-        self.inner.run()
-        self.upsample()
-        return self.out
 
 
 def downsample_gbuffer(gbuffer: GBuffer, device=None) -> GBuffer:
     """The half-resolution G-buffer the AO runs on: (ceil(H/2), ceil(W/2)), intrinsics halved,
     depth 0 and mask False where a block has no covered pixel (see the module docstring)."""
-    shape = _check_gbuffer(gbuffer)
+    shape = check_gbuffer(gbuffer)
     dev = gbuffer.device if device is None else resolve_device(device)
     hshape = half_shape(shape)
     half = GBuffer(
@@ -674,7 +605,7 @@ def downsample_gbuffer(gbuffer: GBuffer, device=None) -> GBuffer:
         scene_width=gbuffer.scene_width,
     )
     # Held here: the kernel gets them by address, so copies made for another device must outlive the launch.
-    full = [_on_device(gbuffer.depth, dev), _on_device(gbuffer.normal, dev), _on_device(gbuffer.mask, dev)]
+    full = [on_device(gbuffer.depth, dev), on_device(gbuffer.normal, dev), on_device(gbuffer.mask, dev)]
     Downsample(*full, gbuffer.intrinsics_wp, half.depth, half.normal, half.mask, False, dev).run()
     return half
 
@@ -683,8 +614,8 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
                          device=None, out=None) -> wp.array:
     """Full-resolution (H, W) float32 AO from ``ao_half`` (the (ceil(H/2), ceil(W/2)) AO of
     ``half = downsample_gbuffer(gbuffer)``; Warp or numpy), weighted as the module docstring says."""
-    shape = _check_gbuffer(gbuffer)
-    hshape = _check_gbuffer(half)
+    shape = check_gbuffer(gbuffer)
+    hshape = check_gbuffer(half)
     if hshape != half_shape(shape):
         raise ValueError(f"half must be the {half_shape(shape)} downsample of the gbuffer, got {hshape}")
     dev = gbuffer.device if device is None else resolve_device(device)
@@ -696,21 +627,9 @@ def depth_aware_upsample(ao_half, half: GBuffer, gbuffer: GBuffer, sharpness: fl
     out = wp.empty(shape, dtype=float, device=dev) if out is None else out
     # Held here: the kernel gets the first three by address, so copies made for another device
     # must outlive the launch.
-    sources = [_on_device(a, dev) for a in (ao_half, half.depth, half.normal, gbuffer.depth, gbuffer.mask)]
+    sources = [on_device(a, dev) for a in (ao_half, half.depth, half.normal, gbuffer.depth, gbuffer.mask)]
     Upsample(*sources[:3], half.intrinsics_wp, *sources[3:], gbuffer.intrinsics_wp, _check_sharpness(sharpness), out,
              fast_math=False, device=dev).run()
     return out
 
 
-def hbao_half(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None, device=None,
-              out=None) -> wp.array:
-    """Full-resolution raw AO (H, W) float32, estimated at half resolution and upsampled.
-
-    ``params.ao_resolution`` is ignored (this is the "half" path); its other fields apply
-    (``fast_math`` and ``deinterleaved`` choose the half-resolution kernel). ``radius`` as in
-    :func:`~hbao_warp.ao.hbao_raw`; ``out`` is written in place if given.
-    """
-    from .fast import AOPlan
-
-    params = params_or_default(params)
-    return AOPlan(gbuffer, params.replace(ao_resolution="half"), radius=radius, device=device, out=out).run()

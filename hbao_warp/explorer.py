@@ -1,6 +1,6 @@
 """A Jupyter explorer: HBAO knobs as sliders, the live AO image and its error against the reference.
 
-    from hbao_warp.explore import explore
+    from hbao_warp import explore
     explore(scene, camera, device="cuda:0")
 
 Needs ipywidgets (``pip install hbao-warp[explore]``).

@@ -1,0 +1,275 @@
+"""The one kernel factory of the exact AO family: :func:`make_kernel` turns an
+:class:`~hbao_warp.ao.estimators.Estimator` into a Warp kernel, with the estimator's functions
+inlined through ``wp.static`` (the protocol is in :mod:`hbao_warp.ao.estimators`).
+
+``floor=True`` generates the same body with the estimator's per-sample math switched off: it reads
+the texels the kernel reads (the centre's mask, depth and normal, and per step the mask, and the
+depth where covered, of texel ``floor(q)``), at the same positions from the same slice directions
+and noise, and writes their sum so that no load can be dropped. It is the memory floor that kernel
+is measured against.
+
+Each kernel is generated once per (estimator, floor) and cached; it lives in a module of its own
+(``module="unique"``), so a user's estimator defined after a launch recompiles only itself.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from ..params import ATTENUATION_CODE
+
+from .device import (REL_EPS, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
+                     smaller_difference, surface_at, texel_load, texel_point)
+from .estimators import Estimator
+
+_CACHE: dict[tuple, wp.Kernel] = {}
+
+
+def make_kernel(estimator: Estimator, floor: bool = False) -> wp.Kernel:
+    """The kernel ``(g: GBufferView, c: AOConstants, out: (H, W) float, bent_out: (H, W) vec3)``
+    launched over ``(H, W)``: ambient visibility in [0, 1] (1 on background and where ``R_px < 1``;
+    the value before the clamp where ``c.clamp_output`` is 0), and the bent normal where the
+    estimator gives one and ``c.want_bent`` is 1 (otherwise ``bent_out`` is not touched and may be
+    1 x 1). ``floor``: the gather floor (see the module docstring)."""
+    if not isinstance(estimator, Estimator):
+        raise ValueError(f"make_kernel takes an Estimator, got {type(estimator).__name__}")
+    key = (id(estimator), estimator.name, bool(floor))
+    kernel = _CACHE.get(key)
+    if kernel is None:
+        if floor and estimator.march != "screen":
+            raise ValueError(f"estimator {estimator.name!r} marches its own rays: it has no generated gather floor")
+        kernel = _generate(estimator, bool(floor))
+        _CACHE[key] = kernel
+    return kernel
+
+
+def _generate(est: Estimator, floor: bool) -> wp.Kernel:
+    custom = est.march == "custom"
+    two_sided = est.sides == 2
+    texel = est.reads == "texel"
+    has_active = est.active is not None
+    has_bent = est.bent is not None and not floor
+    # wp.static needs a callable for every name even on branches that are compiled out.
+    start = est.start
+    begin_slice = est.begin_slice or est.start
+    sample = est.sample or est.start
+    end_slice = est.end_slice or est.start
+    slice_march = est.slice_march or est.start
+    active = est.active or est.start
+    finish = est.finish
+    bent = est.bent or est.start
+
+    def ao_kernel(g: GBufferView, c: AOConstants, out: wp.array2d(dtype=float), bent_out: wp.array2d(dtype=wp.vec3)):
+        j, i = wp.tid()
+        if wp.static(floor):
+            out[j, i] = 0.0
+        else:
+            out[j, i] = 1.0
+        if wp.static(has_bent):
+            if c.want_bent != 0:
+                bent_out[j, i] = wp.vec3(0.0)
+        z = covered_depth(g.depth, g.mask, i, j)
+        if z == 0.0:
+            return
+        pixel = wp.static(pixel_at)(g, c, i, j, z)
+        if wp.static(has_bent):
+            if c.want_bent != 0:
+                bent_out[j, i] = pixel.n
+        loads = float(0.0)
+        if wp.static(floor):
+            loads = z + pixel.n[0] + pixel.n[1] + pixel.n[2]
+        if pixel.radius_px >= 1.0:
+            acc = wp.static(start)(pixel, c)
+            for k in range(c.directions):
+                if wp.static(custom):
+                    acc = wp.static(slice_march)(acc, pixel, c, g, k)
+                else:
+                    s = wp.static(begin_slice)(acc, pixel, c, k)
+                    if wp.static(has_active):
+                        if not wp.static(active)(s):
+                            continue
+                    dx = s.dir[0]
+                    dy = s.dir[1]
+                    for step in range(c.steps):
+                        offset = (float(step) + pixel.first) * pixel.step_px
+                        for side in range(wp.static(est.sides)):
+                            qx = pixel.px + offset * dx
+                            qy = pixel.py + offset * dy
+                            if wp.static(two_sided):
+                                sign = 1.0 - 2.0 * float(side)
+                                qx = pixel.px + sign * offset * dx
+                                qy = pixel.py + sign * offset * dy
+                            if wp.static(floor):
+                                loads += texel_load(g.depth, g.mask, qx, qy, i, j)
+                            else:
+                                q = wp.vec3(0.0)
+                                if wp.static(texel):
+                                    q = texel_point(g.depth, g.mask, qx, qy, i, j, c.intr)
+                                else:
+                                    q = surface_at(g.depth, g.mask, qx, qy, i, j, pixel.p, pixel.n, c.intr)
+                                if q[2] == 0.0:
+                                    continue  # outside, background or own texel: neither occludes nor stops
+                                h = q - pixel.p
+                                r = wp.length(h)
+                                if r >= c.radius or r <= REL_EPS * z:
+                                    continue
+                                s = wp.static(sample)(s, pixel, c, q, h, r, offset, side)
+                    if not wp.static(floor):
+                        acc = wp.static(end_slice)(acc, s, pixel, c)
+            if wp.static(floor):
+                out[j, i] = loads
+            else:
+                visibility = wp.static(finish)(acc, pixel, c)
+                # A non-finite value is kept (a clamp would turn NaN into 0): the harness refuses it.
+                if c.clamp_output != 0 and wp.isfinite(visibility):
+                    visibility = wp.clamp(visibility, 0.0, 1.0)
+                out[j, i] = visibility
+                if wp.static(has_bent):
+                    if c.want_bent != 0:
+                        b = wp.static(bent)(acc, pixel, c)
+                        length = wp.length(b)
+                        if length > 0.0 and wp.isfinite(length):
+                            bent_out[j, i] = b / length
+        elif wp.static(floor):
+            out[j, i] = loads
+
+    # A distinct name per generated kernel: a user's estimator redefined under the same name (a
+    # notebook cell run again) gets a kernel and a module of its own.
+    ao_kernel.__name__ = f"ao_{est.name}{'_floor' if floor else ''}_{len(_CACHE)}"
+    ao_kernel.__qualname__ = ao_kernel.__name__
+    return wp.kernel(enable_backward=False, module="unique")(ao_kernel)
+
+
+# Normals from depth, as the 2008 sample reconstructed them (hbao_warp.ao.depth_normals).
+@wp.kernel
+def depth_normals_kernel(
+    depth: wp.array2d(dtype=float),
+    mask: wp.array2d(dtype=wp.bool),
+    gbuffer_normal: wp.array2d(dtype=wp.vec3),
+    intr: wp.vec4,
+    out: wp.array2d(dtype=wp.vec3),
+):
+    j, i = wp.tid()
+    p = eye_position(depth, mask, i, j, intr)
+    if p[2] == 0.0:
+        out[j, i] = wp.vec3(0.0)
+        return
+    # The shorter difference on each axis stays on this side of a depth edge.
+    d_x = smaller_difference(p, eye_position(depth, mask, i - 1, j, intr), eye_position(depth, mask, i + 1, j, intr))
+    d_y = smaller_difference(p, eye_position(depth, mask, i, j - 1, intr), eye_position(depth, mask, i, j + 1, intr))
+    c = wp.cross(d_x, d_y)
+    length = wp.length(c)
+    if length > 1.0e-6 * wp.length(d_x) * wp.length(d_y) and length > 0.0:
+        n = c / length
+        if wp.dot(n, p) > 0.0:
+            n = -n
+        out[j, i] = n
+    else:
+        out[j, i] = facing_normal(gbuffer_normal[j, i], p)
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings -> constants, once a frame; launching a generated kernel
+# ---------------------------------------------------------------------------------------------
+# Bitmask thickness when none is given, as a fraction of the radius (see bitmask_thickness).
+THICKNESS_FRACTION = 0.25
+
+
+def bitmask_thickness(radius: float, thickness: float | None = None) -> float:
+    """The bitmask's thickness in world units: ``thickness`` if given, else ``THICKNESS_FRACTION * radius``.
+
+    Tied to the radius so that the estimator is scale-invariant, like the radius itself. The
+    fraction trades two errors: each sample occludes only the angles between its front and back
+    faces, so a thickness below the spacing of the samples leaves gaps on solid occluders
+    (under-occlusion), and a thickness above a thin object's puts back the height field's
+    over-occlusion behind it.
+    """
+    return float(thickness) if thickness is not None else THICKNESS_FRACTION * float(radius)
+
+
+def ao_constants(params, shape, intrinsics, radius: float, max_radius_px: float | None = None, *,
+                 clamp_output: bool = True, rotation_shift: float = 0.0, first_shift: float = 0.0,
+                 want_bent: bool = False) -> AOConstants:
+    """The :class:`~hbao_warp.ao.device.AOConstants` of ``params`` for an (H, W) ``shape`` buffer
+    with ``intrinsics`` and world ``radius``. The projected radius is capped at ``max_radius_px``
+    (this buffer's pixels; None: ``params.max_radius_pixels``) and, for every estimator, at the
+    buffer's diagonal: no sample can land further away, so a larger projected radius would only
+    step off the image."""
+    c = AOConstants()
+    c.intr = wp.vec4(*[float(x) for x in intrinsics])
+    c.radius = float(radius)
+    if max_radius_px is None:
+        max_radius_px = float(params.max_radius_pixels) if params.max_radius_pixels is not None else math.inf
+    c.max_radius_px = min(float(max_radius_px), math.hypot(*shape))
+    c.directions = int(params.directions)
+    c.steps = int(params.steps)
+    c.attenuation = ATTENUATION_CODE[params.attenuation]
+    c.seed = int(params.seed)
+    c.jitter = int(params.jitter)
+    c.rotation_shift = float(rotation_shift)
+    c.first_shift = float(first_shift)
+    c.clamp_output = int(bool(clamp_output))
+    c.bias = math.radians(params.angle_bias)
+    c.contrast = float(params.contrast)
+    c.normal_rays = int(params.normal_rays)
+    c.falloff_range = float(params.falloff_range or 0.0)
+    c.albedo = -1.0 if params.multibounce_albedo is None else float(params.multibounce_albedo)
+    c.want_bent = int(bool(want_bent))
+    c.thickness = bitmask_thickness(radius, params.thickness)
+    c.sectors = int(params.sectors)
+    c.cosine = int(params.sector_weighting == "cosine")
+    return c
+
+
+def gbuffer_view(depth, normal, mask) -> GBufferView:
+    g = GBufferView()
+    g.depth = depth
+    g.normal = normal
+    g.mask = mask
+    return g
+
+
+def launch_ao(kernel: wp.Kernel, g: GBufferView, c: AOConstants, out, device, bent_out=None) -> None:
+    """Launch a :func:`make_kernel` kernel over ``out``'s shape (``bent_out`` None: a 1 x 1 stand-in)."""
+    if bent_out is None:
+        bent_out = _bent_stand_in(device)
+    wp.launch(kernel, dim=tuple(out.shape), inputs=[g, c], outputs=[out, bent_out], device=device)
+
+
+def compiled_kernel(estimator: Estimator, device, floor: bool = False) -> wp.Kernel:
+    """:func:`make_kernel`'s kernel, compiled for ``device`` now, so that an estimator whose
+    functions do not compile is named in a ValueError (with the compiler's first line) instead of
+    failing inside a launch."""
+    kernel = make_kernel(estimator, floor)
+    try:
+        kernel.module.load(wp.get_device(device))
+    except Exception as error:  # Warp's codegen and the C++/CUDA compilers raise several types
+        if estimator.builtin:
+            raise
+        first = next((line for line in str(error).splitlines() if line.strip()), type(error).__name__)
+        raise ValueError(f"estimator {estimator.name!r} does not compile: {first.strip()}") from None
+    return kernel
+
+
+def check_finite(estimator: Estimator, out) -> None:
+    """ValueError naming ``estimator`` where its image holds a non-finite value (a user's
+    estimator is checked after every launch, so that no NaN image leaves the AO stage)."""
+    values = out.numpy()
+    bad = ~np.isfinite(values)
+    if bad.any():
+        j, i = np.argwhere(bad)[0]
+        raise ValueError(f"estimator {estimator.name!r} returned {int(bad.sum())} non-finite values "
+                         f"(the first at pixel x={i}, y={j}); its finish must return a finite visibility")
+
+
+_STAND_INS: dict[str, wp.array] = {}
+
+
+def _bent_stand_in(device) -> wp.array:
+    key = str(device)
+    if key not in _STAND_INS:
+        _STAND_INS[key] = wp.zeros((1, 1), dtype=wp.vec3, device=device)
+    return _STAND_INS[key]

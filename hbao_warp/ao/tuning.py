@@ -1,0 +1,39 @@
+"""Every tuning constant of the AO kernels' launches in one table: register caps, block sizes and
+the image sizes where a launch shape changes. None of them changes an image, only how fast it is
+made. They were chosen by timing on an NVIDIA H100; docs/performance.md gives the measurements.
+
+A register cap trades resident warps (which hide the loads' latency) against spills; None leaves
+the choice to the compiler.
+"""
+
+# Register caps of the lean "horizon" kernels by (fast math, layout), where no size band applies.
+DEFAULTS = {
+    (True, "interleaved"): None,
+    (True, "layered"): 48,
+    (False, "interleaved"): 64,
+    (False, "layered"): 64,
+}
+
+# Where the fastest cap depends on the image: (fast math, layout) -> ((fewest pixels, most
+# pixels, cap), ...), both ends included. The half-resolution pass takes the interleaved rule by
+# its own texel count.
+SIZE_REGISTERS = {
+    (True, "interleaved"): ((1280 * 720, 1920 * 1080, 56),),
+    (True, "layered"): ((0, 1920 * 1080 - 1, 64), (3840 * 2160, 1 << 40, 40)),
+}
+
+# Threads a block of the layered kernel's launch (its register caps were chosen with it).
+LAYERED_BLOCK_DIM = 128
+
+# Register caps of the fast upsamples: per pixel, and per word (eight texels held in registers).
+FAST_UPSAMPLE_REGISTERS = 32
+FAST_UPSAMPLE_WORDS_REGISTERS = 64
+
+# The word upsample runs in blocks of UPSAMPLE_LARGE_BLOCK threads from this many pixels up
+# (256 below): it pays only on large images.
+UPSAMPLE_LARGE_PIXELS = 1920 * 1080
+UPSAMPLE_LARGE_BLOCK = 128
+
+# The pair downsample from this many full-resolution pixels up on CUDA; wherever it fits on the
+# CPU (one thread: fewer, longer threads are faster).
+DOWNSAMPLE_PAIRS_MIN_PIXELS = 1920 * 1080
