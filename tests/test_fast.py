@@ -15,7 +15,7 @@ from hbao_warp.ao.deinterleave import layer_shape
 from hbao_warp.ao.plan import hbao_deinterleaved
 from hbao_warp.ao import lean
 from hbao_warp.ao.lean import SIZE_REGISTERS, Deinterleave, deinterleave_depth, lean_kernels, plan_registers
-from hbao_warp._device import FMA_CHAINS, fp32_rate
+from hbao_warp.timing import FMA_CHAINS, fp32_rate
 from hbao_warp.ao.estimators import HORIZON
 from hbao_warp.ao.kernels import ao_constants, gbuffer_view, launch_ao, make_kernel
 from hbao_warp.ao.plan import AOPlan, hbao_half, horizon_noise

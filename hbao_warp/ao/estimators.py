@@ -519,18 +519,34 @@ BITMASK = Estimator("bitmask", "cosine", start=view_slices_start, begin_slice=bi
 # Shanmugam & Okan 2007
 # ---------------------------------------------------------------------------------------------
 @wp.struct
+class Spheres:
+    occlusion: float  # one running sum over every sample
+    pixel_area: float  # world area of one pixel at depth 1
+
+
+@wp.struct
 class SpheresSlice:
     dir: wp.vec2
     occlusion: float
+    pixel_area: float
 
 
 @wp.func
-def spheres_begin(total: float, pixel: Pixel, c: AOConstants, k: int) -> SpheresSlice:
+def spheres_start(pixel: Pixel, c: AOConstants) -> Spheres:
+    a = Spheres()
+    a.occlusion = float(0.0)
+    a.pixel_area = 1.0 / (c.intr[0] * c.intr[1])
+    return a
+
+
+@wp.func
+def spheres_begin(a: Spheres, pixel: Pixel, c: AOConstants, k: int) -> SpheresSlice:
     rotation = pixel.rotation * TWO_PI / float(c.directions)
     theta = rotation + float(k) * TWO_PI / float(c.directions)
     s = SpheresSlice()
     s.dir = wp.vec2(wp.cos(theta), wp.sin(theta))
-    s.occlusion = total  # one running sum over every sample
+    s.occlusion = a.occlusion
+    s.pixel_area = a.pixel_area
     return s
 
 
@@ -541,24 +557,24 @@ def spheres_sample(s: SpheresSlice, pixel: Pixel, c: AOConstants, q: wp.vec3, h:
     cos_n = wp.dot(pixel.n, h) / r
     if cos_n > 0.0:
         zt = -q[2]
-        pixel_area = 1.0 / (c.intr[0] * c.intr[1])  # world area of one pixel at depth 1
         cell_px = offset * pixel.step_px * TWO_PI / float(c.directions)
-        r2 = cell_px * pixel_area * zt * zt / PI
+        r2 = cell_px * s.pixel_area * zt * zt / PI
         s.occlusion += wp.min(r2 / (r * r), 1.0) * cos_n * falloff(r, c.radius, c.attenuation)
     return s
 
 
 @wp.func
-def spheres_end(total: float, s: SpheresSlice, pixel: Pixel, c: AOConstants) -> float:
-    return s.occlusion
+def spheres_end(a: Spheres, s: SpheresSlice, pixel: Pixel, c: AOConstants) -> Spheres:
+    a.occlusion = s.occlusion
+    return a
 
 
 @wp.func
-def spheres_finish(total: float, pixel: Pixel, c: AOConstants) -> float:
-    return wp.clamp(1.0 - total, 0.0, 1.0)
+def spheres_finish(a: Spheres, pixel: Pixel, c: AOConstants) -> float:
+    return wp.clamp(1.0 - a.occlusion, 0.0, 1.0)
 
 
-SSAO_SO = Estimator("ssao_so", "cosine", start=horizon_start, begin_slice=spheres_begin, sample=spheres_sample,
+SSAO_SO = Estimator("ssao_so", "cosine", start=spheres_start, begin_slice=spheres_begin, sample=spheres_sample,
                     end_slice=spheres_end, finish=spheres_finish, reads="texel",
                     doc="eye-space micro-spheres without visibility (Shanmugam and Okan 2007)")
 
