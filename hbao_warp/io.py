@@ -22,11 +22,18 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import matplotlib
-import matplotlib.image
 import numpy as np
 
 from .raster import GBuffer
+
+
+def _matplotlib():
+    """matplotlib, imported with its image module on the first PNG written or read, so that
+    ``import hbao_warp`` stays light."""
+    import matplotlib
+    import matplotlib.image
+
+    return matplotlib
 
 if TYPE_CHECKING:
     import OpenEXR
@@ -189,7 +196,7 @@ def write_png(path, image, vmin=None, vmax=None, cmap=None) -> Path:
 
     unit = np.clip((image - vmin) / (vmax - vmin), 0.0, 1.0)
     if cmap is not None:
-        rgb = matplotlib.colormaps[cmap](unit)[..., :3]
+        rgb = _matplotlib().colormaps[cmap](unit)[..., :3]
     elif unit.ndim == 2:
         rgb = np.repeat(unit[..., None], 3, axis=-1)
     else:
@@ -198,7 +205,7 @@ def write_png(path, image, vmin=None, vmax=None, cmap=None) -> Path:
     rgb8 = np.round(rgb * 255.0).astype(np.uint8)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    matplotlib.image.imsave(path, rgb8, format="png")
+    _matplotlib().image.imsave(path, rgb8, format="png")
     return path
 
 
@@ -211,7 +218,7 @@ def read_png(path) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"path {str(path)!r} is not an existing PNG file")
     try:
-        image = matplotlib.image.imread(path, format="png")
+        image = _matplotlib().image.imread(path, format="png")
     except Exception as exc:
         raise ValueError(f"path {str(path)!r} is not a readable PNG file: {exc}") from exc
     if image.dtype == np.uint8:
@@ -298,7 +305,7 @@ def error_preview(err, mask, limit) -> np.ndarray:
     mask = _check_mask(mask, err.shape, "err")
     _check_finite_where(err, mask, "err")
     unit = np.clip((np.where(mask, err, 0.0) + limit) / (2.0 * limit), 0.0, 1.0)
-    rgb = matplotlib.colormaps[ERROR_CMAP](unit)[..., :3]
+    rgb = _matplotlib().colormaps[ERROR_CMAP](unit)[..., :3]
     return _paint(rgb, mask, ERROR_BACKGROUND_RGB)
 
 

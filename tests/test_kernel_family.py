@@ -166,3 +166,19 @@ def test_the_generated_floor_reads_what_its_kernel_reads(gbuffers):
     # gtao and bitmask march the same slices on both sides.
     np.testing.assert_allclose(sums["gtao"], sums["bitmask"], rtol=1e-6)
     assert (sums["gtao"][covered] - centre[covered]).mean() > 1.5 * (sums["horizon"][covered] - centre[covered]).mean()
+
+
+def test_importing_the_package_loads_no_plotting_or_optional_library():
+    """``import hbao_warp`` loads matplotlib, ipywidgets and optuna only when a figure, the explorer
+    or a study asks for them; the public API fits on a page."""
+    import subprocess
+    import sys
+
+    heavy = ("matplotlib", "ipywidgets", "optuna", "trimesh", "OpenEXR", "skimage")
+    code = f"import sys, hbao_warp; print([m for m in {heavy!r} if m in sys.modules]); print(len(hbao_warp.__all__))"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded, count = run.stdout.split("\n")[:2]
+    assert loaded == "[]", loaded
+    assert 20 <= int(count) <= 36
+    assert set(hw.__all__) <= set(dir(hw)) | {"figures", "explore"}
+    assert callable(hw.explore) and hasattr(hw.figures, "pareto_plot")
