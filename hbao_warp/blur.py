@@ -99,10 +99,10 @@ def bilateral_pass_kernel(
     """One 1-D pass (:func:`bilateral_at`), launched 1-D over the H W pixels of flat buffers.
 
     Flat buffers, the taps clipped once, their loads before their tests, and no grid-stride loop
-    (``grid_stride=False``, a thread per pixel): on an H100 with the Dragon, both passes 0.1005 ms
-    at 4K against 0.158 for the 2-D kernel (IEEE 0.101 against 0.163), 0.0129 against 0.0206 at
-    800x600; on CUDA the values moved by at most 1.8e-7 (at 380 of 8.3M pixels, rounding), on the
-    CPU not at all; the grid-stride loop alone is worth 0.1066 against 0.1005, the same bits."""
+    (``grid_stride=False``, a thread per pixel): an address is one multiply-add, a tap's loads are
+    in flight before its tests, and the prologue keeps no loop counter. Against the 2-D kernel,
+    on CUDA the values moved by at most 1.8e-7 (at 380 of 8.3M pixels, rounding), on the CPU not
+    at all; the grid-stride loop alone does not change them."""
     t = wp.tid()
     out[t] = bilateral_at(src, depth, mask, use_mask, t, width, height, radius, inv_two_sigma_sq, sharpness,
                           horizontal)
@@ -281,12 +281,9 @@ def bilateral_words_vertical_kernel(
                lane_value(acc3, c.z[3]))
 
 
-# The smallest image (in pixels) at which each pass takes a word a thread on CUDA. On an H100 with
-# the Dragon (fast math, radius 4; IEEE alike): at 3840x2160 the horizontal pass 0.038 ms against
-# 0.050 pixel by pixel and the vertical 0.036 against 0.051; at 1920x1080 0.0139 against 0.0130
-# (horizontal, slower) and 0.0102 against 0.0134 (vertical); at 800x600 both slower, 0.0071 /
-# 0.0070 against 0.0061 / 0.0067. A word thread does four pixels' taps in turn: where a frame
-# has few threads, that latency is not hidden. On the CPU (one thread) words are faster at any size.
+# The smallest image (in pixels) at which each pass takes a word a thread on CUDA. A word thread
+# does four pixels' taps in turn: where a frame has few threads, that latency is not hidden, so
+# smaller images take a thread a pixel. On the CPU (one thread) words are faster at any size.
 WORD_MIN_PIXELS = {"horizontal": 3840 * 2160, "vertical": 1920 * 1080}
 
 _FAST: dict = {}

@@ -183,11 +183,8 @@ def exit_offset(e_lo: wp.vec2, e_hi: wp.vec2, ddx: float, ddy: float) -> float:
 
     What :func:`steps_inside` works out with a branch per axis, without one: the AO kernels find a
     slice's last step with it (:func:`steps_before`, or the layered kernel's loop bound directly).
-    On an H100 (the Dragon, fast math) the direction loop's set-up 327 -> 290 instructions, 21 ->
-    16 reloads of spilled values a direction (layered); the layered kernel 0.6703 ms against
-    0.7008 at 4K 16x16, 0.2450 against 0.2607 at 8x8, 0.0318 against 0.0336 at 800x600 8x8; the
-    interleaved one 0.0796 against 0.0837 at 1920x1080 8x8 (56 registers, as in the
-    half-resolution pass), the same at 4K. The same images bit for bit."""
+    Without the branches the direction loop's set-up is shorter and fewer spilled values are
+    reloaded a direction. The same images bit for bit."""
     o_x = wp.where(ddx > 0.0, e_hi[0], -e_lo[0]) / wp.abs(ddx)
     o_y = wp.where(ddy > 0.0, e_hi[1], -e_lo[1]) / wp.abs(ddy)
     return wp.min(o_x, o_y)
@@ -235,18 +232,16 @@ def lean_step_ray(
     ``radius_on_rise`` (a constant at each call) is the layered kernel's form. It tests the radius
     and the near limit only for a rising sample, by the sign of its falloff weight (``1 - r^2 /
     R^2`` or ``1 - r / R``: positive inside the radius, to rounding), which it needs anyway: a
-    sample that does not rise skips three tests (with the layered kernel's own texel in its
-    sample predicate and its loop on the offset, a planar step of it is 46 instructions, not
-    51). The same samples count either way (the same image bit for bit on the CPU and on an
-    H100); at 4K the layered kernel gained
-    1.6-1.9%, while the interleaved one, which waits on its loads more, lost 1-1.6% at 800x600 and
-    keeps the tests first. In this form ``inv_radius`` is ``1 / R^2`` for the quadratic falloff
-    (squared once by the caller) and the rising sample's ``1 / r`` is one reciprocal square root
-    (:func:`reciprocal_sqrt`): its branch 13 instructions -> 10, the layered kernel on an H100
-    0.7097 ms against 0.7142 at 4K 16x16, 0.0334 against 0.0344 at 800x600 8x8, the image within
-    2.4e-7 of the other form. In this form too ``texel_ray`` is the ray at layer positions, ``(sx
-    L + ox, sy M + oy, -1)``, whose texel centres lie at ``(tx + 0.5, ty + 0.5)``, while
-    ``texel_l`` is that of the texel indices as in the other. The callers have tested ``zt > 0``."""
+    sample that does not rise skips three tests, so that most steps are shorter. The same
+    samples count either way (the same image bit for bit on the CPU and on CUDA); the
+    interleaved kernel, which waits on its loads more, loses by testing later and keeps the
+    tests first. In this form ``inv_radius`` is ``1 / R^2`` for the quadratic falloff (squared
+    once by the caller) and the rising sample's ``1 / r`` is one reciprocal square root
+    (:func:`reciprocal_sqrt`), a shorter branch than a square root and a division, the image
+    within 2.4e-7 of the other form. In this form too ``texel_ray`` is the ray at layer
+    positions, ``(sx L + ox, sy M + oy, -1)``, whose texel centres lie at ``(tx + 0.5, ty +
+    0.5)``, while ``texel_l`` is that of the texel indices as in the other. The callers have
+    tested ``zt > 0``."""
     l_c = texel_l[2] + texel_l[1] * ty + texel_l[0] * tx  # two fused multiply-adds
     h = lean_offset(zt, ray_q, l_q, tx, ty, texel_ray, l_c, n_p, planar, p, radius_on_rise)
     r_sq = wp.dot(h, h)
@@ -312,8 +307,8 @@ def small_divide(n: int, d: int) -> wp.vec2i:
     """``(n / d, n % d)`` for ``0 <= n < 2^30`` and ``d > 0``: a float reciprocal's estimate, then
     integer steps to the exact answer (one at most while ``n < 2^24``). Every thread of a tiled
     launch divides before its first load, and a 32-bit signed division by a runtime value is some
-    25 instructions: on an H100 at 4K the layered kernels are 0.4-1.2% faster with this (the
-    images the same bit for bit)."""
+    25 instructions, which every thread would wait on before its first load (the images the same
+    bit for bit)."""
     q = int(float(n) * (1.0 / float(d)))
     r = n - q * d
     while r < 0:
@@ -678,19 +673,15 @@ def _build(fast_math: bool, max_registers: int | None):
         o_max = (first + float(steps) - 0.5) * step_px
         # The view ray at layer position (lx, ly) is (sx lx + ray_cx, sy ly + ray_cy, -1) (texel
         # centres lie at (tx + 0.5, ty + 0.5)), so a step's ray follows from the position its
-        # texel is found from, and the offset is a running sum: on an H100 at 4K 0.7257 ms against
-        # 0.7483 (16x16) and 0.2681 against 0.2719 (8x8), at 800x600 0.1098 against 0.1185 and
-        # 0.0367 against 0.0383; the image moves by float32 rounding (over 1e-3 at 3-8 of 8.3M
-        # pixels, where a step's texel changes).
+        # texel is found from, and the offset is a running sum: the step reuses the position's
+        # arithmetic rather than building its ray from the offset; the image moves by float32
+        # rounding (over 1e-3 at 3-8 of 8.3M pixels, where a step's texel changes).
         ray_cx = q.ray_p[0] - texel_ray[0] * lx0
         ray_cy = q.ray_p[1] - texel_ray[2] * ly0
         # The same ray serves the texel centres, at layer positions (tx + 0.5, ty + 0.5), in the
-        # rare steps that need them (lean_offset), so that the loop keeps two values fewer: at 48
-        # registers 16 -> 14 reloads of spilled values a direction, stack 72 -> 64 bytes, and at
-        # 4K 40 registers pay (SIZE_REGISTERS). On an H100 (the Dragon, 4K, fast math, the kernel
-        # alone) 16x16 0.6452 ms against 0.6695 before, 8x8 0.2400 / 0.2447, 16x8 0.3999 /
-        # 0.4089, 8x16 0.3612 / 0.3779; the same as before at 1920x1080 and 800x600. The image
-        # moves by float32 rounding (3.6e-7).
+        # rare steps that need them (lean_offset), so that the loop keeps two values fewer: fewer
+        # reloads of spilled values a direction, a smaller stack, and at 4K a lower register cap
+        # pays (SIZE_REGISTERS). The image moves by float32 rounding (3.6e-7).
         step_ray = wp.vec4(texel_ray[0], ray_cx, texel_ray[2], ray_cy)
         falloff = inv_radius  # lean_step_ray's inv_radius in the layered form: 1 / R^2 for the quadratic falloff
         if attenuation == 2:
@@ -777,10 +768,9 @@ def lean_gather_floor_kernel(
             theta = noise[0] + float(k) * TWO_PI / float(directions)
             dx = wp.cos(theta)
             dy = wp.sin(theta)
-            # The kernel's step counts, found with the branches of steps_inside: with exit_offset,
-            # as in the kernel, this floor took 0.407 ms against 0.397 at 4K 8x8 (H100) and
-            # 1.291 against 1.174 at 16x16 (not profiled), though 0.0178 against 0.0201 at
-            # 800x600 8x8. A floor is the fastest gather where its target is judged, at 4K.
+            # The kernel's step counts, found with the branches of steps_inside, not with
+            # exit_offset as in the kernel: at 4K the branches give this floor its fastest gather,
+            # and a floor is the fastest gather where its target is judged, at 4K.
             count = steps_inside(px, py, dx, dy, 0.0, 0.0, float(width), float(height), step_px, noise[1], steps)
             s_f = float(0.0)
             for _ in range(count):
@@ -935,9 +925,8 @@ def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height:
     row's 4 pixels ``4x .. 4x + 3`` are then one 32-bit word of the mask (a ``wp.bool`` is one
     byte, 0 or 1), so a thread reads one word and, where it is 0 (all four pixels background),
     writes its four zeros without reading the depth. Where the Dragon covers 11% of a 4K frame
-    nearly 9 in 10 words are 0: on an H100, 0.0182 ms against 0.0264 for the 2-D kernel, 0.0025
-    against 0.0031 at 800x600 (H200: 0.0150 against 0.0237, 0.0238 reading the packed depth alone);
-    a thread per 4x4 block (four words, 16 layers written) took 0.0168 on the H200."""
+    nearly 9 in 10 words are 0, so most threads load no depth; a thread per 4x4 block (four
+    words, 16 layers written) did not pay."""
     t = wp.tid()
     j = t / layer_w
     x = t - j * layer_w

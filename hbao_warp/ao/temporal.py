@@ -33,10 +33,9 @@ reference is too bright by the same amount as one 4 x 4 frame, and does not reac
 frame. Reuse supplies directions, so the per-frame samples are better spent on steps: 8 frames
 of 2 x 8, the same 16 samples per pixel and frame, reach the single-frame 16 x 16 error on the
 built-in courtyard (tests/test_temporal.py) and come within 5% of it on the Dragon at 800x600
-(benchmarks/temporal.py on an H100: RMSE 0.073 against 0.070 after the blur, 0.076 against 0.074
-raw; temporal 4 x 4 0.086). The screen-space answer also depends on the view (the
-height field is the one the camera sees), so under motion the history mixes slightly different
-estimates of the last few views.
+(benchmarks/temporal.py; docs/performance.md has the errors). The screen-space answer also
+depends on the view (the height field is the one the camera sees), so under motion the history
+mixes slightly different estimates of the last few views.
 """
 
 from __future__ import annotations

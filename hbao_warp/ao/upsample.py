@@ -138,19 +138,17 @@ def downsample_kernel(
     and the normal 0 there if ``background_normals`` is 1. With 0 a background texel's normal is
     left as it was: the half-resolution AO reads normals only where the depth is covered, and the
     upsample drops a background tap's, so :class:`HalfResAO` skips 12 of a background texel's 17
-    bytes (where the Dragon covers 11% of a 4K frame, 22 of the 25 MB of normals): on an H200 at
-    4K, 0.0192 ms against 0.0245, at 800x600 0.0037 against 0.0039.
+    bytes (where the Dragon covers 11% of a 4K frame, 22 of the 25 MB of normals).
     Launched 1-D over the half-resolution texels, on flat buffers (:func:`downsample_inputs`): the
     full-resolution ones read through arrays built here from their addresses, whose element stride
     the compiler then knows, as in :data:`upsample_kernel`.
 
     The four pixels are written out, not looped over: the block's sample is then one of four
     indices, where a loop carried its column and row, and the kernel needs 28 registers, not 80
-    (more resident warps to wait on its loads: on an H100 at 4K, 0.029 ms against 0.050). Their
-    mask bytes, then their depths, are loaded together: on an H100 at 4K 0.0165 ms against 0.0201
-    with one load after the other's test, at 800x600 0.0030 against 0.0037 (IEEE: 0.0190 against
-    0.0242 at 4K), the image the same bit for bit; without Warp's grid-stride loop
-    (``grid_stride=False``, as the lean AO kernels) 0.0144 and 0.0028."""
+    (more resident warps to wait on its loads). Their mask bytes, then their depths, are loaded
+    together, not one load after the other's test, so that they are in flight at once, the image
+    the same bit for bit; it runs without Warp's grid-stride loop (``grid_stride=False``, as the
+    lean AO kernels)."""
     t = wp.tid()
     y = t / half_width
     x = t - y * half_width
@@ -209,9 +207,8 @@ def downsample_pairs_kernel(
     that is a multiple of 4 and a mask whose address is a multiple of 4 (:class:`Downsample`
     checks): their two 4-pixel rows are two 32-bit mask words, and a thread whose words are both
     0 writes two background texels without reading a depth. Launched over (H/2) (W/4); the same
-    values bit for bit (:func:`downsample_block` for both). On an H100 with the Dragon: 0.0120 ms
-    against 0.0144 at 4K, 0.0047 against 0.0052 at 1920x1080, but 0.0035 against 0.0028 at
-    800x600 (fewer threads, each longer)."""
+    values bit for bit (:func:`downsample_block` for both). It pays on large images only: on a small
+    one its fewer, longer threads leave their latency unhidden."""
     tp = wp.tid()
     y = tp / (half_width / 2)
     x = 2 * (tp - y * (half_width / 2))
@@ -232,8 +229,8 @@ def downsample_pairs_kernel(
     if not down:
         w1 = 0
     if w0 == 0 and w1 == 0:
-        # Written out, not as two write_texel calls: on an H100 at 4K 0.0120 ms against 0.0140
-        # (the same stores, interleaved with two branches on background_normals).
+        # Written out, not as two write_texel calls: the same stores under one branch on
+        # background_normals, where the calls interleave them with two.
         out_depth[t] = 0.0
         out_depth[t + 1] = 0.0
         out_mask[t] = False
@@ -406,9 +403,8 @@ def upsample_kernel(
     stride the compiler then knows: a tap's address is one 32-bit multiply-add, where 2-D indexing
     costs a 64-bit one and sign extensions for each load. Any width; :data:`upsample_words_kernel`
     is the faster one where the width allows. The four texels are read before any of their
-    arithmetic (fast math, on an H100 at 4K capped at 32 registers: 0.042 ms against 0.051 when
-    each texel's plane was worked out in its tap; at 800x600 0.0055 against 0.0059; IEEE 0.059
-    against 0.072 and 0.0058 against 0.0069)."""
+    arithmetic, not each texel's plane worked out in its tap, so that their loads are in flight
+    together."""
     t = wp.tid()
     z = covered_depth_at(depth, mask, t)
     if z == 0.0:
@@ -430,8 +426,8 @@ def upsample_kernel(
     out[t] = upsample_pixel(i, j, z, s_aa, s_ba, s_ab, s_bb, intr, sharpness)
 
 
-# IEEE (this kernel as defined here) capped at 72 registers: on an H100 0.0382 ms at 4K and 0.0062
-# at 800x600, against 0.0499 / 0.0068 uncapped and 0.0387 / 0.0067 at 64.
+# IEEE (this kernel as defined here) capped at 72 registers: more resident warps to wait on its
+# loads than uncapped, without the spills of a lower cap.
 @wp.kernel(grid_stride=False, cuda_max_registers=72)
 def upsample_words_kernel(
     ao_half_ptr: wp.uint64,
@@ -455,10 +451,8 @@ def upsample_words_kernel(
     of the Dragon) costs a quarter of the threads. The four pixels of a word blend texels of
     four half-resolution columns and two rows, which the thread reads once (eight texels, where
     pixel by pixel it read sixteen) before any arithmetic; the image is bit for bit the per-pixel
-    kernel's. Fast math, on an H100 at 4K: 0.030 ms capped at 64 registers (0.033 uncapped at 72)
-    against 0.031 for a loop over the pixels reading their own texels, 0.051 for the per-pixel
-    kernel; at 800x600 0.0051 against 0.0060 and 0.0058. IEEE: 0.038 ms at 4K (as before), 0.0062
-    at 800x600 against 0.0077."""
+    kernel's. The shared texels are read once for the word, not by a loop over its pixels reading
+    their own."""
     w = wp.tid()
     words = wp.array(ptr=mask_ptr, shape=(out.shape[0] / 4,), dtype=wp.int32)
     m = words[w]
