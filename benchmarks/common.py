@@ -1,4 +1,5 @@
-"""Shared helpers of the benchmark scripts: argument parsing, device description, tables."""
+"""Shared helpers of the benchmark scripts: argument parsing, the scene measured, device
+description, tables and JSON."""
 
 from __future__ import annotations
 
@@ -7,19 +8,99 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 import warp as wp
 
+# The mesh most scripts measure, under the data folder; ``--scene`` replaces it with a built-in.
+DRAGON = "stanford/dragon_vrip.ply.gz"
+DRAGON_VIEW = (0.35, 0.3, 1.0)  # the view direction of data/dragon.toml
 
-def base_parser(description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=description)
-    p.add_argument("data_dir", type=Path, help="folder holding stanford/ and scenes/ meshes")
+
+class BenchmarkParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line and exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: {message} (see --help)\n")
+
+
+def base_parser(description: str, mesh: str | None = DRAGON, timing: bool = True,
+                json_out: bool = True) -> BenchmarkParser:
+    """The arguments the scripts share: an optional DATA_DIR and ``--device``; with ``json_out``,
+    ``--json``; with ``mesh``, ``--mesh`` (that default, relative to DATA_DIR) and ``--scene`` (a built-in
+    procedural scene instead, which needs no data folder; see :func:`load_benchmark_scene`); with
+    ``timing``, ``--repeats`` and ``--warmup``."""
+    p = BenchmarkParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("data_dir", type=Path, nargs="?", default=None,
+                   help="folder holding stanford/ (default: $HBAO_WARP_DATA, else the data folder beside the "
+                        "checkout); not read with --scene")
+    if mesh is not None:
+        add_scene_arguments(p, mesh)
     p.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
-    p.add_argument("--repeats", type=int, default=50, help="timed runs per case (median reported)")
-    p.add_argument("--warmup", type=int, default=5, help="untimed runs per case")
-    p.add_argument("--json", type=Path, default=None, help="also write the results here as JSON")
+    if timing:
+        p.add_argument("--repeats", type=int, default=50, help="timed runs per case (median reported)")
+        p.add_argument("--warmup", type=int, default=5, help="untimed runs per case")
+    if json_out:
+        p.add_argument("--json", type=Path, default=None, help="also write the results here as JSON")
     return p
+
+
+def add_scene_arguments(p: argparse.ArgumentParser, mesh: str = DRAGON) -> None:
+    from hbao_warp.scene import BUILTIN_SCENES
+
+    p.add_argument("--mesh", default=mesh, help=f"mesh file, relative to DATA_DIR or absolute (default {mesh})")
+    p.add_argument("--scene", default=None, choices=BUILTIN_SCENES, metavar="NAME",
+                   help=f"a built-in procedural scene instead of --mesh: {', '.join(BUILTIN_SCENES)}")
+
+
+def data_folder(args) -> Path:
+    """DATA_DIR if given, else the library's data folder (``$HBAO_WARP_DATA`` or beside the checkout)."""
+    from hbao_warp.config import data_dir
+
+    return args.data_dir if getattr(args, "data_dir", None) is not None else data_dir()
+
+
+def fail(message: str) -> None:
+    """Stop with one line on stderr and exit status 2 (bad input)."""
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
+
+
+def mesh_path(args, relative: str, instead: str = "--scene NAME") -> Path:
+    """``relative`` under the data folder (an absolute path as it is); exit 2 naming the folder,
+    the ways to give one, and ``instead`` (how to measure a built-in scene) where the file is missing."""
+    path = Path(relative)
+    if not path.is_absolute():
+        path = data_folder(args) / path
+    if not path.is_file():
+        fail(f"mesh {path} not found: pass DATA_DIR or set HBAO_WARP_DATA to the folder holding stanford/, "
+             f"or measure a built-in scene with {instead}")
+    return path
+
+
+def load_benchmark_scene(args):
+    """``(name, scene)``: the built-in ``args.scene``, else the mesh ``args.mesh`` (:func:`mesh_path`)."""
+    from hbao_warp.scene import builtin_scene, load_scene
+
+    if args.scene is not None:
+        return args.scene, builtin_scene(args.scene)
+    path = mesh_path(args, args.mesh)
+    return path.name, load_scene(path)
+
+
+def benchmark_camera(args, scene, width: int, height: int, direction=DRAGON_VIEW):
+    """The view of the scene measured: a built-in's own camera, or a mesh framed from
+    ``direction`` (default :data:`DRAGON_VIEW`, the seed's view of the Dragon; None:
+    :meth:`~hbao_warp.Camera.frame`'s own)."""
+    from hbao_warp import Camera
+    from hbao_warp.scene import builtin_camera
+
+    if args.scene is not None:
+        return builtin_camera(args.scene, width, height)
+    if direction is None:
+        return Camera.frame(scene, width, height)
+    return Camera.frame(scene, width, height, direction=direction)
 
 
 def parse_size(text: str, least: int = 1) -> tuple[int, int]:
@@ -111,3 +192,21 @@ def write_json(path, payload) -> None:
         partial = path.with_name(path.name + ".partial")
         partial.write_text(json.dumps(payload, indent=2, default=str))
         os.replace(partial, path)
+
+
+def provenance() -> dict:
+    """What a result file must name besides the device: the Warp version and the commit measured
+    (``dirty`` where the working tree differs from it; None outside a git checkout)."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args):
+        try:
+            run = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return run.stdout.strip() if run.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"warp": wp.__version__, "python": platform.python_version(), "commit": commit,
+            "dirty": None if status is None else bool(status)}

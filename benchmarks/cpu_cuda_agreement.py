@@ -4,25 +4,26 @@ The CPU results are computed where Warp's CPU backend is available and saved; th
 them, feeds every kernel the same inputs (the CPU G-buffer for the AO kernels, the CPU raw AO for
 the blur, and so on, so that each comparison isolates one kernel) and prints a table last.
 
-    python benchmarks/cpu_cuda_agreement.py DATA_DIR --save cpu_results.npz     # on a machine with the CPU backend
-    python benchmarks/cpu_cuda_agreement.py DATA_DIR --compare cpu_results.npz  # on the GPU machine
+    python -m benchmarks.cpu_cuda_agreement [DATA_DIR] --save cpu_results.npz     # where the CPU backend runs
+    python -m benchmarks.cpu_cuda_agreement [DATA_DIR] --compare cpu_results.npz  # on the GPU machine
+
+The scenes (``--scenes``, the same on both sides): the built-in courtyard and the Stanford bunny
+by default; any built-in scene name stands in for the bunny where there is no data folder.
 """
 
-import sys
+import argparse
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
-
-from hbao_warp import GBuffer, HBAOParams  # noqa: E402
-from hbao_warp.ao import depth_normals, hbao_raw  # noqa: E402
-from hbao_warp.blur import bilateral_blur  # noqa: E402
-from hbao_warp.composite import composite, to_numpy_rgb  # noqa: E402
-from hbao_warp.raster import rasterize  # noqa: E402
-from hbao_warp.reference import reference_ao  # noqa: E402
-from hbao_warp.scene import builtin_camera, builtin_scene, load_scene  # noqa: E402
+from benchmarks.common import base_parser, describe_device, fail, mesh_path, pick_device, print_table, write_json
+from hbao_warp import Camera, GBuffer, HBAOParams
+from hbao_warp.ao import depth_normals, hbao_raw
+from hbao_warp.blur import bilateral_blur
+from hbao_warp.composite import composite, to_numpy_rgb
+from hbao_warp.raster import rasterize
+from hbao_warp.reference import reference_ao
+from hbao_warp.scene import BUILTIN_SCENES, builtin_camera, builtin_scene, load_scene
 
 # Stated tolerances. Rasterisation is integer coverage plus one float division: identical ids and
 # masks, depth to float32 rounding. The AO kernels branch on float comparisons (a sample is or is
@@ -31,13 +32,28 @@ from hbao_warp.scene import builtin_camera, builtin_scene, load_scene  # noqa: E
 TOL = {"max_rel_depth": 1e-5, "mean_abs": 1e-4, "frac_over_1e-4": 0.01}
 
 
-def cases(data_dir):
-    courtyard = builtin_scene("courtyard")
-    yield "courtyard", courtyard, builtin_camera("courtyard", 160, 120)
-    bunny = load_scene(Path(data_dir) / "stanford" / "bunny.obj.gz")
-    from hbao_warp import Camera
+BUNNY = "stanford/bunny.obj.gz"
 
-    yield "bunny", bunny, Camera.frame(bunny, 128, 128, direction=(0.3, 0.2, 1.0))
+
+def cases(args):
+    """(name, scene, camera) of each of ``args.scenes``: "bunny" the Stanford bunny at 128x128,
+    a built-in at 160x120."""
+    for name in args.scenes:
+        if name == "bunny":
+            bunny = load_scene(mesh_path(args, BUNNY, instead="--scenes courtyard,room"))
+            yield name, bunny, Camera.frame(bunny, 128, 128, direction=(0.3, 0.2, 1.0))
+        else:
+            yield name, builtin_scene(name), builtin_camera(name, 160, 120)
+
+
+def scene_names(text: str) -> list[str]:
+    """``"courtyard,bunny"`` -> ["courtyard", "bunny"]: "bunny" or built-in names; an argparse type."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n != "bunny" and n not in BUILTIN_SCENES]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"scenes are bunny or built-in names ({', '.join(BUILTIN_SCENES)}), "
+                                         f"comma-separated, got {text!r}")
+    return names
 
 
 PARAMS = {
@@ -52,10 +68,10 @@ PARAMS = {
 }
 
 
-def run_all(data_dir, device, inputs=None):
+def run_all(args, device, inputs=None):
     """Every kernel's output; with ``inputs`` (the CPU results) each kernel reads the CPU inputs."""
     out = {}
-    for name, scene, camera in cases(data_dir):
+    for name, scene, camera in cases(args):
         g = rasterize(scene, camera, device=device)
         gn = g.numpy()
         for k in ("depth", "normal", "mask", "triangle_id"):
@@ -80,6 +96,9 @@ def run_all(data_dir, device, inputs=None):
 
 
 def compare(cpu, cuda):
+    if set(cpu) != set(cuda):  # not the same scenes on both sides
+        fail(f"--compare: the saved outputs are of other scenes (saved {sorted({k.split('/')[0] for k in cpu})}, "
+             f"this run {sorted({k.split('/')[0] for k in cuda})}); give the same --scenes")
     rows = []
     for key in cpu:
         a, b = cpu[key].astype(np.float64), cuda[key].astype(np.float64)
@@ -99,20 +118,25 @@ def compare(cpu, cuda):
 
 
 def main():
-    p = base_parser(__doc__)
+    p = base_parser(__doc__, mesh=None, timing=False)
+    p.add_argument("--scenes", type=scene_names, default=["courtyard", "bunny"],
+                   help="comma-separated: bunny (the Stanford bunny) and/or built-in scene names "
+                        "(default courtyard,bunny)")
     p.add_argument("--save", type=Path, help="compute on the CPU and save the results here (.npz)")
     p.add_argument("--compare", type=Path, help="compute on --device (CUDA) and compare with these CPU results")
     args = p.parse_args()
     if bool(args.save) == bool(args.compare):
         p.error("give exactly one of --save or --compare")
     if args.save:
-        res = run_all(args.data_dir, "cpu")
+        res = run_all(args, "cpu")
         np.savez_compressed(args.save, **res)
         print(f"saved {len(res)} CPU outputs to {args.save}")
         return
     dev = pick_device(args.device)
+    if not args.compare.is_file():
+        fail(f"--compare: {args.compare} does not exist (write it with --save where the CPU backend runs)")
     cpu = dict(np.load(args.compare))
-    cuda = run_all(args.data_dir, dev, inputs=cpu)
+    cuda = run_all(args, dev, inputs=cpu)
     rows = compare(cpu, cuda)
     print(f"device: {describe_device(dev)}; tolerances {TOL}")
     print_table("CPU vs CUDA, kernel by kernel", rows, ["output", "max_abs", "mean_abs", "frac_over_1e-4", "max_rel", "ok"])

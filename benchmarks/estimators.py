@@ -2,12 +2,13 @@
 Shanmugam-Okan, at 1920x1080 on the full Dragon, inside the "room" builtin and on the "thin" one
 (rails, leaves and a floating plate over a grazing floor).
 
-    python benchmarks/estimators.py DATA_DIR [--device cuda:0] [--width 1920 --height 1080] [--figures DIR]
+    python -m benchmarks.estimators [DATA_DIR] [--device cuda:0] [--width 1920 --height 1080] [--figures DIR]
+    python -m benchmarks.estimators --scenes room,thin      # built-in scenes only: no data folder needed
 
 For each scene: one G-buffer, then for each estimator and each directions x steps of the grid the
 GPU time of the raw AO pass (CUDA events, median of ``--repeats`` after ``--warmup``) and its error
 against the ray-traced reference of the same weighting and attenuation
-(``hbao_warp.baselines.reference_settings``: uniform for HBAO, cosine for the others; the bitmask
+(``hbao_warp.params.reference_settings``: uniform for HBAO, cosine for the others; the bitmask
 has no falloff). The default attenuation is "none", the one falloff all five estimate in the same
 way, so each scene needs only two references (uniform and cosine, computed once). The bitmask is
 also run at three thicknesses. Radius: a quarter of the scene's width (the seed's choice).
@@ -23,24 +24,22 @@ Samples per pixel: HBAO directions x steps (+ one normal ray per direction for s
 bitmask 2 x slices x steps (each slice marches both sides), S-O directions x steps.
 """
 
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene  # noqa: E402
-from hbao_warp._device import time_gpu  # noqa: E402
-from hbao_warp.baselines import THICKNESS_FRACTION, estimate, reference_settings  # noqa: E402
-from hbao_warp.figures import image_grid, savefig  # noqa: E402
-from hbao_warp.metrics import compare, error_map, ssim  # noqa: E402
-from hbao_warp.raster import rasterize  # noqa: E402
-from hbao_warp.reference import reference_ao  # noqa: E402
-from hbao_warp.scene import load_scene  # noqa: E402
-from hbao_warp.sweep import pareto  # noqa: E402
+from benchmarks.common import DRAGON, DRAGON_VIEW, base_parser, describe_device, mesh_path, pick_device, print_table, write_json
+from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene
+from hbao_warp.timing import time_gpu
+from hbao_warp.ao import estimate
+from hbao_warp.ao.kernels import THICKNESS_FRACTION
+from hbao_warp.metrics import compare, error_map, ssim
+from hbao_warp.params import reference_settings
+from hbao_warp.raster import rasterize
+from hbao_warp.reference import reference_ao
+from hbao_warp.scene import load_scene
+from hbao_warp.sweep import pareto
 
 ESTIMATORS = ("horizon", "split", "gtao", "bitmask", "ssao_so")
 EXTRA_THICKNESS = (0.1, 0.5)  # fractions of R, besides the default, at one grid point
@@ -64,8 +63,8 @@ def samples_per_pixel(estimator: str, directions: int, steps: int) -> int:
 
 def scene_and_camera(name: str, args):
     if name == "dragon":
-        scene = load_scene(args.data_dir / args.mesh)
-        return scene, Camera.frame(scene, args.width, args.height, direction=(0.35, 0.3, 1.0))
+        scene = load_scene(mesh_path(args, args.mesh, instead="--scenes room,thin"))
+        return scene, Camera.frame(scene, args.width, args.height, direction=DRAGON_VIEW)
     return builtin_scene(name), builtin_camera(name, args.width, args.height)
 
 
@@ -81,10 +80,11 @@ def cases(args):
 
 
 def main():
-    p = base_parser(__doc__)
+    p = base_parser(__doc__, mesh=None)
     p.set_defaults(repeats=20, warmup=3)
-    p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="the Dragon, relative to DATA_DIR")
-    p.add_argument("--scenes", default="dragon,room,thin", help="comma-separated: dragon and/or builtin names")
+    p.add_argument("--mesh", default=DRAGON, help="the Dragon, relative to DATA_DIR or absolute")
+    p.add_argument("--scenes", default="dragon,room,thin",
+                   help="comma-separated: dragon (the Stanford Dragon, --mesh) and/or built-in scene names")
     p.add_argument("--width", type=int, default=1920)
     p.add_argument("--height", type=int, default=1080)
     p.add_argument("--directions", type=int_list, default=[4, 8, 16], help="grid of directions (slices)")
@@ -124,14 +124,13 @@ def main():
         figure_label = f"{args.directions[len(args.directions) // 2]}x{args.steps[len(args.steps) // 2]}"
         for estimator, d, s, extras, label in cases(args):
             params = base.replace(directions=d, steps=s)
-            kw = {}
             if "thickness_fraction" in extras:
-                kw["thickness"] = extras["thickness_fraction"] * radius
+                params = params.replace(thickness=extras["thickness_fraction"] * radius)
             settings = reference_settings(estimator, params)
             ref = reference_for(settings)
 
-            def run(estimator=estimator, params=params, kw=kw):
-                return estimate(gbuffer, params, estimator, device=dev, **kw)
+            def run(estimator=estimator, params=params):
+                return estimate(gbuffer, params, estimator, device=dev)
 
             ao = run().numpy()
             timing = time_gpu(run, dev, args.warmup, args.repeats)
@@ -148,6 +147,8 @@ def main():
             write_json(args.json, {"device": device, "rows": [
                 {k: v for k, v in r.items() if not k.startswith("_")} for r in rows + scene_rows], "complete": False})
             if args.figures is not None and label == figure_label:
+                from hbao_warp.figures import image_grid, savefig  # matplotlib, only where pictures are asked for
+
                 fig = image_grid(ao, ref.visibility, mask, limit=0.3,
                                  titles=(f"{estimator} {label}", f"reference ({row['reference']})",
                                          f"signed error: bias {row['bias']:+.3f}, RMSE {row['rmse']:.3f}"),

@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one or two device calls, each part's log and JSON written to OUT.
-#   bash benchmarks/gpu_suite.sh DATA_DIR OUT part1|part2|trials
+#   bash benchmarks/gpu_suite.sh DATA_DIR OUT part1|part2
 # part1: the seed's experiment, the Dragon raster, CPU/CUDA agreement, the seed sweep. The
 #   agreement reads DATA_DIR/agreement_cpu.npz, written beforehand where Warp's CPU backend runs:
-#   python benchmarks/cpu_cuda_agreement.py DATA_DIR --save DATA_DIR/agreement_cpu.npz
-# part2: performance variants against their floors, then every estimator on one harness.
-# trials: each lean-kernel copy under trial (hbao_warp/_lean_alt*.py) against the current kernels
-#   at the register caps in $CAPS (default 48,40,32: registers go to a warp in units of 256, so only
-#   multiples of 8 change how many warps fit), the layered launches in blocks of $BLOCKS threads
-#   (default 128), 4K and 1080p, fast math; then perf.py --quick.
+#   python -m benchmarks.cpu_cuda_agreement DATA_DIR --save DATA_DIR/agreement_cpu.npz
+# part2: every AO kernel against its floor and the speed variants (perf), then every estimator on
+#   one harness.
 set -u
-data=$1; out=$2; part=$3
-mkdir -p "$out"
+if [ $# -ne 3 ] || { [ "$3" != part1 ] && [ "$3" != part2 ]; }; then
+  echo "usage: bash benchmarks/gpu_suite.sh DATA_DIR OUT part1|part2" >&2
+  exit 2
+fi
+mkdir -p "$2"
+data=$(realpath "$1"); out=$(realpath "$2"); part=$3
+cd "$(dirname "$0")/.." || exit 1  # the scripts run as modules of the benchmarks package, from the root
 export PYTHONUNBUFFERED=1
 run() {  # name, limit in seconds, command...: its log written to OUT as it runs (a call cut off keeps it)
   local name=$1 limit=$2; shift 2
@@ -20,16 +22,13 @@ run() {  # name, limit in seconds, command...: its log written to OUT as it runs
   echo "=== $name exit ${PIPESTATUS[0]}"
 }
 if [ "$part" = part1 ]; then
-  run seed_dragon 150 python3 benchmarks/seed_dragon.py "$data" --repeats 100 --json "$out/seed_dragon.json"
-  run raster_dragon 60 python3 benchmarks/raster_dragon.py "$data" --json "$out/raster_dragon.json"
-  run agreement 90 python3 benchmarks/cpu_cuda_agreement.py "$data" --compare "$data/agreement_cpu.npz" --json "$out/agreement.json"
-  run seed_sweep 240 python3 benchmarks/seed_sweep.py "$data" --out "$out/sweep"
-  cp out/sweep_seed_dragon/*.png "$out/" 2>/dev/null
-elif [ "$part" = trials ]; then
-  run before_after 300 python3 benchmarks/before_after.py "$data" --before current --lean-only --fast-only \
-    --caps "${CAPS:-48,40,32}" --blocks "${BLOCKS:-128}" --sizes 3840x2160,1920x1080 --json "$out/before_after.json"
-  run perf 270 python3 benchmarks/perf.py "$data" --quick --json "$out/perf.json"
+  run seed_dragon 150 python3 -m benchmarks.seed_dragon "$data" --repeats 100 --json "$out/seed_dragon.json"
+  run raster_dragon 60 python3 -m benchmarks.raster_dragon "$data" --json "$out/raster_dragon.json"
+  run agreement 90 python3 -m benchmarks.cpu_cuda_agreement "$data" --compare "$data/agreement_cpu.npz" \
+    --json "$out/agreement.json"
+  run seed_sweep 240 python3 -m benchmarks.seed_sweep "$data" --out "$out/sweep"
 else
-  run perf 330 python3 benchmarks/perf.py "$data" --json "$out/perf.json"
-  run estimators 240 python3 benchmarks/estimators.py "$data" --scenes dragon,room --directions 4,8,16 --steps 4,8,16
+  run perf 330 python3 -m benchmarks.perf "$data" --json "$out/perf.json"
+  run estimators 240 python3 -m benchmarks.estimators "$data" --scenes dragon,room --directions 4,8,16 --steps 4,8,16 \
+    --json "$out/estimators.json"
 fi

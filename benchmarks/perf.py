@@ -1,19 +1,23 @@
-"""Performance of the AO variants on the full Dragon, each against its gather floor, in one run.
+"""Performance of the AO kernels on the full Dragon, each against its gather floor, in one run.
 
-    python benchmarks/perf.py DATA_DIR [--device cuda:0] [--quick] [--json perf.json]
-    python benchmarks/perf.py DATA_DIR --cpu-smoke      # tiny images on the CPU: the script end to end
+    python -m benchmarks.perf [DATA_DIR] [--device cuda:0] [--quick] [--json perf.json]
+    python -m benchmarks.perf --scene courtyard --quick  # a built-in scene: no data folder needed
+    python -m benchmarks.perf --cpu-smoke --scene courtyard  # tiny images on the CPU: the script end to end
 
-Sections, printed as they finish (the JSON is rewritten after each one). Kernel variants:
-"generic" (hbao_warp.ao) and, for "horizon", "fast" (HBAOParams.fast_math: the lean fast-math
-kernel of hbao_warp.lean, equal to float32 rounding) and "deinterleaved fast" (the same on 4x4
-layers). Every module is compiled first, in parallel.
+Run from the repository root. Sections, printed as they finish (the JSON is rewritten after each
+one). Kernel variants: "generic", the kernel :func:`hbao_warp.ao.make_kernel` generates for the
+estimator, and, for "horizon", "fast" (HBAOParams.fast_math: the lean fast-math kernel of
+hbao_warp.ao.lean, equal to float32 rounding) and "deinterleaved fast" (the same on 4x4 layers).
+Every module is compiled first, in parallel.
 1. the device's measured FP32 FMA rate;
 2. per resolution (800x600, 1920x1080, 3840x2160): raster, blur and composite, then for 8x8 and
-   16x16, "horizon" and "split" (1 normal ray), each variant: the AO pass, its gather floor (the
-   same texel reads without the AO math; for "split" the horizon addressing with
-   Ns * (1 + normal_rays) reads per direction, since its own addresses depend on the horizon it
-   finds), AO / floor, and the agreement of the image with the generic one; and the whole frame
-   (raster, 8x8 horizon AO, blur, composite) captured as one graph, per variant;
+   16x16, every built-in estimator ("horizon" and "split" with 1 normal ray, "gtao", "bitmask",
+   "ssao_so"), each variant: the AO pass, its gather floor (for a generated kernel the generated
+   floor, ``make_kernel(estimator, floor=True)``: the same texel reads without the AO math; for
+   "split", which marches its own rays, the "horizon" floor with Ns * (1 + normal_rays) reads per
+   direction, since its own addresses depend on the horizon it finds), AO / floor, and the
+   agreement of the image with the generic one; and the whole frame (raster, 8x8 horizon AO, blur,
+   composite) captured as one graph, per variant;
 3. half resolution against full at 4K (8x8 horizon): time ratio, the downsample / half-res AO /
    upsample stages, RMSE of the blurred images to each other and to a converged answer
    (32 x 32, no jitter, full resolution);
@@ -39,13 +43,9 @@ The ray tracer's launches (tens of ms at 256 rays) take at most 20 timed runs af
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
 import traceback
-from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -54,49 +54,18 @@ import warp as wp
 # Set before hbao_warp defines its kernels, because a module takes its options when created.
 wp.config.enable_backward = False
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # the checkout, where hbao_warp is not installed
-
-
-def _stand_in_for_missing_matplotlib():
-    """hbao_warp imports matplotlib (io, figures) when it is imported; this script draws nothing,
-    so on a machine without matplotlib, empty stand-in modules let the import succeed."""
-    import importlib.abc
-    import importlib.util
-    import types
-
-    class StandIn(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-        def find_spec(self, name, path=None, target=None):
-            if name == "matplotlib" or name.startswith("matplotlib."):
-                return importlib.util.spec_from_loader(name, self, is_package=True)
-            return None
-
-        def create_module(self, spec):
-            module = types.ModuleType(spec.name)
-            module.__path__ = []
-            module.__getattr__ = lambda attr: type(attr, (), {})  # any imported name: an inert class
-            return module
-
-        def exec_module(self, module):
-            pass
-
-    sys.meta_path.insert(0, StandIn())
-
-
-try:
-    import matplotlib  # noqa: F401
-except ImportError:
-    _stand_in_for_missing_matplotlib()
-from common import describe_device, pick_device, print_table, write_json  # noqa: E402
-
-from hbao_warp import Camera, HBAOParams, lean, metrics  # noqa: E402
-from hbao_warp._device import time_gpu  # noqa: E402
-from hbao_warp.ao import hbao_raw  # noqa: E402
+from benchmarks.common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene,  # noqa: E402
+                               pick_device, print_table, provenance, write_json)
+from hbao_warp import HBAOParams  # noqa: E402
+from hbao_warp.timing import fp32_rate, time_gpu  # noqa: E402
+from hbao_warp.ao import AOPlan, hbao_raw, make_kernel  # noqa: E402
+from hbao_warp.ao import lean  # noqa: E402
+from hbao_warp.ao.estimators import BUILTIN  # noqa: E402
+from hbao_warp.ao.plan import horizon_noise  # noqa: E402
 from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
 from hbao_warp.composite import blur_composite, composite, composite_kernel, fused_kernel  # noqa: E402
-from hbao_warp.fast import AOPlan, fp32_rate, horizon_noise  # noqa: E402
+from hbao_warp.metrics import error_map  # noqa: E402
 from hbao_warp.raster import Rasterizer  # noqa: E402
-from hbao_warp.scene import load_scene  # noqa: E402
 
 T0 = time.perf_counter()
 TARGETS = []  # (target, measured text, met) rows of the final summary
@@ -200,29 +169,56 @@ class Post:
 VARIANTS = {"generic": {}, "fast": {"fast_math": True}, "deinterleaved fast": {"fast_math": True, "deinterleaved": True}}
 
 
+# Every built-in estimator; "horizon" and "split" are HBAO's two formulations.
+ESTIMATORS = tuple(BUILTIN)
+
+
+def estimator_params(base: HBAOParams, estimator: str, **changes) -> HBAOParams:
+    """``base`` set to the built-in ``estimator`` (HBAO's formulations with 1 normal ray) and ``changes``."""
+    if estimator in ("horizon", "split"):
+        return base.replace(estimator="hbao", formulation=estimator, normal_rays=1, **changes)
+    return base.replace(estimator=estimator, **changes)
+
+
 def variants_for(form: str, deinterleaved: bool = False) -> list[str]:
     if form != "horizon":  # fast_math and deinterleaved are "horizon" only
         return ["generic"]
     return ["generic", "fast"] + (["deinterleaved fast"] if deinterleaved else [])
 
 
+def generated_kernels() -> list:
+    """Every kernel :func:`~hbao_warp.ao.make_kernel` generates for the built-in estimators: each
+    one, and the floor of each that marches the screen (the others have none)."""
+    kernels = []
+    for estimator in BUILTIN.values():
+        kernels.append(make_kernel(estimator))
+        if estimator.march == "screen":
+            kernels.append(make_kernel(estimator, floor=True))
+    return kernels
+
+
 def precompile(dev) -> dict:
     """Define every kernel the run launches and compile all their modules at once, in parallel
     (``wp.force_load``): on a fresh machine each module is seconds of compiler time."""
-    import importlib
     import os
 
-    # importlib: the package exports functions named like some of its modules (composite, ...)
-    ao, raster, fast, upsample = (importlib.import_module(f"hbao_warp.{m}") for m in ("ao", "raster", "fast", "upsample"))
-    lean = importlib.import_module("hbao_warp.lean")
-    importlib.import_module("hbao_warp.reference")  # defines the ray tracer's kernels (its module below)
-    kernels = [ao.horizon_kernel, ao.split_kernel, ao.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
-               raster._raster_kernel, fast.pack_depth_kernel, upsample.downsample_kernel, upsample.upsample_kernel, upsample.upsample_words_kernel,
-               *upsample.fast_math_kernels(), blur_kernel(True), blur_kernel(True, "words", True), blur_kernel(True, "words", False), fused_kernel(False), fused_kernel(True), lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel, lean.lean_gather_floor_kernel, lean.lean_layered_gather_floor_kernel,
-               *lean.lean_kernels(True), *lean.lean_kernels(False),
+    from hbao_warp import raster, reference
+    from hbao_warp.ao import kernels as ao_kernels
+    from hbao_warp.ao import plan, upsample
+
+    kernels = [*generated_kernels(), ao_kernels.depth_normals_kernel, bilateral_pass_kernel, composite_kernel,
+               raster._raster_kernel, plan.pack_depth_kernel, plan.horizon_noise_kernel,
+               upsample.downsample_kernel, upsample.downsample_pairs_kernel, upsample.upsample_kernel,
+               upsample.upsample_words_kernel,
+               *upsample.fast_math_kernels(),
+               *[blur_kernel(fast_math, layout, horizontal) for fast_math in (False, True)
+                 for layout, horizontal in (("pixels", True), ("words", True), ("words", False))],
+               fused_kernel(False), fused_kernel(True),
+               lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel, lean.lean_gather_floor_kernel,
+               lean.lean_layered_gather_floor_kernel, *lean.lean_kernels(True), *lean.lean_kernels(False),
                *[lean.lean_kernels(fast_math, cap)[lean.LAYOUTS.index(layout)]
                  for (fast_math, layout), bands in lean.SIZE_REGISTERS.items() for _, _, cap in bands]]
-    modules = list({id(m): m for m in [*(k.module for k in kernels), wp.get_module("hbao_warp.reference")]}.values())
+    modules = list({id(m): m for m in [*(k.module for k in kernels), wp.get_module(reference.__name__)]}.values())
     workers = max(1, min(16, os.cpu_count() or 1))
     t0 = time.perf_counter()
     wp.force_load(device=dev, modules=modules, max_workers=workers)
@@ -242,8 +238,8 @@ def section_fp32(dev, cfg) -> dict:
     return out
 
 
-def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
-    camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+def resolution_cases(subject, width, height, cfg, clock, dev) -> dict:
+    scene, camera = subject.scene, subject.camera(width, height)
     radius = 0.25 * scene.width
     rasterizer = Rasterizer(scene, camera, device=dev)
     g = rasterizer.run()
@@ -266,13 +262,13 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
 
     floor_out = wp.empty(tuple(g.depth.shape), dtype=float, device=dev)
     for d, s in cfg["configs"]:
-        for form in ("horizon", "split"):
+        for form in ESTIMATORS:
             images = {}
             for variant in variants_for(form, deinterleaved=True):
                 name = f"{width}x{height} {d}x{s}{'x1' if form == 'split' else ''} {form} {variant}"
 
                 def one_case():
-                    params = base.replace(directions=d, steps=s, formulation=form, normal_rays=1, **VARIANTS[variant])
+                    params = estimator_params(base, form, directions=d, steps=s, **VARIANTS[variant])
                     plan = AOPlan(g, params, device=dev)
                     t0 = time.perf_counter()
                     out = plan.run()
@@ -283,7 +279,7 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
                     floor_steps = s if form == "horizon" else s * (1 + params.normal_rays)
                     t_floor = clock(lambda: plan.inner.floor(floor_out, steps=floor_steps))
                     row = {"case": name, "res": f"{width}x{height}", "config": f"{d}x{s}" + ("x1" if form == "split" else ""),
-                           "formulation": form, "variant": variant, "ao_ms": t_ao["ms"], "floor_ms": t_floor["ms"],
+                           "estimator": form, "variant": variant, "ao_ms": t_ao["ms"], "floor_ms": t_floor["ms"],
                            "ao/floor": t_ao["ms"] / t_floor["ms"], "k": t_ao["k"], "clock": t_ao["clock"],
                            "first_call_s": first_call_s, "mean_A": float(images[variant][mask].mean())}
                     blur_key = "blur_fast" if params.fast_math else "blur"
@@ -317,7 +313,7 @@ def resolution_cases(scene, width, height, cfg, clock, dev) -> dict:
     print_table(f"{width}x{height}: AO passes (median ms; raster {fmt(stage_ms['raster'])}, blur {fmt(stage_ms['blur'])} "
                 f"(fast math {fmt((res.get('blur_fast') or {}).get('ms'))}), "
                 f"composite {fmt(stage_ms['composite'])})", res["rows"],
-                ["config", "formulation", "variant", "ao_ms", "floor_ms", "ao/floor", "frame_sum_ms", "max_diff_vs_generic",
+                ["config", "estimator", "variant", "ao_ms", "floor_ms", "ao/floor", "frame_sum_ms", "max_diff_vs_generic",
                  "frac_differing", "mean_A", "k", "first_call_s"])
     if res["frames"]:
         print_table(f"{width}x{height}: whole frame (raster + AO + blur + composite)", res["frames"],
@@ -333,8 +329,8 @@ def blurred_numpy(raw, g, params, dev):
     return bilateral_blur(raw, g, params.blur_radius, params.blur_sharpness, device=dev).numpy()
 
 
-def section_half(scene, width, height, cfg, clock, dev) -> dict:
-    camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+def section_half(subject, width, height, cfg, clock, dev) -> dict:
+    scene, camera = subject.scene, subject.camera(width, height)
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
     base = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8)
@@ -370,8 +366,8 @@ def section_half(scene, width, height, cfg, clock, dev) -> dict:
     return {"width": width, "height": height, "rows": rows}
 
 
-def section_deinterleaved(scene, width, height, cfg, clock, dev) -> dict:
-    camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+def section_deinterleaved(subject, width, height, cfg, clock, dev) -> dict:
+    scene, camera = subject.scene, subject.camera(width, height)
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
     radius = 0.5 * scene.width  # twice the default: a large footprint, where the cache matters
@@ -415,15 +411,15 @@ def section_deinterleaved(scene, width, height, cfg, clock, dev) -> dict:
     return {"width": width, "height": height, "radius": radius, "rows": rows}
 
 
-def section_torch(scene, width, height, cfg, clock, dev) -> dict:
+def section_torch(subject, width, height, cfg, clock, dev) -> dict:
     try:
         import torch
     except ImportError:
         log("torch is not installed: PyTorch comparison skipped")
         return {"skipped": "torch not installed"}
-    from torch_hbao import horizon_ao_torch
+    from benchmarks.torch_hbao import horizon_ao_torch
 
-    camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+    scene, camera = subject.scene, subject.camera(width, height)
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
     params = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8)
@@ -480,7 +476,7 @@ TRACER_SEED = 7
 def error_vs(img, truth, mask) -> tuple[float, float]:
     """(RMSE, bias) over covered pixels, from hbao_warp.metrics' signed error (its checks: shapes,
     finite values, a non-empty mask)."""
-    e = metrics.error_map(img, truth, mask)[mask].astype(np.float64)
+    e = error_map(img, truth, mask)[mask].astype(np.float64)
     return float(np.sqrt(np.mean(e * e))), float(np.mean(e))
 
 
@@ -518,14 +514,14 @@ def equal_error(target: float, tracer_rows: list[dict], hbao_ms: float) -> dict:
             "rays_interp": n, "rt_ms_interp": t, "rt/hbao_interp": t / hbao_ms, "speedup_interp": f"{t / hbao_ms:.3g}x"}
 
 
-def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
+def section_vs_reference(subject, width, height, cfg, clock, dev) -> dict:
     """HBAO ("horizon") against the ray-traced reference, the other thing a user could run: the
     ray tracer's error falls with its rays per pixel N, so at some N it matches HBAO's error, and
     the ratio of the two times is how much faster HBAO gets there."""
-    from hbao_warp.baselines import reference_settings
+    from hbao_warp.params import reference_settings
     from hbao_warp.reference import RayTracer, reference_ao
 
-    camera = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))
+    scene, camera = subject.scene, subject.camera(width, height)
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
     radius = 0.25 * scene.width
@@ -625,7 +621,7 @@ def section_vs_reference(scene, width, height, cfg, clock, dev) -> dict:
 # ---------------------------------------------------------------------------------------------
 # Summary
 # ---------------------------------------------------------------------------------------------
-def summarise(results: dict, cfg) -> list[dict]:
+def summarise(results: dict, cfg, scene: str) -> list[dict]:
     rows = []
 
     def add(target, measured, met, note=""):
@@ -638,31 +634,33 @@ def summarise(results: dict, cfg) -> list[dict]:
     big_res = per_res.get(f"{big[0]}x{big[1]}", {})
 
     def best(res, config, form="horizon"):
-        cands = [r for r in res.get("rows", []) if r["config"] == config and r["formulation"] == form]
+        cands = [r for r in res.get("rows", []) if r["config"] == config and r["estimator"] == form]
         return min(cands, key=lambda r: r["ao_ms"]) if cands else None
 
     frames = small_res.get("frames", [])
     if frames:
         f = min(frames, key=lambda r: r["frame_ms"])
-        add(f"Dragon {small[0]}x{small[1]} whole frame <= 0.15 ms", f"{f['frame_ms']:.4g} ms ({f['case'].split()[-1]})",
+        add(f"{scene} {small[0]}x{small[1]} whole frame <= 0.15 ms", f"{f['frame_ms']:.4g} ms ({f['case'].split()[-1]})",
             f["frame_ms"] <= 0.15, "raster + 8x8 horizon + blur + composite, one graph")
     else:
-        add(f"Dragon {small[0]}x{small[1]} whole frame <= 0.15 ms", "not measured", None)
+        add(f"{scene} {small[0]}x{small[1]} whole frame <= 0.15 ms", "not measured", None)
     b = best(small_res, "8x8")
     add(f"{small[0]}x{small[1]} 8x8 AO pass <= 0.05 ms", f"{b['ao_ms']:.4g} ms ({b['variant']})" if b else "not measured",
         b["ao_ms"] <= 0.05 if b else None)
     for config, limit, naive in (("8x8", 0.40, 1.22), ("16x16", 1.2, 4.38)):
         b = best(big_res, config)
-        gen = [r for r in big_res.get("rows", []) if r["config"] == config and r["formulation"] == "horizon"
+        gen = [r for r in big_res.get("rows", []) if r["config"] == config and r["estimator"] == "horizon"
                and r["variant"] == "generic"]
         note = f"generic {gen[0]['ao_ms']:.4g} ms (naive Warp, earlier: {naive} ms)" if gen else ""
         add(f"{big[0]}x{big[1]} {config} horizon AO <= {limit} ms (full resolution)",
             f"{b['ao_ms']:.4g} ms ({b['variant']})" if b else "not measured", b["ao_ms"] <= limit if b else None, note)
     # The issue states the floor target under its 3840x2160 one: judged at the big size, the other
     # sizes in the note.
-    floor_target = f"every {big[0]}x{big[1]} AO kernel within 2x of its floor"
-    big_rows = big_res.get("rows", [])
-    all_rows = [r for res in per_res.values() for r in res.get("rows", [])]
+    floor_target = f"every {big[0]}x{big[1]} HBAO kernel within 2x of its floor"
+    # HBAO's kernels, as the target was set; the other estimators' rows are in the tables.
+    hbao_rows = [r for res in per_res.values() for r in res.get("rows", []) if r["estimator"] in ("horizon", "split")]
+    big_rows = [r for r in hbao_rows if r["res"] == f"{big[0]}x{big[1]}"]
+    all_rows = hbao_rows
     if big_rows:
         worst = max(big_rows, key=lambda r: r["ao/floor"])
         worst_all = max(all_rows, key=lambda r: r["ao/floor"])
@@ -703,7 +701,7 @@ def summarise(results: dict, cfg) -> list[dict]:
     else:
         add("Warp >= 10x faster than PyTorch", "not measured", None)
     vr = results.get("vs_reference", {})
-    vr_target = f"HBAO vs ray-traced reference at equal RMSE ({small[0]}x{small[1]} Dragon)"
+    vr_target = f"HBAO vs ray-traced reference at equal RMSE ({small[0]}x{small[1]} {scene})"
     by = {(r["config"], r["variant"], r["image"]): r for r in vr.get("rows", []) if "rt/hbao" in r}
     pick = by.get(("8x8", "fast", "blurred"))
     if pick:
@@ -731,42 +729,33 @@ def summarise(results: dict, cfg) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------
-def apply_lean_settings(path: Path) -> dict:
-    """Set hbao_warp.lean.DEFAULTS from the "best" entry of a before_after.py JSON, before any lean
-    kernel is built, so that this run times the settings that run found fastest."""
-    saved = json.loads(path.read_text())
-    if "best" not in saved:  # a run stopped before its end keeps its rows but chose no settings
-        sys.exit(f"--lean-settings: {path} holds no best settings (its run did not finish)")
-    best = saved["best"]
-    for name, v in best.items():
-        precision, layout = name.split()
-        lean.DEFAULTS[(precision == "fast", layout)] = v["max_registers"]
-    return {name: v["max_registers"] for name, v in best.items()}
+class Subject:
+    """The scene measured, its name, and its view at any image size."""
+
+    def __init__(self, args):
+        self.args = args
+        self.name, self.scene = load_benchmark_scene(args)
+
+    def camera(self, width: int, height: int):
+        return benchmark_camera(self.args, self.scene, width, height)
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("data_dir", type=Path, help="folder holding stanford/dragon_vrip.ply.gz")
-    p.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
-    p.add_argument("--repeats", type=int, default=None, help="timed runs per median (default 50; --quick 20)")
-    p.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 5; --quick 3)")
-    p.add_argument("--quick", action="store_true", help="skip 1920x1080 in the per-resolution section, fewer repeats")
+    p = base_parser(__doc__)
+    p.set_defaults(repeats=None, warmup=None)  # 50 and 5, or as --quick says
+    p.add_argument("--quick", action="store_true",
+                   help="skip 1920x1080 in the per-resolution section; 20 timed runs after 3 warm-up (else 50 after 5)")
     p.add_argument("--cpu-smoke", action="store_true", help="tiny images and few repeats: checks the script end to end")
     p.add_argument("--no-graphs", action="store_true", help="time eagerly (launch overhead included)")
-    p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz")
-    p.add_argument("--json", type=Path, default=None, help="also write the results here as JSON")
     p.add_argument("--budget-s", type=float, default=300.0,
                    help="start no new section after this many seconds, so the summary always prints (default 300)")
-    p.add_argument("--lean-settings", type=Path, default=None,
-                   help="a benchmarks/before_after.py JSON: compile the lean kernels with the best settings it found "
-                        "(register caps) instead of hbao_warp.lean.DEFAULTS")
     args = p.parse_args()
-    lean_settings = apply_lean_settings(args.lean_settings) if args.lean_settings else None
+    subject = Subject(args)
 
     dev = pick_device("cpu" if args.cpu_smoke and args.device is None else args.device)
     if args.cpu_smoke:
-        cfg = {"resolutions": [(80, 60), (96, 54), (160, 90)], "configs": [(4, 4), (8, 8)], "repeats": 2, "warmup": 1,
-               "converged": 16, "truth_rays": 256, "max_rays": 64}
+        cfg = {"resolutions": [(48, 36), (64, 36), (160, 90)], "configs": [(4, 4), (8, 8)], "repeats": 2, "warmup": 1,
+               "converged": 16, "truth_rays": 128, "max_rays": 32}
     else:
         res = [(800, 600), (3840, 2160)] if args.quick else [(800, 600), (1920, 1080), (3840, 2160)]
         cfg = {"resolutions": res, "configs": [(8, 8), (16, 16)], "repeats": 20 if args.quick else 50,
@@ -778,13 +767,12 @@ def main():
     cfg["warmup"] = args.warmup if args.warmup is not None else cfg["warmup"]
     cfg["small"] = cfg["resolutions"][0]
     cfg["big"] = max(cfg["resolutions"], key=lambda r: r[0] * r[1])
-    mid = (96, 54) if args.cpu_smoke else (1920, 1080)
+    mid = (64, 36) if args.cpu_smoke else (1920, 1080)
     clock = StageClock(dev, cfg["warmup"], cfg["repeats"], graphs=not args.no_graphs)
 
-    results = {"device": describe_device(dev), "warp": wp.__version__, "config": {k: v for k, v in cfg.items()},
+    results = {"device": describe_device(dev), **provenance(), "scene": subject.name,
+               "triangles": subject.scene.num_triangles, "config": {k: v for k, v in cfg.items()},
                "lean_defaults": {f"{'fast' if fast else 'IEEE'} {layout}": v for (fast, layout), v in lean.DEFAULTS.items()}}
-    if lean_settings:
-        log(f"lean kernels compiled with the settings of {args.lean_settings}: {lean_settings}")
 
     def save():
         write_json(args.json, results)
@@ -794,8 +782,7 @@ def main():
     save()
     results["fp32"] = attempt("fp32 rate", lambda: section_fp32(dev, cfg))
     save()
-    scene = load_scene(args.data_dir / args.mesh)
-    log(f"{args.mesh}: {scene.num_triangles} triangles, width {scene.width:.4g}")
+    log(f"{subject.name}: {subject.scene.num_triangles} triangles, width {subject.scene.width:.4g}")
     results["resolutions"] = {}
     results["skipped"] = []
 
@@ -808,7 +795,7 @@ def main():
         return attempt(name, fn)
 
     def one_resolution(width, height):
-        r = section(f"resolution {width}x{height}", lambda: resolution_cases(scene, width, height, cfg, clock, dev))
+        r = section(f"resolution {width}x{height}", lambda: resolution_cases(subject, width, height, cfg, clock, dev))
         if r is not None:
             results["resolutions"][f"{width}x{height}"] = r
         save()
@@ -818,13 +805,13 @@ def main():
     first = [cfg["small"], big]
     for width, height in first:
         one_resolution(width, height)
-    results["half"] = section("half resolution", lambda: section_half(scene, *big, cfg, clock, dev)) or {}
+    results["half"] = section("half resolution", lambda: section_half(subject, *big, cfg, clock, dev)) or {}
     save()
-    results["deinterleaved"] = section("deinterleaved", lambda: section_deinterleaved(scene, *big, cfg, clock, dev)) or {}
+    results["deinterleaved"] = section("deinterleaved", lambda: section_deinterleaved(subject, *big, cfg, clock, dev)) or {}
     save()
-    results["torch"] = section("torch", lambda: section_torch(scene, *mid, cfg, clock, dev)) or {}
+    results["torch"] = section("torch", lambda: section_torch(subject, *mid, cfg, clock, dev)) or {}
     save()
-    results["vs_reference"] = section("vs reference", lambda: section_vs_reference(scene, *cfg["small"], cfg, clock,
+    results["vs_reference"] = section("vs reference", lambda: section_vs_reference(subject, *cfg["small"], cfg, clock,
                                                                                     dev)) or {}
     save()
     for width, height in cfg["resolutions"]:
@@ -832,7 +819,7 @@ def main():
             one_resolution(width, height)
 
     results["graph_capture_failures"] = clock.failures
-    results["summary"] = summarise(results, cfg)
+    results["summary"] = summarise(results, cfg, subject.name)
     save()
     fp = results.get("fp32") or {}
     print(f"\ndevice: {results['device']}; FP32 FMA {fp.get('gflops', float('nan')):.1f} GFLOP/s measured; "

@@ -2,25 +2,21 @@
 frame against the full Dragon (871k small triangles) in the same frame, with the tiled pass for
 large triangles on and off.
 
-    python benchmarks/raster_large_triangles.py DATA_DIR [--device cuda:0] [--width 3840 --height 2160]
+    python -m benchmarks.raster_large_triangles [DATA_DIR] [--device cuda:0] [--width 3840 --height 2160]
+    python -m benchmarks.raster_large_triangles --scene courtyard   # a built-in in place of the Dragon
 
 Prints the median GPU time (CUDA events after warm-up) of the coverage pass and of the whole
 rasterisation for each case, and the covered pixel counts. Without the tiled pass the floor takes
 seconds a frame at 4K, so keep ``--repeats`` small (5).
 """
 
-import sys
-from pathlib import Path
-
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
-
-from hbao_warp import Camera, Scene  # noqa: E402
-from hbao_warp._device import time_gpu  # noqa: E402
-from hbao_warp.raster import Rasterizer  # noqa: E402
-from hbao_warp.scene import load_scene  # noqa: E402
+from benchmarks.common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene, pick_device,
+                               print_table, write_json)
+from hbao_warp import Camera, Scene
+from hbao_warp.timing import time_gpu
+from hbao_warp.raster import Rasterizer
 
 
 def floor_scene():
@@ -41,12 +37,13 @@ def main():
     # Looking down at the floor from 2 units up: every pixel is covered by one of two triangles.
     floor_camera = Camera(eye=(0, 2, 0), target=(0, 0, -0.5), up=(0, 0, -1), fov_y=60, width=args.width,
                           height=args.height, near=0.05, far=500)
-    dragon = load_scene(args.data_dir / "stanford" / "dragon_vrip.ply.gz")
-    dragon_camera = Camera.frame(dragon, args.width, args.height)
+    name, fine = load_benchmark_scene(args)
+    fine_camera = benchmark_camera(args, fine, args.width, args.height, direction=None)
     rows = []
     # (tiled pass, tiles per side, capacity): off, the default, and larger tile counts.
     settings = [(False, 32, 2048), (True, 32, 2048), (True, 64, 512), (True, 128, 256), (True, 128, 2048)]
-    for name, scene, camera in [("floor, 2 triangles", floor, floor_camera), ("dragon, 871k triangles", dragon, dragon_camera)]:
+    cases = [("floor, 2 triangles", floor, floor_camera), (f"{name}, {fine.num_triangles} triangles", fine, fine_camera)]
+    for label, scene, camera in cases:
         for tiled, tiles, capacity in settings:
             r = Rasterizer(scene, camera, device=dev, big_triangles=tiled, big_tiles=tiles, big_capacity=capacity)
             g = r.run()
@@ -55,7 +52,7 @@ def main():
             warmup, n = (args.warmup, reps) if tiled else (min(args.warmup, 1), 1)
             t_cover = time_gpu(r.cover, dev, warmup, n)["median_ms"]
             t_all = time_gpu(r.run, dev, warmup, n)["median_ms"]
-            rows.append({"scene": name, "tiled_pass": tiled, "tiles": tiles if tiled else None,
+            rows.append({"scene": label, "tiled_pass": tiled, "tiles": tiles if tiled else None,
                          "capacity": capacity if tiled else None, "cover_ms": t_cover, "raster_ms": t_all,
                          "covered_px": covered, "big_triangles": int(r.big_count.numpy()[0])})
             write_json(args.json, {"device": device, "rows": rows, "complete": False})

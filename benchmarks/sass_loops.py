@@ -1,17 +1,17 @@
 """SASS of the AO kernels without a GPU: registers per thread and the instruction mix of each loop.
 
-    python benchmarks/sass_loops.py [--arch 90] [--kernels lean|passes|all] [--dump DIR]
-        [--caps none,48,40] [--module hbao_warp._lean_alt_a]
+    python -m benchmarks.sass_loops [--arch 90] [--kernels lean|passes|all] [--dump DIR] [--caps none,48,40]
 
-Warp compiles each kernel to a cubin for ``--arch`` ahead of time (NVRTC, no driver needed),
-``cuobjdump -sass`` disassembles it, and every backward branch's body (a loop) is listed,
-innermost first, with its instruction count and opcode histogram; a kernel's step loop is the
-first one, and the largest loop (a kernel's direction loop) last, each with its local-memory
-loads and stores (LDL / STL: spilled registers reloaded and saved). ``--caps`` compiles the lean
-kernels at those register caps in place of their defaults and uncapped; ``--module`` takes them
-from a copy of lean.py under trial. This is how the lean kernels' cost per sample was cut:
-count, change, count again, then time on the GPU (benchmarks/kernel_profile.py). Needs ``cuobjdump`` and ``nvdisasm``: on
-PATH, or installed with pip (``pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm``, in the
+Run from the repository root. Warp compiles each kernel to a cubin for ``--arch`` ahead of time
+(NVRTC, no driver needed), ``cuobjdump -sass`` disassembles it, and every backward branch's body
+(a loop) is listed, innermost first, with its instruction count and opcode histogram; a kernel's
+step loop is the first one, and the largest loop (a kernel's direction loop) last, each with its
+local-memory loads and stores (LDL / STL: spilled registers reloaded and saved). ``--caps``
+compiles the lean kernels at those register caps in place of their defaults and uncapped;
+``--kernels all`` adds every kernel :func:`hbao_warp.ao.make_kernel` generates for the built-in
+estimators, and their floors. Counting a loop's instructions before and after a change says what
+the change costs per sample before any GPU time is spent. Needs ``cuobjdump`` and ``nvdisasm``:
+on PATH, or installed with pip (``pip install nvidia-cuda-cuobjdump nvidia-cuda-nvdisasm``, in the
 test extras), whose ``bin`` folder is then found. tests/test_sass.py checks with it that the lean
 kernels' step loops do not spill at the register caps the library uses.
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib
 import os
 import re
 import shutil
@@ -31,35 +30,38 @@ from pathlib import Path
 
 import warp as wp
 
-wp.config.enable_backward = False
-wp.config.quiet = True
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import parse_caps  # noqa: E402
+from benchmarks.common import parse_caps
 
 INSTRUCTION = re.compile(r"\s*/\*([0-9a-f]{4,})\*/\s+(.*?);")
 
 
-def kernels(which: str, caps=None, module: str = "hbao_warp.lean") -> dict:
-    from hbao_warp import ao
+def kernels(which: str, caps=None) -> dict:
+    """``{label: kernel}``: the lean kernels (``caps`` None: at their default and uncapped register
+    caps; else at each cap), and for ``passes`` / ``all`` the half-resolution and deinterleave
+    passes, for ``all`` the generated exact kernels and floors as well."""
+    from hbao_warp.ao import lean
 
-    lean = importlib.import_module(module)
     settings = [("auto", ""), (None, ", uncapped")] if caps is None else \
         [(cap, ", uncapped" if cap is None else f", cap {cap}") for cap in caps]
     found = {}
-    for fast in (True, False):
-        precision = "fast" if fast else "IEEE"
-        for regs, label in settings:
-            inter, layered = lean.lean_kernels(fast, regs)
-            for layout, kernel in (("interleaved", inter), ("layered", layered)):
-                found[f"lean {layout} ({precision}{label})"] = kernel
+    if which in ("lean", "all"):
+        for fast in (True, False):
+            precision = "fast" if fast else "IEEE"
+            for regs, label in settings:
+                inter, layered = lean.lean_kernels(fast, regs)
+                for layout, kernel in (("interleaved", inter), ("layered", layered)):
+                    found[f"lean {layout} ({precision}{label})"] = kernel
     if which == "all":
-        found["exact horizon"] = ao.horizon_kernel
-    if which in ("all", "passes"):
-        from hbao_warp import upsample
+        from hbao_warp.ao import make_kernel
+        from hbao_warp.ao.estimators import BUILTIN
 
-        if which == "passes":
-            found.clear()
+        for name, estimator in BUILTIN.items():
+            found[f"exact {name}"] = make_kernel(estimator)
+            if estimator.march == "screen":
+                found[f"exact {name} floor"] = make_kernel(estimator, floor=True)
+    if which in ("all", "passes"):
+        from hbao_warp.ao import upsample
+
         down, up, up_words, down_pairs = upsample.fast_math_kernels()
         found.update({"downsample (fast)": down, "downsample pairs (fast)": down_pairs,
                       "upsample per pixel (fast)": up, "upsample words (fast)": up_words,
@@ -137,15 +139,18 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--arch", type=int, default=90, help="SM architecture (90: H100 / H200)")
     p.add_argument("--kernels", choices=("lean", "passes", "all"), default="lean",
-                   help="lean: the lean AO kernels; passes: the half-resolution and deinterleave passes; all: both and the exact kernel")
+                   help="lean: the lean AO kernels; passes: the half-resolution and deinterleave passes; all: both, "
+                        "and the generated exact kernels and their floors")
     p.add_argument("--dump", type=Path, default=None, help="also write each kernel's SASS here")
     p.add_argument("--loops", type=int, default=2, help="loops listed per kernel (innermost first)")
     p.add_argument("--caps", type=parse_caps, default=None, help="lean kernels at these register caps, e.g. none,48,40")
-    p.add_argument("--module", default="hbao_warp.lean", help="the lean kernels from this module (a copy under trial)")
     args = p.parse_args()
+    # Before hbao_warp makes its modules (they take the options when created): no adjoint code to compile.
+    wp.config.enable_backward = False
+    wp.config.quiet = True
     find_tools()
     build = Path(tempfile.mkdtemp(prefix="hbao-sass-"))
-    for name, kernel in kernels(args.kernels, args.caps, args.module).items():
+    for name, kernel in kernels(args.kernels, args.caps).items():
         sass, usage = kernel_sass(kernel, args.arch, build)
         count = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line))
         loads = sum(1 for line in sass.splitlines() if INSTRUCTION.match(line) and "LDG" in line)
@@ -155,7 +160,7 @@ def main():
             args.dump.mkdir(parents=True, exist_ok=True)
             (args.dump / (re.sub(r"\W+", "_", name).strip("_") + ".sass")).write_text(sass)
         # Loops of a few instructions are the index arithmetic's correction steps
-        # (hbao_warp.lean.small_divide), which seldom run: left out, so the step loop is listed first.
+        # (hbao_warp.ao.lean.small_divide), which seldom run: left out, so the step loop is listed first.
         found = [loop for loop in loops(sass) if loop[1] > 8]
         listed = found[: args.loops] + ([found[-1]] if len(found) > args.loops else [])
         for start, count, ops in listed:

@@ -1,7 +1,8 @@
 """The seed's experiment: the full Dragon at 800x600, radius a quarter of the model's width,
 8 directions x 8 steps x 1 normal ray, then 16 x 16, for both formulations.
 
-    python benchmarks/seed_dragon.py DATA_DIR [--device cuda:0] [--repeats 100]
+    python -m benchmarks.seed_dragon [DATA_DIR] [--device cuda:0] [--repeats 100]
+    python -m benchmarks.seed_dragon --scene courtyard      # a built-in scene: no data folder needed
 
 GPU time of each stage (raster, AO, blur, composite) from CUDA events after warm-up, median of
 ``--repeats`` runs, the whole frame launched from Python and replayed from a CUDA graph, and the
@@ -9,34 +10,28 @@ speed ratio of "horizon" over "split" (the seed reports 1.5x for its
 new formulation). The seed's own numbers, on a 2008 GPU: 7.9 ms (8x8) and 26.9 ms (16x16).
 """
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import base_parser, describe_device, pick_device, print_table, write_json  # noqa: E402
-
-from hbao_warp import Camera, HBAOParams  # noqa: E402
-from hbao_warp._device import time_gpu  # noqa: E402
-from hbao_warp.ao import hbao_raw  # noqa: E402
-from hbao_warp.blur import bilateral_blur  # noqa: E402
-from hbao_warp.composite import composite  # noqa: E402
-from hbao_warp.pipeline import time_frame  # noqa: E402
-from hbao_warp.raster import Rasterizer  # noqa: E402
-from hbao_warp.scene import load_scene  # noqa: E402
+from benchmarks.common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene, pick_device,
+                               print_table, write_json)
+from hbao_warp import HBAOParams
+from hbao_warp.timing import time_gpu
+from hbao_warp.ao import hbao_raw
+from hbao_warp.blur import bilateral_blur
+from hbao_warp.composite import composite
+from hbao_warp.pipeline import time_frame
+from hbao_warp.raster import Rasterizer
 
 SEED_MS = {(8, 8): 7.9, (16, 16): 26.9}
 
 
 def main():
     p = base_parser(__doc__)
-    p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz")
     p.add_argument("--width", type=int, default=800)
     p.add_argument("--height", type=int, default=600)
     args = p.parse_args()
     dev = pick_device(args.device)
     device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
-    scene = load_scene(args.data_dir / args.mesh)
-    camera = Camera.frame(scene, args.width, args.height, direction=(0.35, 0.3, 1.0))
+    name, scene = load_benchmark_scene(args)
+    camera = benchmark_camera(args, scene, args.width, args.height)
     radius = 0.25 * scene.width
     reps = args.repeats if dev.is_cuda else 3
     warm = args.warmup if dev.is_cuda else 1
@@ -72,7 +67,7 @@ def main():
             write_json(args.json, {"device": device, "rows": rows, "complete": False})
         rows[-1]["split/horizon"] = per_form["split"] / per_form["horizon"]
     print(f"device: {device}")
-    print(f"{args.mesh}: {scene.num_triangles} triangles, {args.width}x{args.height}, radius {radius:.4g} "
+    print(f"{name}: {scene.num_triangles} triangles, {args.width}x{args.height}, radius {radius:.4g} "
           f"(a quarter of width {scene.width:.4g}), {int(g.mask.numpy().sum())} covered pixels, {reps} runs per median")
     print_table("seed experiment (median ms per stage)", rows,
                 ["config", "formulation", "raster_ms", "ao_ms", "blur_ms", "composite_ms", "frame_ms", "graph_frame_ms", "seed_ao_ms",

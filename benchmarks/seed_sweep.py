@@ -1,6 +1,10 @@
 """The seed's Dragon experiment as a speed/accuracy sweep (data/sweep_seed_dragon.toml).
 
-    python benchmarks/seed_sweep.py DATA_DIR [--device cuda:0] [--out DIR]
+    python -m benchmarks.seed_sweep [DATA_DIR] [--device cuda:0] [--out DIR] [--config SWEEP.toml]
+
+DATA_DIR, where given, is the folder the scene descriptions' ``$HBAO_WARP_DATA`` names (else the
+library's data folder); ``--config`` another sweep, e.g. one over data/courtyard.toml, which
+needs none.
 
 Renders the full Stanford Dragon at 800x600 with directions x steps in {2, 4, 8, 16, 32}^2, both
 formulations, blur on and off; times the AO + blur part of each frame (median of 20 frames,
@@ -11,27 +15,22 @@ seed's 8x8 and 16x16 cases for both formulations with the split/horizon time rat
 decomposition of 8x8 (sampling against screen-space error, blur off).
 """
 
-import argparse
 import os
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(ROOT))
-from common import describe_device, pick_device, print_table  # noqa: E402
+from benchmarks.common import base_parser, describe_device, pick_device, print_table
 
+ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "data" / "sweep_seed_dragon.toml"
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("data_dir", type=Path, help="folder holding stanford/ (overrides $HBAO_WARP_DATA)")
-    p.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
+    p = base_parser(__doc__, mesh=None, timing=False, json_out=False)
     p.add_argument("--out", type=Path, default=ROOT / "out" / "seed_sweep", help="output folder")
     p.add_argument("--config", type=Path, default=CONFIG, help="sweep TOML (default data/sweep_seed_dragon.toml)")
     args = p.parse_args()
-    os.environ["HBAO_WARP_DATA"] = str(args.data_dir.resolve())
+    if args.data_dir is not None:
+        os.environ["HBAO_WARP_DATA"] = str(args.data_dir.resolve())
 
     from hbao_warp import figures
     from hbao_warp.sweep import load_sweep_config, pareto, sweep

@@ -1,9 +1,9 @@
 """Previous-frame reuse against its target: over 8 frames of a moving camera, does temporal 4x4
 ("horizon", 4 directions x 4 steps) reach the single-frame error of 16x16?
 
-    python benchmarks/temporal.py DATA_DIR [--device cuda:0] [--json F] [--size 800x600] [--frames 8] [--rays 512]
-    python benchmarks/temporal.py DATA_DIR --device cpu --size 160x120 --rays 128      # a few minutes on a CPU
-    python benchmarks/temporal.py DATA_DIR --scene courtyard --size 160x120 --rays 128  # a builtin scene
+    python -m benchmarks.temporal [DATA_DIR] [--device cuda:0] [--json F] [--size 800x600] [--frames 8] [--rays 512]
+    python -m benchmarks.temporal --device cpu --size 160x120 --rays 128              # a few minutes on a CPU
+    python -m benchmarks.temporal --scene courtyard --size 160x120 --rays 128        # a built-in scene
 
 The full Stanford Dragon (``--mesh``, or a builtin ``--scene``) seen by a camera that orbits
 ``--degrees`` a frame about the up axis through its target and dollies in by ``--dolly``
@@ -32,25 +32,19 @@ alone costs at this resolution). Times: the AO pass and the reprojection of one 
 temporal step replayed from a CUDA graph. Prints the target check and the table last.
 """
 
-import sys
-from pathlib import Path
-
 import numpy as np
+import warp as wp
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import base_parser, describe_device, parse_size, pick_device, print_table, write_json  # noqa: E402
-
-import warp as wp  # noqa: E402
-
-from hbao_warp import Camera, HBAOParams  # noqa: E402
-from hbao_warp._device import time_gpu  # noqa: E402
-from hbao_warp.ao import hbao_raw  # noqa: E402
-from hbao_warp.blur import bilateral_blur  # noqa: E402
-from hbao_warp.fast import AOPlan  # noqa: E402
-from hbao_warp.raster import Rasterizer  # noqa: E402
-from hbao_warp.reference import reference_ao  # noqa: E402
-from hbao_warp.scene import builtin_camera, builtin_scene, camera_orbit, load_scene  # noqa: E402
-from hbao_warp.temporal import TemporalAO  # noqa: E402
+from benchmarks.common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene, parse_size,
+                               pick_device, print_table, write_json)
+from hbao_warp import HBAOParams
+from hbao_warp.timing import time_gpu
+from hbao_warp.ao import AOPlan, hbao_raw
+from hbao_warp.ao.temporal import TemporalAO
+from hbao_warp.blur import bilateral_blur
+from hbao_warp.raster import Rasterizer
+from hbao_warp.reference import reference_ao
+from hbao_warp.scene import camera_orbit
 
 TEMPORAL = [  # name, directions, steps, noise
     ("temporal 4x4", 4, 4, "stratified"),
@@ -88,8 +82,6 @@ def table_rows(scores, times, restarted):
 
 def main():
     p = base_parser(__doc__)
-    p.add_argument("--mesh", default="stanford/dragon_vrip.ply.gz", help="mesh under DATA_DIR (or an absolute path)")
-    p.add_argument("--scene", default=None, help="a builtin scene instead of --mesh (e.g. courtyard)")
     p.add_argument("--size", type=lambda text: parse_size(text, least=8), default="800x600",
                    help="WIDTHxHEIGHT, at least 8x8 (default 800x600)")
     p.add_argument("--frames", type=int, default=8, help="frames of the camera path, >= 1 (default 8)")
@@ -100,20 +92,13 @@ def main():
     args = p.parse_args()
     width, height = args.size
     if args.frames < 1 or args.rays < 1:
-        raise SystemExit("--frames and --rays must be >= 1")
+        p.error("--frames and --rays must be >= 1")
     dev = pick_device(args.device)
     reps = args.repeats if dev.is_cuda else 3
     warm = args.warmup if dev.is_cuda else 1
 
-    if args.scene is not None:
-        scene = builtin_scene(args.scene)
-        last = builtin_camera(args.scene, width, height)
-        scene_name = args.scene
-    else:
-        mesh = Path(args.mesh)
-        scene = load_scene(mesh if mesh.is_absolute() else args.data_dir / mesh)
-        last = Camera.frame(scene, width, height, direction=(0.35, 0.3, 1.0))  # the view of dragon.toml
-        scene_name = mesh.name
+    scene_name, scene = load_benchmark_scene(args)
+    last = benchmark_camera(args, scene, width, height)
     cameras = camera_orbit(scene, last, args.frames, args.degrees, args.dolly)
     base = HBAOParams()
     radius = base.resolve_radius(scene.width)

@@ -1,21 +1,23 @@
 """The "horizon" estimator as a Python user would write it without Warp: vectorised PyTorch.
 
 Tensors over all directions x pixels, a Python loop over the steps; float32 throughout, on any
-torch device. It follows hbao_warp.ao's horizon kernel operation by operation: the covered depth,
+torch device. It follows the generated "horizon" kernel (hbao_warp.ao.kernels.make_kernel with the
+functions of hbao_warp.ao.estimators.HORIZON) operation by operation: the covered depth,
 the facing normal, the projected radius capped by the image diagonal (or max_radius_pixels), the
 tangent elevation from the tangent plane (orthographic fallback), the angle bias, and each sample
-read as ao.surface_at does (texel floor(q); the texel's height above the tangent plane placed on
+read as hbao_warp.ao.device.surface_at does (texel floor(q); the texel's height above the tangent plane placed on
 the exact view ray through q; the texel centre where the plane is grazing). The per-pixel rotation
-and first-step fraction are inputs, so that the Warp noise (hbao_warp.fast.horizon_noise) can be
+and first-step fraction are inputs, so that the Warp noise (hbao_warp.ao.plan.horizon_noise) can be
 passed in and both draw the same. Results agree with Warp to float32 rounding, except where a
 rounding difference moves a step across a texel edge.
 
 Run as a script it checks that agreement, on the CPU or the GPU (PyTorch needed; benchmarks/perf.py
 times the two):
 
-    python benchmarks/torch_hbao.py DATA_DIR [--device cpu] [--size 128x96] [--json F]
+    python -m benchmarks.torch_hbao [DATA_DIR] [--device cpu] [--size 128x96] [--json F]
+    python -m benchmarks.torch_hbao --scene room    # a built-in scene in place of the Dragon
 
-two scenes (the Dragon at its second resolution, the built-in courtyard) and parameter sets that
+two scenes (the Dragon at its second resolution, or ``--scene``; the built-in courtyard) and parameter sets that
 cover one and many directions and steps, each attenuation, the angle bias, the contrast, a pixel
 cap on the radius and tiny and huge radii, each against hbao_warp.ao.hbao_raw with the same noise;
 it exits 1 where an image differs by more than 1e-3 on more than 0.1% of its covered pixels, or
@@ -25,8 +27,6 @@ at all on the background.
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -146,26 +146,25 @@ TOLERATED_SHARE = 1.0e-3
 
 
 def main() -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from common import base_parser, describe_device, parse_size, pick_device, print_table, write_json
-
-    from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene, load_scene
+    from benchmarks.common import (base_parser, describe_device, load_benchmark_scene, parse_size, pick_device,
+                                   print_table, write_json)
+    from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene
     from hbao_warp.ao import hbao_raw
-    from hbao_warp.fast import horizon_noise
+    from hbao_warp.ao.plan import horizon_noise
     from hbao_warp.raster import Rasterizer
 
-    p = base_parser("PyTorch's horizon estimator against the Warp kernel: the same image?")
+    p = base_parser("PyTorch's horizon estimator against the Warp kernel: the same image?",
+                    mesh="stanford/dragon_vrip_res2.ply.gz")
     p.add_argument("--size", type=lambda text: parse_size(text, least=8), default="128x96")
     args = p.parse_args()
     dev = pick_device(args.device)
     device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
     torch_device = "cuda" if dev.is_cuda else "cpu"
     width, height = args.size
-    dragon = load_scene(args.data_dir / "stanford/dragon_vrip_res2.ply.gz")
+    name, first = load_benchmark_scene(args)
+    first_camera = builtin_camera(args.scene, width, height) if args.scene else Camera.frame(first, width, height)
     courtyard = builtin_scene("courtyard")
-    scenes = [("dragon (res2)", dragon, Camera.frame(dragon, width, height)),
-              ("courtyard", courtyard, builtin_camera("courtyard", width, height))]
+    scenes = [(name, first, first_camera), ("courtyard", courtyard, builtin_camera("courtyard", width, height))]
     rows = []
     for scene_name, scene, camera in scenes:
         g = Rasterizer(scene, camera, device=dev).run()

@@ -1,9 +1,11 @@
-"""The benchmarks end to end on the CPU (tiny images), so that a broken script is found here and
-not in a GPU run. ``benchmarks/perf.py --cpu-smoke`` runs every path of the GPU suite (graph
-capture, the floors, half resolution, deinterleaving, the reference at equal error) and its
-results are checked; the other scripts must run and name the device they measured. No timing is
-asserted. (``torch_hbao.py`` needs PyTorch, ``ncu_lean.py`` and ``sass_loops.py`` NVIDIA's tools:
-not run here; ``cpu_cuda_agreement.py`` compares the CPU with itself.)
+"""The benchmarks end to end on the CPU (tiny images, built-in scenes), so that a broken script is
+found here and not in a GPU run. ``python -m benchmarks.perf --cpu-smoke`` runs every path of the
+GPU suite (graph capture, the generated kernels and their floors, half resolution,
+deinterleaving, the reference at equal error) and its results are checked; the other scripts
+must run, name the device they measured, and write results that hold what they measure. No
+timing is asserted. (``torch_hbao`` needs PyTorch and ``sass_loops`` NVIDIA's tools, see
+tests/test_sass.py: not run here; ``cpu_cuda_agreement`` compares the CPU with itself.) Every
+script runs as a module from the repository root, as the GPU suite runs it.
 """
 
 import json
@@ -11,47 +13,68 @@ import math
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# The device line of every script, as benchmarks.common.describe_device names the CPU.
+DEVICE_NAMED = r"CPU .*\(Warp CPU backend, one thread\)"
+
+
+def run_module(name: str, *args, timeout: int = 900) -> subprocess.CompletedProcess:
+    """``python -m benchmarks.<name> args...`` from the repository root."""
+    return subprocess.run([sys.executable, "-m", f"benchmarks.{name}", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def messages(stderr: str) -> list[str]:
+    """The lines of ``stderr`` a script wrote (Warp's own warning of a machine without CUDA left out)."""
+    return [line for line in stderr.strip().splitlines() if line and not line.startswith("Warp CUDA warning")]
+
+
+def succeeded(run: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert re.search(DEVICE_NAMED, run.stdout), run.stdout[-2000:]
+    return run
 
 
 @pytest.fixture(scope="module")
-def perf_smoke(tmp_path_factory, data_dir):
+def perf_smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("perf") / "perf.json"
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "perf.py"), str(data_dir), "--cpu-smoke",
-                          "--json", str(out)], capture_output=True, text=True, timeout=900)
+    run = run_module("perf", "--cpu-smoke", "--scene", "courtyard", "--json", out)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
     return json.loads(out.read_text()), run.stdout
 
 
-def test_perf_names_the_device_before_its_tables(perf_smoke):
+def test_perf_names_the_device_and_what_it_measured(perf_smoke):
     result, stdout = perf_smoke
     assert result["device"].startswith("CPU")
     assert f"device: {result['device']}" in stdout
+    assert result["scene"] == "courtyard" and result["triangles"] > 0
+    assert result["warp"] and "commit" in result  # None outside a git checkout
     assert stdout.rstrip().splitlines()[-1].startswith("HBAO vs ray-traced reference")  # the targets table prints last
     assert result["graph_capture_failures"] == 0
 
 
-def test_perf_rows_time_every_variant_against_its_floor(perf_smoke):
+def test_perf_times_every_estimator_and_variant_against_its_floor(perf_smoke):
     result, _ = perf_smoke
     rows = [row for res in result["resolutions"].values() for row in res["rows"]]
-    variants = {row["variant"] for row in rows}
-    assert {"generic", "fast", "deinterleaved fast"} <= variants
+    assert {(row["estimator"], row["variant"]) for row in rows} == {
+        ("horizon", "generic"), ("horizon", "fast"), ("horizon", "deinterleaved fast"),
+        ("split", "generic"), ("gtao", "generic"), ("bitmask", "generic"), ("ssao_so", "generic")}
+    assert len(rows) == 3 * 2 * 7  # every resolution and configuration
     for row in rows:
         for key in ("ao_ms", "floor_ms"):
             assert math.isfinite(row[key]) and row[key] > 0.0, (row["case"], key, row[key])
-        assert 0.0 < row["mean_A"] <= 1.0, row["case"]
+        assert 0.0 < row["mean_A"] < 1.0, row["case"]  # the courtyard occludes somewhere
 
 
 def test_perf_fast_kernel_times_the_same_image(perf_smoke):
-    # The lean kernel is the generic estimator with fast math: float rounding apart, the same image.
+    # The lean kernel is the generated "horizon" kernel with fast math: float rounding apart, the same image.
     result, _ = perf_smoke
     fast = [row for res in result["resolutions"].values() for row in res["rows"] if row["variant"] == "fast"]
-    assert fast
+    assert len(fast) == 6
     for row in fast:
         assert row["max_diff_vs_generic"] < 1e-4, (row["case"], row["max_diff_vs_generic"])
 
@@ -61,7 +84,7 @@ def test_perf_deinterleaved_and_half_images_agree(perf_smoke):
     generic = {}
     for res in result["resolutions"].values():
         for row in res["rows"]:
-            if row["variant"] == "generic":
+            if row["variant"] == "generic" and row["estimator"] == "horizon":
                 generic[(row["res"], row["config"])] = row["mean_A"]
     for res in result["resolutions"].values():
         for row in res["rows"]:
@@ -84,6 +107,9 @@ def test_perf_summary_reports_every_target(perf_smoke):
     summary = result["summary"]
     assert len(summary) >= 10
     assert {row["met"] for row in summary} <= {"yes", "NO", "n/a"}
+    # Every target of the configurations the smoke run measures (4x4 and 8x8; no 16x16, no PyTorch) has a number.
+    assert not [row for row in summary if row["measured"] == "not measured" and "16x16" not in row["target"]
+                and "PyTorch" not in row["target"]]
     reference = result["vs_reference"]
     # The timed tracer is the library's reference: the same image.
     assert reference["tracer_vs_reference_ao_max_diff"] < 1e-5
@@ -91,99 +117,107 @@ def test_perf_summary_reports_every_target(perf_smoke):
         assert 0.0 < row["rmse"] < 0.3 and row["rays_n"] >= 1, row
 
 
-# Each script in its smallest setting: (script, arguments after the data folder, or None for a
-# script that takes none), and what its output must say: the device timed, named as
-# common.describe_device names it; for stability.py, every extreme as it expects.
-DEVICE_NAMED = r"CPU .*\(Warp CPU backend, one thread\)"
-SMALL_RUNS = [
-    ("cost_model.py", ["--size", "96x54"], DEVICE_NAMED),
-    ("temporal.py", ["--size", "64x48", "--frames", "3", "--rays", "16"], DEVICE_NAMED),
-    ("seed_dragon.py", ["--width", "64", "--height", "48"], DEVICE_NAMED),
-    ("raster_dragon.py", ["--width", "64", "--height", "48"], DEVICE_NAMED),
-    ("raster_large_triangles.py", ["--width", "128", "--height", "72"], DEVICE_NAMED),
-    ("estimators.py", ["--scenes", "room", "--width", "48", "--height", "32", "--directions", "4", "--steps", "4",
-                       "--reference-samples", "32"], DEVICE_NAMED),
-    ("kernel_profile.py", ["--small"], DEVICE_NAMED),
-    ("stability.py", None, r"on cpu: (\d+) of \1 cases ok"),  # and exits 1 if one fails
-]
-
-
-@pytest.mark.parametrize("script, extra, expected", SMALL_RUNS, ids=[run[0] for run in SMALL_RUNS])
-def test_benchmark_runs_and_names_its_device(script, extra, expected, data_dir):
-    command = [sys.executable, str(ROOT / "benchmarks" / script)]
-    command += [] if extra is None else [str(data_dir), *extra]
-    run = subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=ROOT)
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert re.search(expected, run.stdout), run.stdout[-2000:]
-
-
-def test_before_after_against_the_current_kernels(tmp_path, data_dir):
-    # The current modules as their own baseline: every kernel pair it compares gives the same
-    # image (the downsample pairs kernel against the per-texel one, register caps, fast blur,
-    # the layered kernel in blocks of another size).
-    out = tmp_path / "before_after.json"
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "before_after.py"), str(data_dir), "--small",
-                          "--before", "current", "--caps", "48", "--blocks", "128,64", "--sizes", "64x48", "--json", str(out)],
-                         capture_output=True, text=True, timeout=900, cwd=ROOT)
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert re.search(DEVICE_NAMED, run.stdout)
+def test_temporal_reuse_on_a_builtin_scene(tmp_path):
+    out = tmp_path / "temporal.json"
+    succeeded(run_module("temporal", "--scene", "courtyard", "--size", "64x48", "--frames", "3", "--rays", "16",
+                         "--json", out))
     saved = json.loads(out.read_text())
-    assert saved["complete"] is True and saved["best"]
-    rows = saved["rows"]
-    compared = [row for row in rows if "max_diff" in row and "alt" not in row["kernel"]]
-    assert len(compared) >= 10
-    assert any("block 64" in row["kernel"] for row in compared)
-    for row in compared:
-        assert row["max_diff"] == 0.0, row
-
-
-def test_before_after_stopped_midway_keeps_its_finished_rows(tmp_path, data_dir):
-    # A run stopped at a time limit (as a GPU call is) keeps the rows it finished: its JSON,
-    # saved whole with each row, is stopped after the first one and still reads.
-    out = tmp_path / "before_after.json"
-    command = [sys.executable, str(ROOT / "benchmarks" / "before_after.py"), str(data_dir), "--small", "--lean-only",
-               "--before", "current", "--caps", "48", "--sizes", "64x48", "--repeats", "2", "--json", str(out)]
-    log = tmp_path / "log.txt"  # a file, not a pipe: a pipe nobody reads can fill and stall the run
-    with open(log, "w") as sink:
-        proc = subprocess.Popen(command, stdout=sink, stderr=subprocess.STDOUT, cwd=ROOT)
-        deadline = time.monotonic() + 600
-        try:
-            while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.05)
-        finally:
-            proc.kill()
-            proc.wait()
-    assert out.exists(), log.read_text()[-3000:]
-    saved = json.loads(out.read_text())
-    # Stopped before its end (a script that saved only at its end would have finished, or saved
-    # a complete file, by then).
-    assert proc.returncode != 0
-    assert saved["complete"] is False and "best" not in saved
-    assert len(saved["rows"]) >= 1
+    assert saved["complete"] is True and saved["scene"] == "courtyard"
+    rows = {row["config"]: row for row in saved["rows"]}
+    assert {"temporal 4x4", "temporal 2x8", "single 4x4", "single 16x16", "limit of 4-step frames"} <= set(rows)
+    # More samples in one frame come closer to the converged answer of that frame.
+    assert rows["single 16x16"]["last_conv_raw"] < rows["single 4x4"]["last_conv_raw"]
     for row in saved["rows"]:
-        assert row["ms"] > 0.0 and row["case"].startswith("64x48 "), row
+        assert 0.0 <= row["last_ref_blur"] < 0.3, row
 
 
-def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path, data_dir):
+def test_seed_experiment_on_a_builtin_scene(tmp_path):
+    out = tmp_path / "seed.json"
+    succeeded(run_module("seed_dragon", "--scene", "courtyard", "--width", "64", "--height", "48", "--json", out))
+    rows = json.loads(out.read_text())["rows"]
+    assert [(row["config"], row["formulation"]) for row in rows] == [
+        ("8x8x1", "split"), ("8x8", "horizon"), ("16x16x1", "split"), ("16x16", "horizon")]
+    for row in rows:
+        assert 0.0 < row["mean_A"] < 1.0 and row["ao_ms"] > 0.0, row
+    assert rows[1]["split/horizon"] > 0.0 and rows[3]["split/horizon"] > 0.0
+
+
+def test_rasteriser_passes_on_a_builtin_scene(tmp_path):
+    out = tmp_path / "raster.json"
+    succeeded(run_module("raster_dragon", "--scene", "courtyard", "--width", "64", "--height", "48", "--json", out))
+    saved = json.loads(out.read_text())
+    assert [row["pass"] for row in saved["rows"]] == ["transform", "cover", "resolve", "raster total"]
+    assert all(row["median_ms"] > 0.0 for row in saved["rows"])
+
+
+@pytest.mark.stanford_data
+def test_rasteriser_on_the_full_dragon(tmp_path, data_dir):
+    # The benchmark of record reads the Stanford Dragon from the data folder.
+    out = tmp_path / "raster.json"
+    run = succeeded(run_module("raster_dragon", data_dir, "--width", "64", "--height", "48", "--repeats", "3",
+                               "--json", out))
+    assert json.loads(out.read_text())["triangles"] == 871_414
+    assert "dragon_vrip.ply.gz: 871414 triangles" in run.stdout
+
+
+def test_large_triangles_against_a_fine_mesh(tmp_path):
+    out = tmp_path / "large.json"
+    width, height = 128, 72
+    succeeded(run_module("raster_large_triangles", "--scene", "courtyard", "--width", width, "--height", height,
+                         "--repeats", "2", "--json", out))
+    rows = json.loads(out.read_text())["rows"]
+    floor = [row for row in rows if row["scene"].startswith("floor")]
+    assert len(floor) == 5 and len(rows) == 10
+    for row in floor:  # seen from above, the two triangles cover every pixel, tiled or not
+        assert row["covered_px"] == width * height, row
+    fine = [row["covered_px"] for row in rows if not row["scene"].startswith("floor")]
+    assert len(set(fine)) == 1 and 0 < fine[0] < width * height  # the same coverage on every path
+
+
+def test_every_estimator_in_one_harness(tmp_path):
+    out = tmp_path / "estimators.json"
+    succeeded(run_module("estimators", "--scenes", "room", "--width", "48", "--height", "32", "--directions", "4",
+                         "--steps", "4", "--reference-samples", "32", "--repeats", "2", "--warmup", "1", "--json", out))
+    saved = json.loads(out.read_text())
+    assert saved["complete"] is True
+    assert {row["estimator"] for row in saved["rows"]} == {"horizon", "split", "gtao", "bitmask", "ssao_so"}
+    assert len([row for row in saved["rows"] if row["estimator"] == "bitmask"]) == 3  # and two other thicknesses
+    for row in saved["rows"]:
+        assert 0.0 < row["rmse"] < 0.3 and row["max_abs"] <= 1.0, row
+    assert saved["pareto"] and all(0.0 < row["ssim"] <= 1.0 for row in saved["pareto"])
+
+
+def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path):
     # Its CUDA side fed the CPU's saved inputs on the CPU: every kernel's output the same bits,
     # so what a GPU run reports is the kernels' own difference.
     saved, table = tmp_path / "cpu.npz", tmp_path / "rows.json"
-    script = str(ROOT / "benchmarks" / "cpu_cuda_agreement.py")
-    for extra in (["--save", str(saved)], ["--compare", str(saved), "--device", "cpu", "--json", str(table)]):
-        run = subprocess.run([sys.executable, script, str(data_dir), *extra], capture_output=True, text=True,
-                             timeout=900, cwd=ROOT)
+    scenes = ["--scenes", "courtyard,room"]
+    for extra in (["--save", saved], ["--compare", saved, "--device", "cpu", "--json", table]):
+        run = run_module("cpu_cuda_agreement", *scenes, *extra)
         assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     rows = json.loads(table.read_text())["rows"]
-    assert len(rows) >= 30
+    assert len(rows) == 2 * 16  # per scene: the G-buffer's 4 arrays, 8 AO variants, normals, blur, composite, reference
     for row in rows:
         assert row["max_abs"] == 0.0 and row["ok"], row
+    # Compared against the outputs of other scenes, it says so instead of comparing what it has.
+    run = run_module("cpu_cuda_agreement", "--scenes", "courtyard", "--compare", saved, "--device", "cpu")
+    assert run.returncode == 2 and len(messages(run.stderr)) == 1 and "other scenes" in run.stderr, run.stderr
 
 
-def test_seed_sweep_on_a_small_grid(tmp_path, data_dir):
-    # The seed's sweep script on its own scene, a 2 x 2 x 2 x 2 grid at 48 x 36.
+def test_a_missing_data_folder_is_one_line_naming_the_ways_out(tmp_path):
+    run = run_module("seed_dragon", tmp_path / "nowhere", "--width", "8", "--height", "8")
+    assert run.returncode == 2, run.stdout + run.stderr
+    message = messages(run.stderr)
+    assert len(message) == 1 and "HBAO_WARP_DATA" in message[0] and "--scene" in message[0], run.stderr
+    run = run_module("seed_dragon", "--scene", "nowhere")
+    assert run.returncode == 2 and len(messages(run.stderr)) == 1 and "courtyard" in run.stderr, run.stderr
+
+
+def test_seed_sweep_on_a_small_grid(tmp_path):
+    # The seed's sweep script on a built-in scene, a 2 x 2 x 2 x 2 grid at 48 x 36.
     config = tmp_path / "tiny.toml"
     config.write_text(f"""[sweep]
-scenes = ["{(ROOT / 'data' / 'dragon.toml').as_posix()}"]
+scenes = ["{(ROOT / 'data' / 'courtyard.toml').as_posix()}"]
 directions = [2, 8]
 steps = [2, 8]
 formulation = ["horizon", "split"]
@@ -197,10 +231,7 @@ decompose = true
 converged_directions = 8
 converged_steps = 8
 """)
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "seed_sweep.py"), str(data_dir), "--config",
-                          str(config), "--out", str(tmp_path)], capture_output=True, text=True, timeout=900, cwd=ROOT)
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert re.search(DEVICE_NAMED, run.stdout)
+    run = succeeded(run_module("seed_sweep", "--config", config, "--out", tmp_path))
     assert "16 configurations, 0 failed" in run.stdout
     csv_rows = (tmp_path / "sweep_seed_dragon.csv").read_text().strip().splitlines()
     assert len(csv_rows) == 1 + 16  # the header and every configuration

@@ -1,19 +1,14 @@
 """The lean kernels as the GPU runs them: compiled ahead of time for sm_90 (an H100; no GPU is
 needed) and disassembled (benchmarks/sass_loops.py). Their measured speed rests on a step loop
 that keeps its values in registers at every register cap the library picks
-(hbao_warp.lean.plan_registers): a spill there would reload local memory on every sample. The
+(hbao_warp.ao.lean.plan_registers): a spill there would reload local memory on every sample. The
 direction loop around it may spill (that is what a cap trades for more resident warps).
 """
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import sass_loops  # noqa: E402
-
-from hbao_warp import lean  # noqa: E402
+from benchmarks import sass_loops
+from hbao_warp.ao import lean
 
 # Image sizes on each side of every band of lean.SIZE_REGISTERS, so that each cap it can pick is here.
 SHAPES = [(600, 800), (720, 1280), (1080, 1920), (1440, 2560), (2160, 3840), (4320, 7680)]
