@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import DRAGON, DRAGON_VIEW, base_parser, describe_device, mesh_path, pick_device, print_table, write_json
+from benchmarks.common import (DRAGON, DRAGON_VIEW, base_parser, describe_device, mesh_path, pick_device, print_table,
+                               write_json)
 from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene
 from hbao_warp.timing import time_gpu
 from hbao_warp.ao import estimate

@@ -42,7 +42,8 @@ def main():
     rows = []
     # (tiled pass, tiles per side, capacity): off, the default, and larger tile counts.
     settings = [(False, 32, 2048), (True, 32, 2048), (True, 64, 512), (True, 128, 256), (True, 128, 2048)]
-    cases = [("floor, 2 triangles", floor, floor_camera), (f"{name}, {fine.num_triangles} triangles", fine, fine_camera)]
+    cases = [("floor, 2 triangles", floor, floor_camera),
+             (f"{name}, {fine.num_triangles} triangles", fine, fine_camera)]
     for label, scene, camera in cases:
         for tiled, tiles, capacity in settings:
             r = Rasterizer(scene, camera, device=dev, big_triangles=tiled, big_tiles=tiles, big_capacity=capacity)

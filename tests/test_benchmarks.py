@@ -1,9 +1,9 @@
 """The benchmarks end to end on the CPU (tiny images, built-in scenes), so that a broken script is
 found here and not in a GPU run. ``python -m benchmarks.perf --cpu-smoke`` runs every path of the
 GPU suite (graph capture, the generated kernels and their floors, half resolution,
-deinterleaving, the reference at equal error) and its results are checked; the other scripts
-must run, name the device they measured, and write results that hold what they measure. No
-timing is asserted. (``torch_hbao`` needs PyTorch and ``sass_loops`` NVIDIA's tools, see
+deinterleaving, the reference at equal error) and its results are checked, and
+``benchmarks.compare_perf`` holds one such run against another; the other scripts must run, name
+the device they measured, and write results that hold what they measure. No timing is asserted. (``torch_hbao`` needs PyTorch and ``sass_loops`` NVIDIA's tools, see
 tests/test_sass.py: not run here; ``cpu_cuda_agreement`` compares the CPU with itself.) Every
 script runs as a module from the repository root, as the GPU suite runs it.
 """
@@ -44,11 +44,11 @@ def perf_smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("perf") / "perf.json"
     run = run_module("perf", "--cpu-smoke", "--scene", "courtyard", "--json", out)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
-    return json.loads(out.read_text()), run.stdout
+    return json.loads(out.read_text()), run.stdout, out
 
 
 def test_perf_names_the_device_and_what_it_measured(perf_smoke):
-    result, stdout = perf_smoke
+    result, stdout, _ = perf_smoke
     assert result["device"].startswith("CPU")
     assert f"device: {result['device']}" in stdout
     assert result["scene"] == "courtyard" and result["triangles"] > 0
@@ -58,7 +58,7 @@ def test_perf_names_the_device_and_what_it_measured(perf_smoke):
 
 
 def test_perf_times_every_estimator_and_variant_against_its_floor(perf_smoke):
-    result, _ = perf_smoke
+    result, _, _ = perf_smoke
     rows = [row for res in result["resolutions"].values() for row in res["rows"]]
     assert {(row["estimator"], row["variant"]) for row in rows} == {
         ("horizon", "generic"), ("horizon", "fast"), ("horizon", "deinterleaved fast"),
@@ -72,7 +72,7 @@ def test_perf_times_every_estimator_and_variant_against_its_floor(perf_smoke):
 
 def test_perf_fast_kernel_times_the_same_image(perf_smoke):
     # The lean kernel is the generated "horizon" kernel with fast math: float rounding apart, the same image.
-    result, _ = perf_smoke
+    result, _, _ = perf_smoke
     fast = [row for res in result["resolutions"].values() for row in res["rows"] if row["variant"] == "fast"]
     assert len(fast) == 6
     for row in fast:
@@ -80,7 +80,7 @@ def test_perf_fast_kernel_times_the_same_image(perf_smoke):
 
 
 def test_perf_deinterleaved_and_half_images_agree(perf_smoke):
-    result, _ = perf_smoke
+    result, _, _ = perf_smoke
     generic = {}
     for res in result["resolutions"].values():
         for row in res["rows"]:
@@ -103,7 +103,7 @@ def test_perf_deinterleaved_and_half_images_agree(perf_smoke):
 
 
 def test_perf_summary_reports_every_target(perf_smoke):
-    result, _ = perf_smoke
+    result, _, _ = perf_smoke
     summary = result["summary"]
     assert len(summary) >= 10
     assert {row["met"] for row in summary} <= {"yes", "NO", "n/a"}
@@ -115,6 +115,38 @@ def test_perf_summary_reports_every_target(perf_smoke):
     assert reference["tracer_vs_reference_ao_max_diff"] < 1e-5
     for row in reference["rows"]:
         assert 0.0 < row["rmse"] < 0.3 and row["rays_n"] >= 1, row
+
+
+def test_perf_needs_no_matplotlib():
+    # It draws nothing: importing it must not need matplotlib (it used to install a stand-in for it).
+    run = subprocess.run([sys.executable, "-c", "import sys; sys.modules['matplotlib'] = None; import benchmarks.perf"],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+
+
+def test_compare_perf_holds_ao_blur_and_frames_to_the_tolerance(perf_smoke, tmp_path):
+    result, _, path = perf_smoke
+    same = run_module("compare_perf", path, path)
+    assert same.returncode == 0, same.stdout[-2000:] + same.stderr[-2000:]
+    held = re.search(r"(\d+) of (\d+) held timings within 3% of before", same.stdout)
+    assert held and held.group(1) == held.group(2) and int(held.group(1)) >= 3 * 2 * 7
+    # One AO pass 10 % slower is refused; its floor 50 % slower and a blur 2 % slower are not.
+    changed = json.loads(json.dumps(result))
+    res = next(iter(changed["resolutions"].values()))
+    row = res["rows"][0]
+    row["ao_ms"] *= 1.10
+    row["floor_ms"] *= 1.5
+    res["blur"]["ms"] *= 1.02
+    after, table = tmp_path / "after.json", tmp_path / "compare.json"
+    after.write_text(json.dumps(changed))
+    slower = run_module("compare_perf", path, after, "--json", table)
+    assert slower.returncode == 1, slower.stdout[-2000:] + slower.stderr[-2000:]
+    assert json.loads(table.read_text())["slower"] == [row["case"]]
+    # Runs of two devices do not compare: one line, exit 2.
+    changed["device"] = "another device"
+    after.write_text(json.dumps(changed))
+    other = run_module("compare_perf", path, after)
+    assert other.returncode == 2 and len(messages(other.stderr)) == 1 and "different devices" in other.stderr
 
 
 def test_temporal_reuse_on_a_builtin_scene(tmp_path):
