@@ -1,4 +1,5 @@
-"""Performance of the AO kernels on the full Dragon, each against its gather floor, in one run.
+"""Performance of the AO kernels on the full Dragon (or a built-in ``--scene``), each against its
+gather floor, in one run.
 
     python -m benchmarks.perf [DATA_DIR] [--device cuda:0] [--quick] [--json perf.json]
     python -m benchmarks.perf --scene courtyard --quick  # a built-in scene: no data folder needed

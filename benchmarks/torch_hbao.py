@@ -1,14 +1,14 @@
 """The "horizon" estimator as a Python user would write it without Warp: vectorised PyTorch.
 
 Tensors over all directions x pixels, a Python loop over the steps; float32 throughout, on any
-torch device. It follows the generated "horizon" kernel (hbao_warp.ao.kernels.make_kernel with the
-functions of hbao_warp.ao.estimators.HORIZON) operation by operation: the covered depth,
-the facing normal, the projected radius capped by the image diagonal (or max_radius_pixels), the
-tangent elevation from the tangent plane (orthographic fallback), the angle bias, and each sample
-read as hbao_warp.ao.device.surface_at does (texel floor(q); the texel's height above the tangent plane placed on
-the exact view ray through q; the texel centre where the plane is grazing). The per-pixel rotation
-and first-step fraction are inputs, so that the Warp noise (hbao_warp.ao.plan.horizon_noise) can be
-passed in and both draw the same. Results agree with Warp to float32 rounding, except where a
+torch device. It follows the generated "horizon" kernel (hbao_warp.ao.make_kernel with the
+functions of hbao_warp.ao.estimators.HORIZON) operation by operation: the covered depth, the
+facing normal, the projected radius capped by the image diagonal (or max_radius_pixels), the
+tangent elevation from the tangent plane (orthographic fallback), the angle bias, and each
+sample read as hbao_warp.ao.device.surface_at does (texel floor(q); the texel's height above the
+tangent plane placed on the exact view ray through q; the texel centre where the plane is
+grazing). The per-pixel rotation and first-step fraction are inputs, so that the Warp noise
+(hbao_warp.ao.plan.horizon_noise) can be passed in and both draw the same. Results agree with Warp to float32 rounding, except where a
 rounding difference moves a step across a texel edge.
 
 Run as a script it checks that agreement, on the CPU or the GPU (PyTorch needed; benchmarks/perf.py
@@ -17,11 +17,11 @@ times the two):
     python -m benchmarks.torch_hbao [DATA_DIR] [--device cpu] [--size 128x96] [--json F]
     python -m benchmarks.torch_hbao --scene room    # a built-in scene in place of the Dragon
 
-two scenes (the Dragon at its second resolution, or ``--scene``; the built-in courtyard) and parameter sets that
-cover one and many directions and steps, each attenuation, the angle bias, the contrast, a pixel
-cap on the radius and tiny and huge radii, each against hbao_warp.ao.hbao_raw with the same noise;
-it exits 1 where an image differs by more than 1e-3 on more than 0.1% of its covered pixels, or
-at all on the background.
+two scenes (the Dragon at its second resolution, or ``--scene``; the built-in courtyard) and
+parameter sets that cover one and many directions and steps, each attenuation, the angle bias,
+the contrast, a pixel cap on the radius and tiny and huge radii, each against
+hbao_warp.ao.hbao_raw with the same noise; it exits 1 where an image differs by more than 1e-3
+on more than 0.1% of its covered pixels, or at all on the background.
 """
 
 from __future__ import annotations
