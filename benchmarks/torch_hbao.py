@@ -8,8 +8,8 @@ tangent elevation from the tangent plane (orthographic fallback), the angle bias
 sample read as hbao_warp.ao.device.surface_at does (texel floor(q); the texel's height above the
 tangent plane placed on the exact view ray through q; the texel centre where the plane is
 grazing). The per-pixel rotation and first-step fraction are inputs, so that the Warp noise
-(hbao_warp.ao.plan.horizon_noise) can be passed in and both draw the same. Results agree with Warp to float32 rounding, except where a
-rounding difference moves a step across a texel edge.
+(hbao_warp.ao.plan.horizon_noise) can be passed in and both draw the same. Results agree with
+Warp to float32 rounding, except where a rounding difference moves a step across a texel edge.
 
 Run as a script it checks that agreement, on the CPU or the GPU (PyTorch needed; benchmarks/perf.py
 times the two):
