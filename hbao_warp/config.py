@@ -173,7 +173,16 @@ def scene_from_config(config: dict, base_dir=".") -> tuple[Scene, Camera, HBAOPa
 def scene_from_table(spec: dict, base_dir=".") -> Scene:
     """The scene of a validated ``[scene]`` table: its ``mesh`` (relative to ``base_dir``) or its builtin."""
     if "mesh" in spec:
-        return load_scene(resolve_mesh_path(spec["mesh"], base_dir))
+        path = resolve_mesh_path(spec["mesh"], base_dir)
+        if not path.exists() and _DATA_VAR.search(spec["mesh"]):
+            # The usual cause is the data folder, not the description: say which one was used.
+            env = os.environ.get(DATA_ENV)
+            where = (f"{DATA_ENV} is {env}" if env else
+                     f"{DATA_ENV} is not set, so {data_dir()} (shared/data beside the checkout) was used")
+            raise ValueError(f"mesh file {str(path)!r} does not exist; the description names it through "
+                             f"${{{DATA_ENV}}} and {where}; set {DATA_ENV} to the folder holding stanford/ "
+                             f"and scenes/")
+        return load_scene(path)
     return builtin_scene(spec.get("builtin", DEFAULT_SCENE))
 
 

@@ -499,6 +499,51 @@ def _thin() -> Scene:
     ])
 
 
+def torus_knot_scene(p: int = 2, q: int = 3, segments: int = 480, sides: int = 48, grooves: int = 6) -> Scene:
+    """A closed, curved tube along the ``(p, q)`` torus knot: the stand-in for a scanned model.
+
+    Like the Stanford models it is one closed, consistently wound surface of tens of thousands of
+    triangles (``2 * segments * sides``: 46,080 by default), curved everywhere, with concavities at
+    two scales: where the strands pass over one another (the trefoil's closest strands leave a
+    gap of about a quarter of the tube's width), and ``grooves`` shallow grooves that spiral along
+    the tube like the strands of a rope. The curve is ``((2 + cos qt) cos pt, sin qt,
+    (2 + cos qt) sin pt)`` around the y axis (the knot lies flat), the tube's radius 0.65 (grooves
+    0.1 deep), all scaled by 1/3 and lifted to stand on y = 0: width about 2.3. ``p`` and ``q`` must be coprime integers >= 1 for one closed strand (2, 3: the
+    trefoil).
+    """
+    for name, value, least in (("p", p, 1), ("q", q, 1), ("segments", segments, 8), ("sides", sides, 3),
+                               ("grooves", grooves, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+    if math.gcd(p, q) != 1:
+        raise ValueError(f"p and q must be coprime (one closed strand), got p={p}, q={q}")
+
+    def curve(t):
+        ring = 2.0 + np.cos(q * t)
+        return np.stack([ring * np.cos(p * t), np.sin(q * t), ring * np.sin(p * t)], axis=-1)
+
+    t = 2.0 * np.pi * np.arange(segments) / segments
+    centre = curve(t)
+    tangent = curve(t + 1e-5) - curve(t - 1e-5)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    # The tube's frame: the direction away from the torus's core circle, made normal to the curve.
+    # It is periodic in t (unlike a transported frame), so the tube closes without a seam.
+    away = centre - np.stack([2.0 * np.cos(p * t), np.zeros_like(t), 2.0 * np.sin(p * t)], axis=-1)
+    normal = away - np.sum(away * tangent, axis=1, keepdims=True) * tangent
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    binormal = np.cross(tangent, normal)
+    phi = 2.0 * np.pi * np.arange(sides) / sides
+    # The grooves turn three times around the tube over the knot's length (a rope's twist).
+    depth = 0.1 if grooves else 0.0
+    radius = 0.65 - depth * (0.5 + 0.5 * np.cos(grooves * (phi[None, :] + 3.0 * t[:, None])))
+    ring = np.cos(phi)[None, :, None] * normal[:, None, :] + np.sin(phi)[None, :, None] * binormal[:, None, :]
+    points = (centre[:, None, :] + radius[..., None] * ring).reshape(-1, 3) / 3.0
+    points[:, 1] -= points[:, 1].min()
+    # dP/dt x dP/dphi points into the tube: reversed, the triangles face outwards.
+    faces = _grid_faces(segments, sides, wrap_rows=True, wrap_cols=True)[:, ::-1]
+    return _scene("knot", [(points, faces)])
+
+
 _BUILDERS = {
     "courtyard": _courtyard,
     "room": _room,
@@ -508,6 +553,7 @@ _BUILDERS = {
     "vgroove": vgroove_scene,
     "box": _box_scene,
     "thin": _thin,
+    "knot": torus_knot_scene,
 }
 BUILTIN_SCENES: tuple[str, ...] = tuple(_BUILDERS)
 DEFAULT_SCENE = "courtyard"
@@ -517,7 +563,9 @@ def builtin_scene(name: str = DEFAULT_SCENE) -> Scene:
     """One of the procedural scenes in :data:`BUILTIN_SCENES`, the same arrays on every call.
 
     ``"courtyard"`` (default), ``"room"`` and ``"terrain"`` show the usual AO features; ``"plane"``,
-    ``"corner"``, ``"vgroove"`` (90 degrees) and ``"box"`` are test primitives with known answers.
+    ``"corner"``, ``"vgroove"`` (90 degrees) and ``"box"`` are test primitives with known answers;
+    ``"knot"`` (:func:`torus_knot_scene`) is a closed, curved mesh of 46,080 triangles with
+    concavities, what the tests use where a scanned model's character matters.
     """
     if name not in _BUILDERS:
         raise ValueError(f"unknown builtin scene {name!r}; allowed: {', '.join(BUILTIN_SCENES)}")
@@ -534,6 +582,7 @@ _BUILTIN_VIEWS = {
     "vgroove": ("frame", (0.4, 0.8, 1.0), 40.0),
     "box": ("frame", (0.55, 0.45, 1.0), 40.0),
     "thin": ("look", (0.4, 0.9, 4.4), (0.0, 0.25, -1.0), 50.0),
+    "knot": ("frame", (0.3, 1.0, 0.6), 40.0),
 }
 
 

@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from hbao_warp.camera import Camera
-from hbao_warp.config import data_dir, load_config, resolve_mesh_path, scene_from_config, validate_config
+from hbao_warp.config import DATA_ENV, data_dir, load_config, resolve_mesh_path, scene_from_config, validate_config
 from hbao_warp.params import HBAOParams
 from hbao_warp.scene import (
     BUILTIN_SCENES,
@@ -24,6 +24,7 @@ from hbao_warp.scene import (
     builtin_scene,
     camera_orbit,
     load_scene,
+    torus_knot_scene,
     vgroove_scene,
 )
 
@@ -114,6 +115,7 @@ def test_multi_mesh_glb_is_merged_with_node_transforms(tmp_path):
     assert np.count_nonzero(used[:, 0] > 9) == 8  # box a's corners moved to x = 10 +- 0.5
 
 
+@pytest.mark.stanford_data
 def test_stanford_bunny(data_dir):
     scene = load_scene(data_dir / "stanford" / "bunny.obj.gz")
     assert scene.name == "bunny"
@@ -124,6 +126,7 @@ def test_stanford_bunny(data_dir):
     assert scene.width == pytest.approx(0.155699, abs=1e-6)  # along x; y-up
 
 
+@pytest.mark.stanford_data
 def test_full_stanford_dragon(data_dir):
     scene = load_scene(data_dir / "stanford" / "dragon_vrip.ply.gz")
     assert scene.num_triangles == 871414
@@ -134,6 +137,7 @@ def test_full_stanford_dragon(data_dir):
     np.testing.assert_allclose(hi, [0.096566, 0.197173, 0.041207], atol=1e-6)
 
 
+@pytest.mark.stanford_data
 def test_lucy_and_cornell_box(data_dir):
     lucy = load_scene(data_dir / "stanford" / "lucy_decimated.ply.gz")  # binary PLY, through trimesh
     assert lucy.num_triangles == 99970
@@ -328,8 +332,9 @@ def test_data_dir_env_and_path_expansion(tmp_path, monkeypatch):
         resolve_mesh_path("", base)
 
 
-@pytest.mark.parametrize("name", ["courtyard", "room", "terrain", "bunny", "lucy", "cornell"])
-def test_shipped_descriptions_build(name, data_dir):
+@pytest.mark.parametrize("name", ["courtyard", "room", "terrain", *(
+    pytest.param(n, marks=pytest.mark.stanford_data) for n in ("bunny", "lucy", "cornell"))])
+def test_shipped_descriptions_build(name):
     path = DATA_FILES / f"{name}.toml"
     scene, camera, params = scene_from_config(load_config(path), path.parent)
     assert isinstance(camera, Camera) and isinstance(params, HBAOParams)
@@ -347,9 +352,9 @@ def test_shipped_descriptions_build(name, data_dir):
 
 
 @pytest.mark.parametrize("name, directions", [("dragon", 8), ("dragon_16x16", 16)])
-def test_dragon_descriptions_are_the_seed_experiment(name, directions, data_dir):
-    cfg = load_config(DATA_FILES / f"{name}.toml")
-    assert resolve_mesh_path(cfg["scene"]["mesh"], DATA_FILES) == data_dir / "stanford" / "dragon_vrip.ply.gz"
+def test_dragon_descriptions_are_the_seed_experiment(name, directions):
+    cfg = load_config(DATA_FILES / f"{name}.toml")  # checked without the mesh: it need not be here
+    assert resolve_mesh_path(cfg["scene"]["mesh"], DATA_FILES) == data_dir() / "stanford" / "dragon_vrip.ply.gz"
     assert (cfg["camera"]["width"], cfg["camera"]["height"]) == (800, 600)
     assert cfg["params"] == {"formulation": "split", "directions": directions, "steps": directions,
                              "normal_rays": 1, "radius_fraction": 0.25}
@@ -434,9 +439,52 @@ def test_load_config_file_errors(tmp_path):
         load_config(broken)
     with pytest.raises(ValueError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
-    mesh_missing = write(tmp_path / "m.toml", '[scene]\nmesh = "${HBAO_WARP_DATA}/nope.obj"\n')
-    with pytest.raises(ValueError, match="nope.obj' does not exist"):
+
+
+def test_a_missing_mesh_of_a_description_names_the_data_variable(tmp_path, monkeypatch):
+    """A description that names its mesh through $HBAO_WARP_DATA says, when the mesh is not there,
+    which folder the variable gave and how to set it; a plain path is only said to be missing."""
+    monkeypatch.setenv(DATA_ENV, str(tmp_path / "meshes"))
+    mesh_missing = write(tmp_path / "m.toml", '[scene]\nmesh = "${HBAO_WARP_DATA}/stanford/nope.obj"\n')
+    with pytest.raises(ValueError) as exc:
         scene_from_config(load_config(mesh_missing), tmp_path)
+    message = str(exc.value)
+    assert "nope.obj' does not exist" in message and f"HBAO_WARP_DATA is {tmp_path / 'meshes'}" in message
+    assert "set HBAO_WARP_DATA to the folder holding stanford/ and scenes/" in message
+    monkeypatch.delenv(DATA_ENV)
+    with pytest.raises(ValueError, match=r"HBAO_WARP_DATA is not set, so .*shared/data.* set HBAO_WARP_DATA"):
+        scene_from_config(load_config(mesh_missing), tmp_path)
+    plain = write(tmp_path / "p.toml", '[scene]\nmesh = "nope.obj"\n')
+    with pytest.raises(ValueError) as exc:
+        scene_from_config(load_config(plain), tmp_path)
+    assert "nope.obj' does not exist" in str(exc.value) and DATA_ENV not in str(exc.value)
+
+
+def test_the_knot_is_closed_curved_concave_and_large():
+    """The procedural stand-in for a scanned model: one closed, outward-wound genus-1 surface of
+    tens of thousands of triangles, every vertex on a tube around the trefoil, and concave (the
+    solid fills well under its convex hull)."""
+    knot = builtin_scene("knot")
+    mesh = trimesh.Trimesh(knot.vertices, knot.faces, process=False)
+    assert knot.num_triangles == 2 * 480 * 48 == 46080
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.euler_number == 0
+    assert mesh.body_count == 1 and mesh.volume > 0  # positive: wound outwards
+    assert mesh.volume < 0.5 * mesh.convex_hull.volume
+    assert knot.bounds[0][1] == 0.0 and 2.0 < knot.width < 2.6
+    # Curved everywhere: neighbouring faces along the tube turn, no two adjacent faces are coplanar.
+    angles = mesh.face_adjacency_angles
+    assert np.percentile(angles, 1) > 1e-3
+    # Without grooves the tube has the radius the docstring gives: 0.65 / 3 from the curve.
+    smooth = torus_knot_scene(grooves=0, segments=96, sides=12)
+    t = 2 * np.pi * np.arange(96) / 96
+    ring = 2 + np.cos(3 * t)
+    curve = np.stack([ring * np.cos(2 * t), np.sin(3 * t), ring * np.sin(2 * t)], -1) / 3
+    offsets = smooth.vertices.reshape(96, 12, 3).astype(np.float64) - curve[:, None, :]
+    offsets[..., 1] -= offsets[..., 1].mean()  # the lift onto y = 0 (each ring's offsets sum to zero)
+    np.testing.assert_allclose(np.linalg.norm(offsets, axis=-1), 0.65 / 3, rtol=2e-3)
+    for bad, message in (({"p": 2, "q": 4}, "coprime"), ({"sides": 2}, "sides must be an integer >= 3")):
+        with pytest.raises(ValueError, match=message):
+            torus_knot_scene(**bad)
 
 
 def test_every_shipped_description_is_valid():
