@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -34,6 +36,11 @@ class GBuffer:
         elsewhere, as the rasteriser and :meth:`from_arrays` make it; the fast AO passes then
         read depth alone and skip their packing pass. Leave it False for arrays built by hand, and
         set it False after writing into the arrays.
+    guard: with a guard band (``rasterize(guard_band=...)``), the G-buffer of the image grown by
+        ``margin`` pixels on every side, its intrinsics' principal point moved by ``margin``: pixel
+        ``(j, i)`` here is its pixel ``(j + margin, i + margin)``, bit for bit. ``None`` without one.
+    margin: the guard band's width in pixels (0 without one).
+    layers: :class:`DepthLayers` of this image (``rasterize(layers=k)``), ``None`` if not asked for.
     """
 
     depth: wp.array
@@ -45,6 +52,9 @@ class GBuffer:
     scene_width: float | None = None
     invalid_pixels: int = 0
     depth_is_packed: bool = False
+    guard: "GBuffer | None" = None
+    margin: int = 0
+    layers: "DepthLayers | None" = None
 
     @property
     def height(self) -> int:
@@ -105,6 +115,14 @@ class GBuffer:
         intr = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
         if intr.shape != (4,) or not np.all(np.isfinite(intr)) or intr[0] <= 0 or intr[1] <= 0:
             raise ValueError(f"intrinsics must be 4 finite numbers (fx, fy, cx, cy) with fx, fy > 0, got {intrinsics!r}")
+        if camera is not None and not isinstance(camera, Camera):
+            raise ValueError(f"camera must be None or a hbao_warp.Camera, got {type(camera).__name__}")
+        if scene_width is not None:
+            # The radius fraction is taken of it: a non-positive width would give a radius of 0 or less.
+            ok = isinstance(scene_width, (int, float, np.integer, np.floating)) and not isinstance(scene_width, bool)
+            if not (ok and math.isfinite(scene_width) and scene_width > 0):
+                raise ValueError(f"scene_width must be None or a finite number > 0 (world units), got {scene_width!r}")
+            scene_width = float(scene_width)
         depth_wp = _as_warp("depth", depth, wp.float32, 2, dev)  # a Warp array's dtype is wp.float32, not float
         h, w = depth_wp.shape
         if normal is None:
@@ -149,6 +167,49 @@ class GBuffer:
         return np.stack([u * d, v * d, -d], axis=-1)
 
 
+@dataclass
+class DepthLayers:
+    """The first ``count`` solids along each pixel's view ray, by depth peeling.
+
+    Arrays of shape (count, H, W), layer 0 first:
+
+    front_depth: linear depth where the ray enters layer p; layer 0 is the visible surface (the
+        G-buffer's depth, of either facing); layers p >= 1 are front faces (winding normal against
+        the ray) behind the back face of layer p - 1. 0 where there is no such layer.
+    back_depth: linear depth of the first back face (where the ray leaves a solid) behind
+        ``front_depth[p]``: the layer's thickness is ``back_depth - front_depth``. 0 where no back
+        face follows (an open surface, or no layer): the layer is then solid to the far plane, as a
+        one-layer estimator assumes, and there is no layer p + 1.
+    front_normal, back_normal: view-space unit normals of those surfaces, facing the camera (0 where none).
+    front_triangle, back_triangle: their triangle ids, -1 where none.
+    separation: the ``min_separation`` they were peeled with (world units).
+    """
+
+    ARRAYS = ("front_depth", "front_normal", "front_triangle", "back_depth", "back_normal", "back_triangle")
+
+    front_depth: wp.array
+    front_normal: wp.array
+    front_triangle: wp.array
+    back_depth: wp.array
+    back_normal: wp.array
+    back_triangle: wp.array
+    separation: float = 0.0
+
+    @property
+    def count(self) -> int:
+        return int(self.front_depth.shape[0])
+
+    @classmethod
+    def empty(cls, count: int, height: int, width: int, device, separation: float = 0.0) -> "DepthLayers":
+        shape = (count, height, width)
+        return cls(*(wp.empty(shape, dtype=t, device=device) for t in (float, wp.vec3, wp.int32) * 2),
+                   separation=separation)
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        """Host copies of the six arrays, by name."""
+        return {name: getattr(self, name).numpy() for name in self.ARRAYS}
+
+
 # --------------------------------------------------------------------------------------------
 # Rasterisation.
 #
@@ -182,6 +243,14 @@ BIG_CAPACITY = 256
 BIG_THREADS = 1 << 18
 # Smallest normal float32: external depths and normal lengths below it are invalid input.
 FLT_MIN = wp.constant(1.17549435e-38)
+# Depth layers: a surface closer than this fraction of its depth behind the previous one is the same
+# surface (a coplanar face, a box standing on a floor); a user separation may ask for more.
+LAYER_EPS_REL = wp.constant(1e-5)
+# Most depth layers a rasteriser writes.
+MAX_LAYERS = 8
+# Largest guard band: a pixel count, or a fraction of the image's larger side.
+MAX_GUARD_PIXELS = 16384
+MAX_GUARD_FRACTION = 1.0
 
 
 @wp.kernel(grid_stride=False)
@@ -234,6 +303,65 @@ def _edge_inside(e: wp.int64, dx: wp.int64, dy: wp.int64) -> bool:
 
 
 @wp.func
+def _cover(
+    keys: wp.array2d(dtype=wp.uint64),
+    j: int,
+    i: int,
+    margin: int,
+    z: float,
+    tri: int,
+    a: wp.vec3,
+    b: wp.vec3,
+    c: wp.vec3,
+    intr: wp.vec4,
+    log_near: float,
+    inv_log_range: float,
+):
+    """The nearest surface: every fragment competes (the ordinary pass)."""
+    wp.atomic_min(keys, j + margin, i + margin, _depth_key(z, tri, log_near, inv_log_range))
+
+
+@wp.struct
+class _Peel:
+    """One depth-peeling pass: the fragments of one facing deeper than a given depth per pixel."""
+
+    keys: wp.array2d(dtype=wp.uint64)
+    behind: wp.array2d(dtype=float)  # a fragment counts only deeper than this; 0: nothing to peel here
+    front: int  # 1: front faces (the view ray enters a solid), 0: back faces (it leaves one)
+    separation: float  # fragments closer than this behind ``behind`` are the same surface
+
+
+@wp.func
+def _cover(
+    peel: _Peel,
+    j: int,
+    i: int,
+    margin: int,
+    z: float,
+    tri: int,
+    a: wp.vec3,
+    b: wp.vec3,
+    c: wp.vec3,
+    intr: wp.vec4,
+    log_near: float,
+    inv_log_range: float,
+):
+    """A peeling pass: only fragments of the pass's facing, deeper than ``behind`` plus the separation."""
+    jj = j + margin
+    ii = i + margin
+    behind = peel.behind[jj, ii]
+    if behind <= 0.0:
+        return
+    if z <= behind + wp.max(peel.separation, LAYER_EPS_REL * behind):
+        return
+    # The same facing rule as the resolve pass: a triangle faces the camera where its winding
+    # normal points against the view ray.
+    front = wp.dot(wp.cross(b - a, c - a), view_ray(float(i) + 0.5, float(j) + 0.5, intr)) < 0.0
+    if front == (peel.front != 0):
+        wp.atomic_min(peel.keys, jj, ii, _depth_key(z, tri, log_near, inv_log_range))
+
+
+@wp.func
 def _raster_screen(
     s0: wp.vec2,
     s1: wp.vec2,
@@ -245,13 +373,14 @@ def _raster_screen(
     intr: wp.vec4,
     width: int,
     height: int,
+    margin: int,
     near: float,
     far: float,
     log_near: float,
     inv_log_range: float,
     tile: int,
     tiles: int,
-    keys: wp.array2d(dtype=wp.uint64),
+    keys: Any,
 ):
     """Cover the pixels of the screen triangle s0 s1 s2 (the projected vertices of abc, or of a
     part of it left by near clipping) of triangle abc."""
@@ -261,10 +390,11 @@ def _raster_screen(
     hi_y = wp.max(wp.max(s0[1], s1[1]), s2[1])
     if not (wp.isfinite(lo_x) and wp.isfinite(hi_x) and wp.isfinite(lo_y) and wp.isfinite(hi_y)):
         return
-    i0 = int(wp.max(wp.ceil(lo_x - 0.5), 0.0))
-    i1 = int(wp.min(wp.floor(hi_x - 0.5), float(width - 1)))
-    j0 = int(wp.max(wp.ceil(lo_y - 0.5), 0.0))
-    j1 = int(wp.min(wp.floor(hi_y - 0.5), float(height - 1)))
+    # Pixels run from -margin to width - 1 + margin: the viewport and its guard band.
+    i0 = int(wp.max(wp.ceil(lo_x - 0.5), -float(margin)))
+    i1 = int(wp.min(wp.floor(hi_x - 0.5), float(width - 1 + margin)))
+    j0 = int(wp.max(wp.ceil(lo_y - 0.5), -float(margin)))
+    j1 = int(wp.min(wp.floor(hi_y - 0.5), float(height - 1 + margin)))
     if tiles > 1:
         # This thread covers one tile of a tiles x tiles split of the bounding box.
         tw = (i1 - i0 + tiles) // tiles
@@ -276,10 +406,10 @@ def _raster_screen(
     if i0 > i1 or j0 > j1:
         return
     exact = (
-        lo_x > -GUARD_PX
-        and lo_y > -GUARD_PX
-        and hi_x < float(width) + GUARD_PX
-        and hi_y < float(height) + GUARD_PX
+        lo_x > -float(margin) - GUARD_PX
+        and lo_y > -float(margin) - GUARD_PX
+        and hi_x < float(width + margin) + GUARD_PX
+        and hi_y < float(height + margin) + GUARD_PX
     )
     if exact:
         x0 = _snap(s0[0])
@@ -314,7 +444,7 @@ def _raster_screen(
                 ):
                     z = _plane_depth(a, b, c, float(i) + 0.5, float(j) + 0.5, intr)
                     if z >= near and z <= far:
-                        wp.atomic_min(keys, j, i, _depth_key(z, tri, log_near, inv_log_range))
+                        _cover(keys, j, i, margin, z, tri, a, b, c, intr, log_near, inv_log_range)
     else:
         # Far outside the guard band integer products could overflow: test in float64.
         ax = wp.float64(s0[0])
@@ -339,7 +469,7 @@ def _raster_screen(
                 if f0 >= wp.float64(0.0) and f1 >= wp.float64(0.0) and f2 >= wp.float64(0.0):
                     z = _plane_depth(a, b, c, float(ii) + 0.5, float(jj) + 0.5, intr)
                     if z >= near and z <= far:
-                        wp.atomic_min(keys, jj, ii, _depth_key(z, tri, log_near, inv_log_range))
+                        _cover(keys, jj, ii, margin, z, tri, a, b, c, intr, log_near, inv_log_range)
 
 
 @wp.func
@@ -362,13 +492,14 @@ def _raster_clipped(
     intr: wp.vec4,
     width: int,
     height: int,
+    margin: int,
     near: float,
     far: float,
     log_near: float,
     inv_log_range: float,
     tile: int,
     tiles: int,
-    keys: wp.array2d(dtype=wp.uint64),
+    keys: Any,
 ):
     """Clip triangle abc against the near plane (0, 1 or 2 parts) and cover each part."""
     ina = -a[2] >= near
@@ -376,7 +507,7 @@ def _raster_clipped(
     inc = -c[2] >= near
     n_in = int(ina) + int(inb) + int(inc)
     if n_in == 3:
-        _raster_screen(project(a, intr), project(b, intr), project(c, intr), a, b, c, tri, intr, width, height, near, far,
+        _raster_screen(project(a, intr), project(b, intr), project(c, intr), a, b, c, tri, intr, width, height, margin, near, far,
                        log_near, inv_log_range, tile, tiles, keys)
     elif n_in > 0:
         # Rotate (keeping the winding) so that p is the vertex alone on its side of the plane.
@@ -395,7 +526,7 @@ def _raster_clipped(
             # p inside, q and r outside: one triangle.
             _raster_screen(
                 project(p, intr), project(_clip_point(p, q, near), intr), project(_clip_point(p, r, near), intr), a, b,
-                c, tri, intr, width, height, near, far, log_near, inv_log_range, tile, tiles, keys,
+                c, tri, intr, width, height, margin, near, far, log_near, inv_log_range, tile, tiles, keys,
             )
         else:
             if not inb:
@@ -411,10 +542,10 @@ def _raster_clipped(
             rp = _clip_point(r, p, near)
             sq = project(q, intr)
             srp = project(rp, intr)
-            _raster_screen(sq, project(r, intr), srp, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range,
-                           tile, tiles, keys)
-            _raster_screen(sq, srp, project(qp, intr), a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range,
-                           tile, tiles, keys)
+            _raster_screen(sq, project(r, intr), srp, a, b, c, tri, intr, width, height, margin, near, far, log_near,
+                           inv_log_range, tile, tiles, keys)
+            _raster_screen(sq, srp, project(qp, intr), a, b, c, tri, intr, width, height, margin, near, far, log_near,
+                           inv_log_range, tile, tiles, keys)
 
 
 @wp.kernel(grid_stride=False)
@@ -424,6 +555,7 @@ def _raster_kernel(
     intr: wp.vec4,
     width: int,
     height: int,
+    margin: int,
     near: float,
     far: float,
     log_near: float,
@@ -432,7 +564,7 @@ def _raster_kernel(
     big_capacity: int,
     big_list: wp.array(dtype=wp.int32),
     big_count: wp.array(dtype=wp.int32),
-    keys: wp.array2d(dtype=wp.uint64),
+    keys: Any,
 ):
     tri = wp.tid()
     f = faces[tri]
@@ -449,8 +581,10 @@ def _raster_kernel(
             sa = project(a, intr)
             sb = project(b, intr)
             sc = project(c, intr)
-            bw = wp.min(wp.max(wp.max(sa[0], sb[0]), sc[0]), float(width)) - wp.max(wp.min(wp.min(sa[0], sb[0]), sc[0]), 0.0)
-            bh = wp.min(wp.max(wp.max(sa[1], sb[1]), sc[1]), float(height)) - wp.max(wp.min(wp.min(sa[1], sb[1]), sc[1]), 0.0)
+            bw = (wp.min(wp.max(wp.max(sa[0], sb[0]), sc[0]), float(width + margin))
+                  - wp.max(wp.min(wp.min(sa[0], sb[0]), sc[0]), -float(margin)))
+            bh = (wp.min(wp.max(wp.max(sa[1], sb[1]), sc[1]), float(height + margin))
+                  - wp.max(wp.min(wp.min(sa[1], sb[1]), sc[1]), -float(margin)))
             big = bw > 0.0 and bh > 0.0 and bw * bh > big_pixels
         if big:
             slot = wp.atomic_add(big_count, 0, 1)
@@ -460,9 +594,10 @@ def _raster_kernel(
         else:
             # In front of the near plane (nothing to clip), and already projected: six divisions
             # fewer than projecting again in _raster_clipped, and the same bits.
-            _raster_screen(sa, sb, sc, a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, 0, 1, keys)
+            _raster_screen(sa, sb, sc, a, b, c, tri, intr, width, height, margin, near, far, log_near, inv_log_range,
+                           0, 1, keys)
             return
-    _raster_clipped(a, b, c, tri, intr, width, height, near, far, log_near, inv_log_range, 0, 1, keys)
+    _raster_clipped(a, b, c, tri, intr, width, height, margin, near, far, log_near, inv_log_range, 0, 1, keys)
 
 
 @wp.kernel(grid_stride=False)
@@ -476,12 +611,13 @@ def _raster_big_kernel(
     intr: wp.vec4,
     width: int,
     height: int,
+    margin: int,
     near: float,
     far: float,
     log_near: float,
     inv_log_range: float,
     threads: int,
-    keys: wp.array2d(dtype=wp.uint64),
+    keys: Any,
 ):
     # A fixed number of threads strides over the (triangle, tile) items of this frame, so a frame
     # with no big triangle costs a few thousand idle threads, not capacity x tiles^2 of them.
@@ -492,9 +628,17 @@ def _raster_big_kernel(
         k = item / per_triangle
         tri = big_list[k]
         f = faces[tri]
-        _raster_clipped(verts[f[0]], verts[f[1]], verts[f[2]], tri, intr, width, height, near, far, log_near,
+        _raster_clipped(verts[f[0]], verts[f[1]], verts[f[2]], tri, intr, width, height, margin, near, far, log_near,
                         inv_log_range, item - k * per_triangle, tiles, keys)
         item += threads
+
+
+# The ordinary pass (nearest fragment) and the depth-peeling passes are the same two kernels: only
+# what a covered pixel does differs (the two ``_cover`` overloads).
+_RASTER_NEAREST = wp.overload(_raster_kernel, {"keys": wp.array2d(dtype=wp.uint64)})
+_RASTER_BIG_NEAREST = wp.overload(_raster_big_kernel, {"keys": wp.array2d(dtype=wp.uint64)})
+_RASTER_PEEL = wp.overload(_raster_kernel, {"keys": _Peel})
+_RASTER_BIG_PEEL = wp.overload(_raster_big_kernel, {"keys": _Peel})
 
 
 @wp.kernel(grid_stride=False)
@@ -505,6 +649,7 @@ def _resolve_kernel(
     vertex_normals: wp.array(dtype=wp.vec3),
     smooth: int,
     intr: wp.vec4,
+    margin: int,
     depth: wp.array2d(dtype=float),
     normal: wp.array2d(dtype=wp.vec3),
     mask: wp.array2d(dtype=wp.bool),
@@ -523,8 +668,9 @@ def _resolve_kernel(
     a = verts[f[0]]
     b = verts[f[1]]
     c = verts[f[2]]
-    px = float(i) + 0.5
-    py = float(j) + 0.5
+    # Pixel (j, i) of a buffer with a guard band is pixel (j - margin, i - margin) of the viewport.
+    px = float(i - margin) + 0.5
+    py = float(j - margin) + 0.5
     z = _plane_depth(a, b, c, px, py, intr)
     ray = view_ray(px, py, intr)
     n = wp.normalize(wp.cross(b - a, c - a))
@@ -561,6 +707,46 @@ def vertex_normals(scene) -> np.ndarray:
     return (vn / np.where(length > 0, length, 1.0)).astype(np.float32)
 
 
+@wp.kernel
+def _crop2(src: wp.array2d(dtype=Any), margin: int, dst: wp.array2d(dtype=Any)):
+    j, i = wp.tid()
+    dst[j, i] = src[j + margin, i + margin]
+
+
+@wp.kernel
+def _crop3(src: wp.array3d(dtype=Any), margin: int, dst: wp.array3d(dtype=Any)):
+    k, j, i = wp.tid()
+    dst[k, j, i] = src[k, j + margin, i + margin]
+
+
+_CROP = {}
+for _dtype in (float, wp.vec3, wp.bool, wp.int32):
+    _CROP[2, _dtype] = wp.overload(_crop2, [wp.array2d(dtype=_dtype), int, wp.array2d(dtype=_dtype)])
+    _CROP[3, _dtype] = wp.overload(_crop3, [wp.array3d(dtype=_dtype), int, wp.array3d(dtype=_dtype)])
+
+
+def _crop(src: wp.array, margin: int, dst: wp.array) -> None:
+    """``dst`` = the centre of ``src`` with ``margin`` pixels cut from every side of its last two axes."""
+    dtype = float if src.dtype == wp.float32 else src.dtype
+    wp.launch(_CROP[src.ndim, dtype], dim=dst.shape, device=dst.device, inputs=[src, int(margin), dst])
+
+
+def guard_band_pixels(guard_band, width: int, height: int) -> int:
+    """The margin in pixels of a ``guard_band`` request: an integer is a pixel count in
+    [0, MAX_GUARD_PIXELS], a float a fraction in [0, MAX_GUARD_FRACTION] of the image's larger side
+    (rounded up)."""
+    if isinstance(guard_band, bool) or not isinstance(guard_band, (int, np.integer, float, np.floating)):
+        raise ValueError(f"guard_band must be a pixel count (an integer in [0, {MAX_GUARD_PIXELS}]) or a fraction of "
+                         f"the image (a float in [0, {MAX_GUARD_FRACTION}]), got {guard_band!r}")
+    if isinstance(guard_band, (int, np.integer)):
+        if not 0 <= guard_band <= MAX_GUARD_PIXELS:
+            raise ValueError(f"guard_band as a pixel count must be in [0, {MAX_GUARD_PIXELS}], got {guard_band!r}")
+        return int(guard_band)
+    if not (np.isfinite(guard_band) and 0.0 <= guard_band <= MAX_GUARD_FRACTION):
+        raise ValueError(f"guard_band as a fraction of the image must be in [0, {MAX_GUARD_FRACTION}], got {guard_band!r}")
+    return int(np.ceil(float(guard_band) * max(width, height) - 1e-9))
+
+
 class Rasterizer:
     """A scene uploaded to one device with preallocated buffers for one camera.
 
@@ -572,17 +758,38 @@ class Rasterizer:
     ``big_capacity`` (in [1, 65536]) per frame; benchmarks/raster_large_triangles.py measures the
     trade (more tiles: less work per thread on a frame-filling triangle, more idle threads).
 
+    ``guard_band`` (see :func:`guard_band_pixels`) also rasterises a margin of that many pixels
+    around the viewport: the result's ``guard`` is the G-buffer of the grown image and the
+    ordinary arrays are its centre, bit for bit the G-buffer rasterised without a margin.
+
+    ``layers`` (an integer in [1, MAX_LAYERS], or None for none) adds :class:`DepthLayers`: by
+    depth peeling, the first ``layers`` surfaces where the view ray enters a solid and, behind
+    each, the back face where it leaves it. ``min_separation`` (world units, >= 0) merges a
+    surface lying closer than that behind the previous one into it. Each peeling pass is a full
+    raster of the scene (the same kernels, the same race-free keys), so the layers cost about
+    ``2 * layers - 1`` more rasters and are the same on CPU and CUDA.
+
     Its four kernels are compiled without Warp's grid-stride loop (``grid_stride=False``, a thread
     per launch index): the same G-buffer bit for bit, on an H100 0.069 ms against 0.076 for the
     Dragon at 800x600, 0.43 against 0.48 at 4K.
     """
 
     def __init__(self, scene, camera: Camera, device=None, smooth_normals: bool = False, big_triangles=None,
-                 big_tiles: int = BIG_TILES, big_capacity: int = BIG_CAPACITY):
+                 big_tiles: int = BIG_TILES, big_capacity: int = BIG_CAPACITY, guard_band=0, layers=None,
+                 min_separation: float = 0.0):
         for name, value, hi in (("big_tiles", big_tiles, 256), ("big_capacity", big_capacity, 65536)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= hi:
                 raise ValueError(f"{name} must be an integer in [1, {hi}], got {value!r}")
         check_scene_and_camera(scene, camera)
+        if layers is not None and (isinstance(layers, bool) or not isinstance(layers, (int, np.integer))
+                                   or not 1 <= layers <= MAX_LAYERS):
+            raise ValueError(f"layers must be None or an integer in [1, {MAX_LAYERS}], got {layers!r}")
+        if isinstance(min_separation, bool) or not isinstance(min_separation, (int, float, np.floating, np.integer)) \
+                or not (np.isfinite(min_separation) and min_separation >= 0.0):
+            raise ValueError(f"min_separation must be a finite number >= 0 (world units), got {min_separation!r}")
+        self.margin = guard_band_pixels(guard_band, camera.width, camera.height)
+        self.layers = None if layers is None else int(layers)
+        self.min_separation = float(min_separation)
         self.big_tiles = int(big_tiles)
         self.device = resolve_device(device)
         self.scene = scene
@@ -597,25 +804,44 @@ class Rasterizer:
             self.vertex_normals = wp.array(vn.astype(np.float32), dtype=wp.vec3, device=d)
         else:
             self.vertex_normals = wp.zeros(1, dtype=wp.vec3, device=d)
-        h, w = camera.height, camera.width
-        self.keys = wp.empty((h, w), dtype=wp.uint64, device=d)
+        h, w, m = camera.height, camera.width, self.margin
+        self.keys = wp.empty((h + 2 * m, w + 2 * m), dtype=wp.uint64, device=d)
         # Large triangles are binned to a tiled pass on CUDA only: CPU launches are serial anyway.
         if big_triangles is None:
             big_triangles = d.is_cuda
         self.big_capacity = min(int(big_capacity), scene.num_triangles) if big_triangles else 0
         self.big_list = wp.zeros(max(self.big_capacity, 1), dtype=wp.int32, device=d)
         self.big_count = wp.zeros(1, dtype=wp.int32, device=d)
-        self.gbuffer = GBuffer(
-            depth=wp.empty((h, w), dtype=float, device=d),
-            normal=wp.empty((h, w), dtype=wp.vec3, device=d),
-            mask=wp.empty((h, w), dtype=wp.bool, device=d),
-            triangle_id=wp.empty((h, w), dtype=wp.int32, device=d),
-            intrinsics=camera.intrinsics,
-            camera=camera,
-            scene_width=scene.width,
-            depth_is_packed=True,  # resolve writes 0 on background (and where it finds no plane depth,
-            # which every AO pass also reads as no surface), a finite plane depth elsewhere
-        )
+
+        def gbuffer(height, width, intrinsics, cam):
+            return GBuffer(
+                depth=wp.empty((height, width), dtype=float, device=d),
+                normal=wp.empty((height, width), dtype=wp.vec3, device=d),
+                mask=wp.empty((height, width), dtype=wp.bool, device=d),
+                triangle_id=wp.empty((height, width), dtype=wp.int32, device=d),
+                intrinsics=intrinsics,
+                camera=cam,
+                scene_width=scene.width,
+                depth_is_packed=True,  # resolve writes 0 on background (and where it finds no plane depth,
+                # which every AO pass also reads as no surface), a finite plane depth elsewhere
+                layers=None if self.layers is None else DepthLayers.empty(self.layers, height, width, d,
+                                                                          self.min_separation),
+            )
+
+        self.gbuffer = gbuffer(h, w, camera.intrinsics, camera)
+        # The buffers the passes write: the viewport's, or those of the image grown by the guard band,
+        # whose centre is then cropped into the viewport's.
+        self.target = self.gbuffer
+        if m > 0:
+            fx, fy, cx, cy = camera.intrinsics
+            self.target = gbuffer(h + 2 * m, w + 2 * m, (fx, fy, cx + m, cy + m), None)
+            self.gbuffer.guard = self.target
+            self.gbuffer.margin = m
+        if self.layers is not None:
+            self._peel = _Peel()
+            self._peel.keys = self.keys
+            self._peel.separation = self.min_separation
+            self._layer_mask = wp.empty(self.keys.shape, dtype=wp.bool, device=d)
 
     def transform(self):
         """Pass 1: vertices to view space."""
@@ -626,52 +852,95 @@ class Rasterizer:
             inputs=[self.vertices, rotation, wp.vec3(*cam.eye), self.view_vertices],
         )
 
-    def cover(self):
-        """Pass 2: clear the key buffer, then one atomic_min of (log-depth, id) per covered pixel."""
+    def cover(self, peel=None):
+        """Pass 2: clear the key buffer, then one atomic_min of (log-depth, id) per covered pixel
+        (with ``peel``, a :class:`_Peel`, only of the fragments that pass peels)."""
         cam = self.camera
         log_near = float(np.log(cam.near))
         inv_log_range = float(1.0 / (np.log(cam.far) - np.log(cam.near)))
         self.keys.fill_(int(EMPTY_KEY))
         self.big_count.zero_()
+        target = self.keys if peel is None else peel
         wp.launch(
-            _raster_kernel, dim=self.scene.num_triangles, device=self.device,
-            inputs=[self.view_vertices, self.faces, cam.intrinsics_wp, cam.width, cam.height,
+            _RASTER_NEAREST if peel is None else _RASTER_PEEL, dim=self.scene.num_triangles, device=self.device,
+            inputs=[self.view_vertices, self.faces, cam.intrinsics_wp, cam.width, cam.height, self.margin,
                     cam.near, cam.far, log_near, inv_log_range, float(BIG_TRIANGLE_PIXELS), self.big_capacity,
-                    self.big_list, self.big_count, self.keys],
+                    self.big_list, self.big_count, target],
         )
         if self.big_capacity > 0:
             threads = min(self.big_capacity * self.big_tiles * self.big_tiles, BIG_THREADS)
             wp.launch(
-                _raster_big_kernel, dim=threads, device=self.device,
+                _RASTER_BIG_NEAREST if peel is None else _RASTER_BIG_PEEL, dim=threads, device=self.device,
                 inputs=[self.view_vertices, self.faces, self.big_list, self.big_count, self.big_capacity, self.big_tiles,
-                        cam.intrinsics_wp, cam.width, cam.height, cam.near, cam.far, log_near, inv_log_range, threads,
-                        self.keys],
+                        cam.intrinsics_wp, cam.width, cam.height, self.margin, cam.near, cam.far, log_near,
+                        inv_log_range, threads, target],
             )
+
+    def _resolve_into(self, depth, normal, mask, triangle_id):
+        cam = self.camera
+        wp.launch(
+            _resolve_kernel, dim=self.keys.shape, device=self.device,
+            inputs=[self.keys, self.view_vertices, self.faces, self.vertex_normals, int(self.smooth_normals),
+                    cam.intrinsics_wp, self.margin, depth, normal, mask, triangle_id],
+        )
 
     def resolve(self):
         """Pass 3: exact depth, normal, mask and id of each pixel's winning triangle."""
-        cam, g = self.camera, self.gbuffer
-        wp.launch(
-            _resolve_kernel, dim=(cam.height, cam.width), device=self.device,
-            inputs=[self.keys, self.view_vertices, self.faces, self.vertex_normals, int(self.smooth_normals),
-                    cam.intrinsics_wp, g.depth, g.normal, g.mask, g.triangle_id],
-        )
+        g = self.target
+        self._resolve_into(g.depth, g.normal, g.mask, g.triangle_id)
+
+    def peel(self):
+        """The depth layers (with ``layers``): layer 0 is the visible surface; then, alternately, the
+        back face behind layer p and the front face behind that back face (layer p + 1)."""
+        layers = self.target.layers
+        wp.copy(layers.front_depth[0], self.target.depth)
+        wp.copy(layers.front_normal[0], self.target.normal)
+        wp.copy(layers.front_triangle[0], self.target.triangle_id)
+        for p in range(self.layers):
+            self._peel_pass(0, layers.front_depth[p], layers.back_depth[p], layers.back_normal[p],
+                            layers.back_triangle[p])
+            if p + 1 < self.layers:
+                self._peel_pass(1, layers.back_depth[p], layers.front_depth[p + 1], layers.front_normal[p + 1],
+                                layers.front_triangle[p + 1])
+
+    def _peel_pass(self, front, behind, depth, normal, triangle_id):
+        self._peel.behind = behind
+        self._peel.front = front
+        self.cover(self._peel)
+        self._resolve_into(depth, normal, self._layer_mask, triangle_id)
+
+    def crop(self):
+        """The viewport's buffers from those grown by the guard band (nothing to do without one)."""
+        if self.margin == 0:
+            return
+        src, dst, m = self.target, self.gbuffer, self.margin
+        for name in ("depth", "normal", "mask", "triangle_id"):
+            _crop(getattr(src, name), m, getattr(dst, name))
+        if self.layers is not None:
+            for name in DepthLayers.ARRAYS:
+                _crop(getattr(src.layers, name), m, getattr(dst.layers, name))
 
     def run(self, timer=None) -> GBuffer:
         with timer.stage("raster") if timer is not None else nullcontext():
             self.transform()
             self.cover()
             self.resolve()
+            if self.layers is not None:
+                self.peel()
+            self.crop()
         return self.gbuffer
 
 
-def rasterize(scene, camera: Camera, device=None, smooth_normals: bool = False, timer=None) -> GBuffer:
+def rasterize(scene, camera: Camera, device=None, smooth_normals: bool = False, timer=None, guard_band=0,
+              layers=None, min_separation: float = 0.0) -> GBuffer:
     """Rasterise ``scene`` seen by ``camera`` into a :class:`GBuffer` on ``device``.
 
     Perspective-correct depth, top-left fill rule, near-plane clipping, both faces, geometric
     normals facing the camera (``smooth_normals=True`` interpolates area-weighted vertex normals).
+    ``guard_band``, ``layers`` and ``min_separation``: see :class:`Rasterizer`.
     """
-    return Rasterizer(scene, camera, device=device, smooth_normals=smooth_normals).run(timer)
+    return Rasterizer(scene, camera, device=device, smooth_normals=smooth_normals, guard_band=guard_band,
+                      layers=layers, min_separation=min_separation).run(timer)
 
 
 def _as_warp(name, value, dtype, ndim, device, shape=None):
