@@ -19,8 +19,12 @@ def resolve_device(device=None) -> wp.context.Device:
     try:
         return wp.get_device(device)
     except Exception as exc:  # Warp raises ValueError or RuntimeError depending on the case
-        names = ", ".join(repr(d) for d in wp.get_devices()) or "none"
-        raise ValueError(f"device={device!r} is not available; allowed: None or one of {names}") from exc
+        found = [f"'{d.alias}' ({'the CPU' if d.is_cpu else d.name})" for d in wp.get_devices()]
+        if len(found) == 1 and not wp.get_cuda_device_count():
+            there = f"this machine has only {found[0]}: Warp finds no CUDA GPU here"
+        else:
+            there = f"this machine has {', '.join(found) or 'no Warp device'}"
+        raise ValueError(f"device={device!r} is not available; {there}") from exc
 
 
 class StageTimer:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -52,6 +53,40 @@ def _vec3_arg(text: str) -> tuple:
     return value
 
 
+# The X,Y,Z flags. argparse reads a value that starts with a minus (--view -0.3,0.35,1) as a flag
+# unless it is a plain number, so such a value is attached to its flag (--view=-0.3,0.35,1) first.
+VECTOR_FLAGS = ("--view", "--eye", "--target", "--up")
+_STARTS_NEGATIVE = re.compile(r"-\.?\d")
+
+
+def _attach_negative_vectors(argv: list) -> list:
+    out, k = [], 0
+    while k < len(argv):
+        if argv[k] == "--":  # the rest are operands
+            return out + argv[k:]
+        if argv[k] in VECTOR_FLAGS and k + 1 < len(argv) and _STARTS_NEGATIVE.match(argv[k + 1]):
+            out.append(f"{argv[k]}={argv[k + 1]}")
+            k += 2
+        else:
+            out.append(argv[k])
+            k += 1
+    return out
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the command's rules: a bad flag is one line of stderr that points to
+    ``--help`` (not the usage block before it), and an X,Y,Z value may start with a minus."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(_attach_negative_vectors(args), namespace)
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
+# Most rays a pixel `render --reference` traces: the reference's own bound, the same for the API and sweeps.
+from .reference import REFERENCE_MAX_SAMPLES as MAX_REFERENCE_RAYS  # noqa: E402
 # Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
 MAX_REFERENCE_RAYS = 65536
 
@@ -124,12 +159,55 @@ def _add_render(sub):
                    "default 0.55,0.45,1 for a mesh, the built-in scene's own view for a built-in)")
     c.add_argument("--eye", type=_vec3_arg, metavar="X,Y,Z", help="camera position, with --target (a look-at camera)")
     c.add_argument("--target", type=_vec3_arg, metavar="X,Y,Z", help="point the camera looks at, with --eye")
-    c.add_argument("--up", type=_vec3_arg, metavar="X,Y,Z", help="up direction (default 0,1,0); "
-                   "write a vector that starts with a minus as --eye=-1,2,3")
+    c.add_argument("--up", type=_vec3_arg, metavar="X,Y,Z", help="up direction (default 0,1,0)")
     c.add_argument("--smooth-normals", action="store_true", help="interpolate vertex normals instead of geometric ones")
     c.add_argument("--device", help="Warp device, e.g. cpu or cuda:0 (default: Warp's default device)")
     c.add_argument("--out", default="out/render", help="output folder (default out/render)")
     p.set_defaults(func=cmd_render)
+
+# Flags that only some estimators read (the others would silently ignore them): flag dest -> readers.
+_HBAO_ONLY = ("formulation", "normal_rays", "angle_bias", "contrast", "ao_resolution", "deinterleaved", "fast_math")
+FLAG_ESTIMATORS = {**{dest: ("hbao",) for dest in _HBAO_ONLY},
+                   "thickness": ("bitmask",), "sectors": ("bitmask",), "sector_weighting": ("bitmask",),
+                   "multibounce_albedo": ("gtao",), "falloff_range": ("gtao",),
+                   "attenuation": ("hbao", "gtao", "ssao_so")}  # the bitmask has a hard cut at R, no falloff
+
+
+def _check_flags_apply(args, params: HBAOParams) -> None:
+    """Refuse, by name, a flag that the chosen estimator (or HBAO formulation) does not read."""
+    for dest, readers in FLAG_ESTIMATORS.items():
+        if getattr(args, dest) is not None and params.estimator not in readers:
+            flag = "--" + dest.replace("_", "-")
+            raise ValueError(f"{flag} does not apply to --estimator {params.estimator} (only "
+                             f"{' and '.join(readers)} read{'s' if len(readers) == 1 else ''} it)")
+    if args.normal_rays is not None and params.formulation != "split":
+        raise ValueError(f"--normal-rays does not apply to --formulation {params.formulation} (only split reads it)")
+
+
+def render_header(params: HBAOParams, radius: float) -> str:
+    """The line `render` prints after the scene's: the estimator, and only the knobs it reads."""
+    p = params
+    if p.estimator == "hbao":
+        text = f"hbao, {p.formulation} formulation: {p.directions} directions x {p.steps} steps"
+        if p.formulation == "split":
+            text += f" x {p.normal_rays} normal rays"
+    elif p.estimator == "ssao_so":
+        text = f"ssao_so: {p.directions} directions x {p.steps} steps ({p.directions * p.steps} spheres)"
+    else:  # gtao and the bitmask march both sides of each slice
+        text = f"{p.estimator}: {p.directions} slices x {p.steps} steps a side"
+        if p.estimator == "bitmask":
+            from .baselines import bitmask_thickness
+
+            text += f", {p.sectors} {p.sector_weighting} sectors, thickness {bitmask_thickness(radius, p.thickness):.4g}"
+        if p.estimator == "gtao" and p.falloff_range is not None:
+            text += f", falloff over the last {p.falloff_range:g} of the radius"
+        if p.estimator == "gtao" and p.multibounce_albedo is not None:
+            text += f", multi-bounce albedo {p.multibounce_albedo:g}"
+    text += f", blur radius {p.blur_radius}"
+    variants = (("half resolution", p.ao_resolution == "half"), ("deinterleaved", p.deinterleaved),
+                ("fast math", p.fast_math), ("no jitter", not p.jitter))
+    return text + "".join(f"; {name}" for name, on in variants if on)
+
 
 
 def _scene_camera_params(args):
@@ -181,8 +259,9 @@ def _scene_camera_params(args):
         if args.radius is not None:
             raise ValueError("give either --radius or --radius-fraction, not both")
         if not (args.radius_fraction > 0 and args.radius_fraction < float("inf")):
-            raise ValueError(f"--radius-fraction must be a finite number > 0, got {args.radius_fraction}")
+            raise ValueError(f"--radius-fraction must be a positive number, got {args.radius_fraction}")
         changes["radius"] = args.radius_fraction * scene.width
+    _check_flags_apply(args, params)
     params = HBAOParams(**{**base, **changes})
     if args.reference_cache and args.reference is None:
         raise ValueError("--reference-cache keeps the traced references: give --reference RAYS too")
@@ -201,13 +280,7 @@ def cmd_render(args) -> int:
     paths = result.save(args.out, prefix=scene.name)
     print(f"scene {scene.name}: {scene.num_triangles} triangles, width {scene.width:.4g}; "
           f"{camera.width}x{camera.height}; radius {result.radius:.4g} ({result.radius / scene.width:.3g} of width)")
-    print(f"{params.formulation}: {params.directions} directions x {params.steps} steps"
-          + (f" x {params.normal_rays} normal rays" if params.formulation == "split" else "")
-          + f", blur radius {params.blur_radius}"
-          + "".join(f"; {name}" for name, on in (("half resolution", params.ao_resolution == "half"),
-                                                  ("deinterleaved", params.deinterleaved),
-                                                  ("fast math", params.fast_math), ("no jitter", not params.jitter))
-                    if on))
+    print(render_header(params, result.radius))
     cov = result.mask
     if cov.any():
         print(f"mean visibility over covered pixels: raw {result.ao_raw[cov].mean():.4f}, blurred {result.ao[cov].mean():.4f}")
@@ -217,7 +290,7 @@ def cmd_render(args) -> int:
         paths = _reference_report(scene, camera, params, result, args)
     print("wrote:")
     for p in paths:
-        print(f"  {p}")
+        print(f"  {Path(p).resolve()}")
     return 0
 
 
@@ -241,7 +314,7 @@ def _reference_report(scene, camera, params, result, args) -> list:
     paths = result.save(args.out, prefix=scene.name, reference=ref)  # written before anything is printed
     falloff = "no falloff" if settings["attenuation"] == "none" else f"{settings['attenuation']} falloff"
     print(f"reference: {ref.samples} rays a pixel, {settings['weighting']} weighting, {falloff}, "
-          + (f"from the cache {args.reference_cache}" if cached else f"{ref.elapsed_ms / 1e3:.2f} s"))
+          + (f"from the cache {Path(args.reference_cache).resolve()}" if cached else f"{ref.elapsed_ms / 1e3:.2f} s"))
     mask = result.mask
     if mask.any():
         rms_stderr = float(np.sqrt(np.mean(ref.stderr[mask].astype(np.float64) ** 2)))
@@ -278,7 +351,7 @@ def cmd_sweep(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="hbao-warp",
         description="Horizon-based ambient occlusion in NVIDIA Warp, measured against a ray-traced reference.",
     )

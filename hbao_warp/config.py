@@ -131,7 +131,7 @@ def validate_config(raw: dict) -> dict:
         if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not (
             math.isfinite(fraction) and fraction > 0
         ):
-            raise ValueError(f"[params] radius_fraction must be a finite number > 0, got {fraction!r}")
+            raise ValueError(f"[params] radius_fraction must be a positive number, got {fraction!r}")
     HBAOParams(**{k: v for k, v in params.items() if k != "radius_fraction"})  # raises on a bad value
 
     config = {"scene": scene, "camera": camera, "params": params}

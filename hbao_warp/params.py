@@ -26,13 +26,25 @@ def _check_int(name, value, lo, hi):
         raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
+def _range_words(lo, hi, lo_open, hi_open) -> str:
+    """A range as people write it: "a positive number", "a number in [0, 60]"."""
+    if hi >= FLOAT32_MAX:  # bounded above only by what float32 holds
+        if lo == 0:
+            return "a positive number" if lo_open else "a number >= 0"
+        return f"a number {'>' if lo_open else '>='} {lo:g}"
+    lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
+    return f"a number in {lb}{lo:g}, {hi:g}{rb}"
+
+
 def _check_float(name, value, lo, hi, lo_open=False, hi_open=False):
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if ok:
         ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
     if not ok:
-        lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
-        raise ValueError(f"{name} must be a finite number in {lb}{lo}, {hi}{rb}, got {value!r}")
+        words = _range_words(lo, hi, lo_open, hi_open)
+        if hi == FLOAT32_MAX and isinstance(value, (int, float)) and math.isfinite(value) and value > hi:
+            words += f" (at most {FLOAT32_MAX:.2g}, the largest float32)"
+        raise ValueError(f"{name} must be {words}, got {value!r}")
 
 
 def _check_choice(name, value, choices):
@@ -53,7 +65,7 @@ class HBAOParams:
     steps:
         Samples per slice, ``Ns``, in [1, 256]. Step length ``R_px / (Ns + 1)``, first step jittered.
     radius:
-        Sphere of influence ``R`` in world units, in (0, 3.4e38] (finite in float32). ``None``
+        Sphere of influence ``R`` in world units, a positive number (finite in float32). ``None``
         means a quarter of the scene's width (the seed's choice); where no scene is known, of the
         G-buffer's covered extent.
     angle_bias:

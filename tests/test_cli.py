@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import trimesh
 
 import hbao_warp as hw
 from hbao_warp.cli import _scene_camera_params, build_parser, main
@@ -16,16 +17,17 @@ ROOT = Path(__file__).resolve().parent.parent
 BAD_RENDER = [
     (["--directions", "0"], ["directions", "[1, 256]", "got 0"]),
     (["--steps", "-1"], ["steps", "[1, 256]", "got -1"]),
-    (["--radius", "0"], ["radius", "(0.0, 3.4028234663852886e+38]", "got 0.0"]),
-    (["--radius", "nan"], ["radius", "finite", "got nan"]),
-    (["--radius=-inf"], ["radius", "finite", "got -inf"]),  # "-inf" alone reads as an option
-    (["--radius-fraction", "0"], ["--radius-fraction", "> 0"]),
-    (["--angle-bias", "90"], ["angle_bias", "[0.0, 60.0]", "got 90.0"]),
-    (["--normal-rays", "65"], ["normal_rays", "[0, 64]"]),
-    (["--contrast", "17"], ["contrast", "(0.0, 16.0]"]),
+    (["--radius", "0"], ["radius must be a positive number, got 0.0"]),
+    (["--radius", "nan"], ["radius must be a positive number, got nan"]),
+    (["--radius=-inf"], ["radius must be a positive number, got -inf"]),  # "-inf" alone reads as an option
+    (["--radius", "1e39"], ["radius must be a positive number (at most 3.4e+38, the largest float32), got 1e+39"]),
+    (["--radius-fraction", "0"], ["--radius-fraction must be a positive number"]),
+    (["--angle-bias", "90"], ["angle_bias must be a number in [0, 60], got 90.0"]),
+    (["--formulation", "split", "--normal-rays", "65"], ["normal_rays", "[0, 64]"]),
+    (["--contrast", "17"], ["contrast must be a number in (0, 16]"]),
     (["--blur-radius", "-1"], ["blur_radius", "[0, 32]"]),
     (["--seed", "-5"], ["seed", "[0, 2147483647]"]),
-    (["--device", "cuda:7"], ["device='cuda:7'", "not available", "allowed"]),
+    (["--device", "cuda:7"], ["device='cuda:7' is not available; this machine has", "'cpu' (the CPU)"]),
     (["--width", "0"], ["width", ">= 1", "got 0"]),
     (["--height", "-3"], ["height", ">= 1", "got -3"]),
     (["--fov", "0"], ["fov_y", "(0, 180)", "got 0.0"]),
@@ -35,7 +37,16 @@ BAD_RENDER = [
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
     (["--reference", "0"], ["--reference", "rays a pixel", "[1, 65536]", "got 0"]),
     (["--reference-cache", "refs"], ["--reference-cache", "give --reference RAYS too"]),
-    (["--estimator", "gtao", "--falloff-range", "0"], ["falloff_range", "(0.0, 1.0]", "got 0.0"]),
+    (["--estimator", "gtao", "--falloff-range", "0"], ["falloff_range must be a number in (0, 1], got 0.0"]),
+    # A flag the chosen estimator does not read is refused by name, not silently ignored.
+    (["--estimator", "gtao", "--formulation", "split"], ["--formulation does not apply to --estimator gtao",
+                                                         "only hbao reads it"]),
+    (["--estimator", "bitmask", "--attenuation", "linear"], ["--attenuation does not apply to --estimator bitmask"]),
+    (["--estimator", "ssao_so", "--fast-math"], ["--fast-math does not apply to --estimator ssao_so"]),
+    (["--estimator", "gtao", "--sectors", "8"], ["--sectors does not apply to --estimator gtao", "only bitmask"]),
+    (["--thickness", "0.1"], ["--thickness does not apply to --estimator hbao", "only bitmask reads it"]),
+    (["--multibounce-albedo", "0.5"], ["--multibounce-albedo does not apply to --estimator hbao", "only gtao"]),
+    (["--normal-rays", "2"], ["--normal-rays does not apply to --formulation horizon", "only split reads it"]),
     (["--eye", "0,1,5"], ["--eye and --target go together"]),
     (["--target", "0,0,0"], ["--eye and --target go together"]),
     (["--view", "1,0,0", "--eye", "0,1,5", "--target", "0,0,0"], ["--view", "--eye and --target, not both"]),
@@ -92,7 +103,7 @@ def camera_of(*argv):
     return _scene_camera_params(build_parser().parse_args(["render", *argv]))[1]
 
 
-def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
+def test_render_camera_flags_build_the_camera_they_name(tmp_path):
     from hbao_warp.camera import Camera
     from hbao_warp.config import DEFAULT_WIDTH, load_config, scene_from_config
 
@@ -113,12 +124,14 @@ def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
     assert camera_of(str(mesh), "--width", "64", "--height", "48") == Camera.frame(tri, 64, 48)
     assert camera_of(str(mesh), "--view", "0,0,1") == Camera.frame(tri, 800, 600, direction=(0, 0, 1))
     # Flags override a description's camera: --view replaces its eye and target, --width its width.
-    config = ROOT / "data" / "cornell.toml"
-    table = load_config(config)["camera"]
-    assert "eye" in table and table["width"] == table["height"] == 512
-    box = camera_of("--config", str(config), "--view", "0,0,-1", "--width", "32")
-    assert box == Camera.frame(hw.load_scene(data_dir / "scenes" / "cornell_box.obj"), 32, 512,
-                               direction=(0, 0, -1), fov_y=table["fov_y"])
+    knot = hw.builtin_scene("knot")
+    trimesh.Trimesh(knot.vertices, knot.faces, process=False).export(tmp_path / "knot.ply")
+    config = tmp_path / "knot.toml"
+    config.write_text('[scene]\nmesh = "knot.ply"\n[camera]\nwidth = 512\nheight = 512\nfov_y = 39.3\n'
+                      'eye = [0.5, 3.0, -2.0]\ntarget = [0.1, 0.3, 0.0]\n')
+    framed = camera_of("--config", str(config), "--view", "-0.3,0.35,-1", "--width", "32")
+    assert framed == Camera.frame(hw.load_scene(tmp_path / "knot.ply"), 32, 512, direction=(-0.3, 0.35, -1),
+                                  fov_y=39.3)
     # A description without a size renders at its own default, as a sweep of it does.
     bare = tmp_path / "bare.toml"
     bare.write_text('[scene]\nbuiltin = "room"\n')
@@ -128,6 +141,7 @@ def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
 
 @pytest.mark.parametrize("args,what", [
     (["render", "--eye", "1,2"], "argument --eye: expected three finite numbers X,Y,Z, got '1,2'"),
+    (["render", "--view", "-0.3"], "argument --view: expected three finite numbers X,Y,Z, got '-0.3'"),
     (["render", "--view", "1,nan,0"], "argument --view: expected three finite numbers X,Y,Z, got '1,nan,0'"),
     (["render", "--formulation", "foo"], "argument --formulation: invalid choice: 'foo'"),
     (["render", "--attenuation", "cubic"], "argument --attenuation: invalid choice: 'cubic'"),
@@ -136,19 +150,20 @@ def test_render_camera_flags_build_the_camera_they_name(tmp_path, data_dir):
     (["paint"], "invalid choice: 'paint'"),
     ([], "the following arguments are required: command"),
 ])
-def test_argparse_errors_exit_2_without_traceback(args, what, capsys):
+def test_argparse_errors_exit_2_with_one_line(args, what, capsys):
+    """A flag argparse refuses is one line that points to --help, without the usage block."""
     with pytest.raises(SystemExit) as exc:
         main(args)
     assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    # argparse prints its usage, then exactly one error line.
-    errors = [line for line in err.splitlines() if ": error: " in line]
-    assert len(errors) == 1 and what in errors[0], err
+    lines = error_lines(capsys.readouterr().err)
+    prog = "hbao-warp render" if args[:1] == ["render"] else "hbao-warp"
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"{prog}: error: ") and what in lines[0], lines
+    assert lines[0].endswith(f"; see {prog} --help")
 
 
 @pytest.mark.parametrize("args,words", [
-    (["render", "--radius", "nan"], ["radius must be a finite number", "got nan"]),
+    (["render", "--radius", "nan"], ["radius must be a positive number", "got nan"]),
     (["render", "--device", "cuda:7", "--width", "4", "--height", "4"], ["device='cuda:7' is not available"]),
     (["render", "no_such_mesh.obj"], ["no_such_mesh.obj", "does not exist"]),
     (["render", "--formulation", "foo"], ["invalid choice: 'foo'"]),
@@ -164,8 +179,7 @@ def test_module_entry_point_exits_2_with_one_line_and_no_traceback(args, words, 
     lines = [line for line in error_lines(proc.stderr) if ": error: " in line]
     assert len(lines) == 1, proc.stderr
     assert all(w in lines[0] for w in words), proc.stderr
-    if "--formulation" not in args:  # argparse adds its usage lines; our own errors are one line
-        assert len(error_lines(proc.stderr)) == 1, proc.stderr
+    assert len(error_lines(proc.stderr)) == 1, proc.stderr  # argparse's errors too: no usage block
     assert proc.stdout == "" and not (tmp_path / "out").exists()
 
 
@@ -179,3 +193,70 @@ def test_output_piped_into_a_reader_that_is_gone_ends_without_a_traceback(tmp_pa
     assert proc.stdout.strip() == "rc=1", (proc.stdout, proc.stderr)
     assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
     assert (tmp_path / "out" / "courtyard.exr").is_file()
+
+
+def test_negative_vectors_are_values_not_flags(tmp_path, capsys):
+    """--view -0.3,0.35,1 (data/bunny.toml's own kind of direction) and a minus in --eye, --target
+    and --up are read as the vectors they are, with or without '='."""
+    from hbao_warp.camera import Camera
+
+    room = hw.builtin_scene("room")
+    assert camera_of("--scene", "room", "--view", "-0.3,0.35,1") == \
+        Camera.frame(room, 800, 600, direction=(-0.3, 0.35, 1.0))
+    assert camera_of("--scene", "room", "--view", "-.5,-1,-2") == Camera.frame(room, 800, 600, direction=(-0.5, -1, -2))
+    looked = camera_of("--scene", "room", "--eye", "-1,1.5,2", "--target", "-0.5,-0.25,0", "--up", "-0.2,1,0")
+    assert looked == hw.camera_looking_at(room, (-1, 1.5, 2), (-0.5, -0.25, 0), 800, 600, up=(-0.2, 1, 0))
+    assert camera_of("--scene", "room", "--eye=-1,1.5,2", "--target", "0,1,0") == \
+        hw.camera_looking_at(room, (-1, 1.5, 2), (0, 1, 0), 800, 600)
+    # End to end: the render frames the scene from there and exits 0.
+    out = tmp_path / "out"
+    assert main(["render", "--view", "-0.3,0.35,1", "--width", "16", "--height", "12", "--directions", "2",
+                 "--steps", "2", "--device", "cpu", "--out", str(out)]) == 0
+    assert (out / "courtyard.exr").is_file()
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("flags, header", [
+    ([], "hbao, horizon formulation: 2 directions x 3 steps, blur radius 4"),
+    (["--formulation", "split", "--normal-rays", "2"],
+     "hbao, split formulation: 2 directions x 3 steps x 2 normal rays, blur radius 4"),
+    (["--estimator", "gtao", "--falloff-range", "0.5"],
+     "gtao: 2 slices x 3 steps a side, falloff over the last 0.5 of the radius, blur radius 4"),
+    (["--estimator", "bitmask", "--sectors", "16", "--radius", "0.8"],
+     "bitmask: 2 slices x 3 steps a side, 16 cosine sectors, thickness 0.2, blur radius 4"),
+    (["--estimator", "ssao_so", "--no-jitter"], "ssao_so: 2 directions x 3 steps (6 spheres), blur radius 4; no jitter"),
+])
+def test_render_header_names_the_estimator(flags, header, tmp_path, capsys):
+    """The line after the scene's names the estimator that ran, the formulation only for HBAO, and
+    the knobs that estimator reads (the bitmask's thickness: 0.25 of the radius by default)."""
+    code = main(["render", "--width", "16", "--height", "12", "--directions", "2", "--steps", "3", *flags,
+                 "--device", "cpu", "--out", str(tmp_path / "out")])
+    assert code == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("scene courtyard: ") and lines[1] == header, lines[:2]
+
+
+def test_a_description_whose_mesh_is_missing_names_the_data_variable(tmp_path, monkeypatch, capsys):
+    """data/bunny.toml with HBAO_WARP_DATA pointing at a folder without the model: one line that
+    names the missing file, the variable, the folder it gave, and what to set."""
+    monkeypatch.setenv("HBAO_WARP_DATA", str(tmp_path / "empty"))
+    code = main(["render", "--config", str(ROOT / "data" / "bunny.toml"), "--width", "8", "--height", "6",
+                 "--device", "cpu", "--out", str(tmp_path / "out")])
+    lines = error_lines(capsys.readouterr().err)
+    assert code == 2 and len(lines) == 1, lines
+    for words in (str(tmp_path / "empty" / "stanford" / "bunny.obj.gz"), "does not exist",
+                  f"HBAO_WARP_DATA is {tmp_path / 'empty'}", "set HBAO_WARP_DATA to the folder holding stanford/"):
+        assert words in lines[0], (words, lines[0])
+    assert not (tmp_path / "out").exists()
+
+
+def test_printed_paths_are_resolved(tmp_path, monkeypatch, capsys):
+    """`--out out/../x` is printed as the absolute folder the files are in."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "out").mkdir()
+    assert main(["render", "--width", "8", "--height", "6", "--directions", "1", "--steps", "1", "--device", "cpu",
+                 "--out", "out/../x"]) == 0
+    text = capsys.readouterr().out
+    written = [line.strip() for line in text.split("wrote:")[1].splitlines() if line.strip()]
+    assert written and all(Path(p).is_absolute() and ".." not in p and Path(p).is_file() for p in written)
+    assert str(tmp_path / "x" / "courtyard.exr") in written

@@ -415,7 +415,7 @@ def test_mesh_description_defaults_frame_the_scene(tmp_path):
         ({"camera": {"eye": [0, 0, 1], "target": [0, 0, 0], "direction": [1, 0, 0]}}, "not both"),
         ({"camera": {"direction": [1, 0]}}, "direction must be a list of 3 finite numbers"),
         ({"params": {"radius": 1.0, "radius_fraction": 0.25}}, "radius .* or radius_fraction .*, not both"),
-        ({"params": {"radius_fraction": -0.1}}, "radius_fraction must be a finite number > 0"),
+        ({"params": {"radius_fraction": -0.1}}, "radius_fraction must be a positive number"),
         ({"params": {"directions": 0}}, "directions must be an integer in \\[1, 256\\]"),
         ({"params": {"attenuation": "cubic"}}, "attenuation must be one of"),
     ],
