@@ -85,8 +85,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
 
 
-# Most rays a pixel `render --reference` traces: the reference's own bound, the same for the API and sweeps.
-from .reference import REFERENCE_MAX_SAMPLES as MAX_REFERENCE_RAYS  # noqa: E402
+# Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
+MAX_REFERENCE_RAYS = 65536
 # Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
 MAX_REFERENCE_RAYS = 65536
 
