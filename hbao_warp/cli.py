@@ -87,8 +87,6 @@ class _Parser(argparse.ArgumentParser):
 
 # Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
 MAX_REFERENCE_RAYS = 65536
-# Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
-MAX_REFERENCE_RAYS = 65536
 
 
 def _add_render(sub):
