@@ -259,8 +259,8 @@ def _scene_camera_params(args):
         if not (args.radius_fraction > 0 and args.radius_fraction < float("inf")):
             raise ValueError(f"--radius-fraction must be a positive number, got {args.radius_fraction}")
         changes["radius"] = args.radius_fraction * scene.width
-    _check_flags_apply(args, params)
     params = HBAOParams(**{**base, **changes})
+    _check_flags_apply(args, params)
     if args.reference_cache and args.reference is None:
         raise ValueError("--reference-cache keeps the traced references: give --reference RAYS too")
     if args.reference is not None and not 1 <= args.reference <= MAX_REFERENCE_RAYS:
