@@ -48,6 +48,18 @@ def test_depth_matches_raycast_on_builtin_scenes(name):
     assert_matches_raycast(scene, camera)
 
 
+@pytest.mark.parametrize("direction", [(0.3, 0.2, 1.0), (0.3, 1.0, 0.6)])
+def test_depth_matches_raycast_on_a_closed_curved_mesh(direction):
+    """The knot (46,080 small triangles, strands passing over one another) stands in for a scanned
+    model: self-occlusion, silhouettes against its own far side and many shared edges a pixel."""
+    scene = builtin_scene("knot")
+    camera = Camera.frame(scene, 96, 72, direction=direction)
+    g = assert_matches_raycast(scene, camera)
+    # Finer than the image: every covered pixel centre lands on a triangle of its own.
+    assert len(np.unique(g["triangle_id"][g["mask"]])) == np.count_nonzero(g["mask"]) > 500
+
+
+@pytest.mark.stanford_data
 def test_depth_matches_raycast_on_bunny(data_dir):
     scene = load_scene(data_dir / "stanford" / "bunny.obj.gz")
     camera = Camera.frame(scene, 96, 96, direction=(0.3, 0.2, 1.0))
