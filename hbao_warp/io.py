@@ -302,6 +302,55 @@ def error_preview(err, mask, limit) -> np.ndarray:
     return _paint(rgb, mask, ERROR_BACKGROUND_RGB)
 
 
+# The error image's colour bar: the narrowest image it is drawn under (smaller images are enlarged
+# by a whole factor, each pixel a block, so that the scale's labels fit), and its strip's height.
+COLORBAR_MIN_WIDTH = 400
+COLORBAR_STRIP_PX = 64
+
+
+def error_image(err, mask, limit, what: str = "HBAO - reference") -> np.ndarray:
+    """:func:`error_preview` with a colour bar under it: its scale from ``-limit`` to ``+limit``
+    and a caption saying which colour is too dark, as the (H', W', 3) float32 RGB image that
+    ``prefix_error.png`` holds.
+
+    The error image fills the top ``k * H`` rows and ``k * W`` columns unchanged, each pixel a
+    ``k x k`` block, ``k = ceil(COLORBAR_MIN_WIDTH / W)`` (1 from that width up); the strip of
+    ``COLORBAR_STRIP_PX`` rows below holds the bar. ``what`` names the difference shown.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    preview = error_preview(err, mask, limit)  # validates err, mask and limit
+    limit = float(limit)
+    h, w = preview.shape[:2]
+    k = max(1, -(-COLORBAR_MIN_WIDTH // w))
+    image = np.repeat(np.repeat(preview, k, axis=0), k, axis=1)
+    width, height, strip = k * w, k * h + COLORBAR_STRIP_PX, COLORBAR_STRIP_PX
+    dpi = 100.0
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor="white")
+    canvas = FigureCanvasAgg(fig)
+    fig.figimage(image, xo=0, yo=strip, origin="upper")  # pixel for pixel, no resampling
+    bar = fig.add_axes((0.12, 22 / height, 0.76, 12 / height))
+    ticks = [-limit, -limit / 2, 0.0, limit / 2, limit]
+    colorbar = fig.colorbar(ScalarMappable(Normalize(-limit, limit), ERROR_CMAP), cax=bar, orientation="horizontal",
+                            ticks=ticks)
+    colorbar.ax.set_xticklabels([f"{t:+g}" if t else "0" for t in ticks], fontsize=7)
+    colorbar.ax.tick_params(length=2, pad=1)
+    fig.text(0.5, (strip - 4) / height, f"{what}: blue too dark, red too bright, saturating at \u00b1{limit:g}",
+             ha="center", va="top", fontsize=7.5)
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba(), dtype=np.float32)[..., :3] / 255.0
+    if rgb.shape[:2] != (height, width):  # the canvas rounds inches to pixels; never by more than one
+        padded = np.ones((height, width, 3), dtype=np.float32)
+        rh, rw = min(height, rgb.shape[0]), min(width, rgb.shape[1])
+        padded[:rh, :rw] = rgb[:rh, :rw]
+        rgb = padded
+    rgb[: k * h] = image  # the error pixels exactly as error_preview gives them
+    return rgb
+
+
 # -------------------------------------------------------------------------------- G-buffers
 
 

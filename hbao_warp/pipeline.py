@@ -40,6 +40,7 @@ class RenderResult:
     times_ms: dict = field(default_factory=dict)
     clock: str = "cpu-wall"
     device: str = "cpu"
+    scene_name: str = "hbao"  # render() sets the scene's name: save() names the files after it, as the CLI does
 
     @property
     def mask(self) -> np.ndarray:
@@ -87,16 +88,20 @@ class RenderResult:
                              f"trace it from this render's gbuffer")
         return mask
 
-    def save(self, folder, prefix: str = "hbao", reference=None) -> list[Path]:
+    def save(self, folder, prefix: str | None = None, reference=None) -> list[Path]:
         """Write ``prefix_ao_raw.png``, ``prefix_ao.png``, ``prefix_composite.png`` and one
-        ``prefix.exr`` holding depth, normal, mask, raw and blurred AO and the composite.
+        ``prefix.exr`` holding depth, normal, mask, raw and blurred AO and the composite. ``prefix``
+        defaults to the scene's name (``courtyard_ao.png``, ``courtyard.exr``: the names
+        ``hbao-warp render`` writes).
 
         Given ``reference`` (a :class:`~hbao_warp.reference.ReferenceResult` of this render's
         G-buffer), also ``prefix_reference.png``, ``prefix_error.png`` (blurred AO minus the
-        reference, red where HBAO is too bright, saturating at +-``io.ERROR_LIMIT``) and the EXR
-        channels ``reference`` and ``reference_stderr``.
+        reference, red where HBAO is too bright, saturating at +-``io.ERROR_LIMIT``, with its colour
+        bar: :func:`~hbao_warp.io.error_image`) and the EXR channels ``reference`` and
+        ``reference_stderr``.
         """
         folder = Path(folder)
+        prefix = self.scene_name if prefix is None else prefix
         mask = self.mask if reference is None else self._check_reference(reference)
         folder.mkdir(parents=True, exist_ok=True)
         g = self.gbuffer.numpy()
@@ -117,7 +122,7 @@ class RenderResult:
             io.write_png(paths[-2], io.ao_preview(reference.visibility, mask))
             # error_map refuses a view with nothing covered; its error image is all background.
             err = metrics.error_map(self.ao, reference.visibility, mask) if mask.any() else np.zeros(mask.shape)
-            io.write_png(paths[-1], io.error_preview(err, mask, io.ERROR_LIMIT))
+            io.write_png(paths[-1], io.error_image(err, mask, io.ERROR_LIMIT, "blurred HBAO - reference"))
             channels["reference"] = reference.visibility.astype(np.float32)
             channels["reference_stderr"] = reference.stderr.astype(np.float32)
         exr = folder / f"{prefix}.exr"
@@ -158,6 +163,7 @@ def render(
         times_ms=times,
         clock=timer.kind,
         device=str(dev),
+        scene_name=getattr(scene, "name", "hbao"),
     )
 
 

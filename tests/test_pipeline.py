@@ -39,6 +39,10 @@ def test_render_result_saves_readable_images(tmp_path):
     assert png.shape == (48, 64, 3)
     np.testing.assert_allclose(png[..., 0][mask], result.ao_raw[mask], atol=1 / 255 + 1e-6)
 
+    # Without a prefix the files are named after the scene, as `hbao-warp render` names them.
+    default = sorted(p.name for p in result.save(tmp_path / "default"))
+    assert default == ["courtyard.exr", "courtyard_ao.png", "courtyard_ao_raw.png", "courtyard_composite.png"]
+
     # Jupyter shows the result inline: raw AO, blurred AO and composite side by side.
     shown = matplotlib.image.imread(stdio.BytesIO(result._repr_png_()), format="png")
     assert shown.shape[:2] == (48, 3 * 64)
@@ -92,12 +96,17 @@ def test_cli_render_with_reference_reports_the_error_against_it(tmp_path, capsys
         assert e["rmse_corrected"] < e["rmse"]
         assert 0.0 < e["rmse"] < 0.3
     # The error image is blurred AO minus the reference: blue (blue > red) where HBAO is too dark.
+    # At 40 pixels wide each pixel is a 10 x 10 block, the colour bar in the strip below.
     err = exr["ao"] - exr["reference"]
     png = hw.read_png(out / "courtyard_error.png")
+    k = hw.io.COLORBAR_MIN_WIDTH // 40
+    assert png.shape == (30 * k + hw.io.COLORBAR_STRIP_PX, 40 * k, 3)
+    np.testing.assert_allclose(png[:30 * k:k, ::k], hw.error_preview(err, mask, hw.io.ERROR_LIMIT), atol=0.5 / 255 + 1e-6)
     dark = mask & (err < -0.05)
     bright = mask & (err > 0.05)
     assert dark.any() and bright.any()
-    assert np.all(png[dark][:, 2] > png[dark][:, 0]) and np.all(png[bright][:, 0] > png[bright][:, 2])
+    pixels = png[:30 * k:k, ::k]
+    assert np.all(pixels[dark][:, 2] > pixels[dark][:, 0]) and np.all(pixels[bright][:, 0] > pixels[bright][:, 2])
 
 
 def test_cli_reference_cache_traces_a_view_once(tmp_path, capsys, monkeypatch):
@@ -158,6 +167,29 @@ def test_cli_reference_of_a_view_with_nothing_in_it(tmp_path, capsys):
     assert (out / "courtyard_error.png").is_file()
 
 
+def test_the_error_image_carries_its_colour_bar(tmp_path):
+    """Under the error pixels: a bar from blue (-limit, too dark) through white (0) to red
+    (+limit, too bright), on a white strip; an image wider than the bar's minimum keeps its size."""
+    rng = np.random.default_rng(3)
+    err = rng.uniform(-0.3, 0.3, (60, 480))
+    mask = np.ones(err.shape, bool)
+    image = hw.io.error_image(err, mask, 0.25)
+    assert image.shape == (60 + hw.io.COLORBAR_STRIP_PX, 480, 3)
+    np.testing.assert_array_equal(image[:60], hw.error_preview(err, mask, 0.25))
+    strip = image[60:]
+    # The bar's row: the strip's most saturated one. Blue at its left end, red at its right end.
+    saturation = strip.max(axis=2) - strip.min(axis=2)
+    row = strip[int(np.argmax(saturation.sum(axis=1)))]
+    coloured = np.flatnonzero(saturation[int(np.argmax(saturation.sum(axis=1)))] > 0.2)
+    left, right, middle = row[coloured[0] + 2], row[coloured[-1] - 2], row[(coloured[0] + coloured[-1]) // 2]
+    assert left[2] > left[0] + 0.3 and right[0] > right[2] + 0.3
+    assert middle.min() > 0.85  # white at 0
+    assert coloured[-1] - coloured[0] > 0.6 * 480
+    assert strip[:, :5].min() > 0.95  # a white strip, not part of the image
+    with pytest.raises(ValueError, match="limit"):
+        hw.io.error_image(err, mask, 0.0)
+
+
 def test_corrected_rmse_against_a_noisy_reference_is_that_against_a_converged_one():
     """RenderResult.compare takes the reference's noise out: at 32 rays a pixel the plain RMSE is
     well above the one against a 1024-ray reference, the corrected one agrees with it."""
@@ -209,7 +241,30 @@ def test_cli_speed_variant_flags_render_what_the_params_do(tmp_path, capsys):
     assert "deinterleaved=True needs formulation 'horizon'" in capsys.readouterr().err
 
 
-def test_cli_renders_a_mesh_file(tmp_path, data_dir, capsys):
+def test_cli_renders_a_mesh_file(tmp_path, capsys):
+    """A gzipped binary PLY of the knot (a closed, curved mesh like a scan): the render of the file
+    is the render of the same triangles, and the files are named after it."""
+    import gzip
+
+    import trimesh
+
+    knot = hw.builtin_scene("knot")
+    mesh = tmp_path / "knot_scan.ply.gz"
+    mesh.write_bytes(gzip.compress(trimesh.Trimesh(knot.vertices, knot.faces, process=False).export(file_type="ply")))
+    out = tmp_path / "scan"
+    code = main(["render", str(mesh), "--width", "40", "--height", "40", "--directions", "2", "--steps", "2",
+                 "--device", "cpu", "--out", str(out)])
+    assert code == 0
+    assert "scene knot_scan: 46080 triangles" in capsys.readouterr().out
+    exr = hw.read_exr(out / "knot_scan.exr")
+    camera = hw.Camera.frame(knot, 40, 40)
+    expected = hw.render(knot, camera, hw.HBAOParams(directions=2, steps=2), device="cpu")
+    np.testing.assert_array_equal(exr["ao_raw"], expected.ao_raw)
+    assert (exr["ao_raw"][exr["mask"] > 0.5] < 0.9).any()  # the strands occlude one another
+
+
+@pytest.mark.stanford_data
+def test_cli_renders_the_stanford_bunny(tmp_path, data_dir, capsys):
     out = tmp_path / "bunny"
     code = main(["render", str(data_dir / "stanford" / "bunny.obj.gz"), "--width", "40", "--height", "40",
                  "--directions", "2", "--steps", "2", "--device", "cpu", "--out", str(out)])
