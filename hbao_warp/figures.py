@@ -72,23 +72,46 @@ def _log_if_positive(ax, axis: str, values) -> None:
         _plain_log_ticks(ax, axis)
 
 
+# Mantissas of the labelled ticks of a log axis, coarsest first: the first set that puts at least
+# four ticks on the axis is used, so an axis spanning less than a decade (RMSE 0.075 to 0.17) is
+# labelled 0.08, 0.1, 0.12, 0.15 instead of carrying one label, 0.1.
+LOG_TICK_MANTISSAS = ((1.0,), (1.0, 2.0, 5.0), (1.0, 1.5, 2.0, 3.0, 5.0, 7.0),
+                      (1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0), tuple(1.0 + 0.1 * i for i in range(90)))
+
+
+def log_ticks(lo: float, hi: float) -> list[float]:
+    """The labelled ticks of a log axis from ``lo`` to ``hi`` (both > 0): round numbers, at least
+    four of them where the finest mantissas allow (see :data:`LOG_TICK_MANTISSAS`)."""
+    lo, hi = sorted((float(lo), float(hi)))
+    if not (lo > 0 and math.isfinite(hi)):
+        return []
+    decades = range(math.floor(math.log10(lo)) - 1, math.ceil(math.log10(hi)) + 1)
+    ticks: list[float] = []
+    for mantissas in LOG_TICK_MANTISSAS:
+        ticks = [float(f"{m * 10.0 ** e:.6g}") for e in decades for m in mantissas]
+        ticks = [t for t in ticks if lo * (1 - 1e-9) <= t <= hi * (1 + 1e-9)]
+        if len(ticks) >= 4:
+            break
+    return ticks
+
+
 def _plain_log_ticks(ax, axis: str) -> None:
-    """Label log axes 3, 10, 0.05 rather than 3 x 10^0."""
-    from matplotlib.ticker import FuncFormatter
+    """Label a log axis with round numbers written plainly (0.08, 0.1, 0.12, not 10^-1), at
+    least four of them (:func:`log_ticks`), and keep unlabelled minor ticks for the grid."""
+    from matplotlib.ticker import FuncFormatter, Locator, LogLocator, NullFormatter
+
+    class ReadableLogLocator(Locator):
+        def __call__(self):
+            return self.tick_values(*self.axis.get_view_interval())
+
+        def tick_values(self, vmin, vmax):
+            return log_ticks(vmin, vmax)
 
     target = ax.xaxis if axis == "x" else ax.yaxis
-
-    def minor(v, _):
-        # Every minor tick is labelled on an axis of less than about a decade; on a wider one only
-        # the 2s and 5s are, so the labels do not run into each other.
-        lo, hi = sorted(target.get_view_interval())
-        if lo > 0 and hi / lo < 12:
-            return f"{v:g}"
-        lead = round(v / 10 ** math.floor(math.log10(v) + 1e-9))
-        return f"{v:g}" if lead in (2, 5) else ""
-
+    target.set_major_locator(ReadableLogLocator())
     target.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-    target.set_minor_formatter(FuncFormatter(minor))
+    target.set_minor_locator(LogLocator(subs="auto"))
+    target.set_minor_formatter(NullFormatter())
 
 
 def _clock_note(rows) -> str:

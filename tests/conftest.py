@@ -45,7 +45,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     count, path = config.stash.get(_LEFT_OUT, (0, None))
     if count:
         terminalreporter.write_line(
-            f"{count} tests of the Stanford models not collected: {path} has no stanford/ and scenes/; "
+            f"{count} test{'s' if count > 1 else ''} of the Stanford models not collected: {path} has no stanford/ and scenes/; "
             f"set {DATA_ENV} to the folder holding them to run every test")
 
 
