@@ -829,19 +829,36 @@ def run_sweep_config(args) -> int:
     from . import figures
 
     cfg = load_sweep_config(args.config, getattr(args, "out", None))
+    earlier = _reusable_keys(cfg.output, cfg.options.get("retry_errors", False))
     rows = sweep(cfg.scenes, cfg.grid, cfg.output, device=getattr(args, "device", None), **cfg.options)
+    reused = sum(current_key(r["key"]) in earlier for r in rows)
     failed = [r for r in rows if r["error"]]
     frontier = pareto(rows, x="ms_total", y="rmse_blurred")
     clock = ", ".join(sorted({r["clock"] for r in rows if r["clock"]})) or "no clock"
     devices = ", ".join(sorted({r["device"] for r in rows if r["device"]}))
     print(f"\n{len(rows)} configurations ({len(failed)} failed) on {devices}; times: {clock}, "
           "ms_total = AO + blur (median)")
+    csv_path = cfg.output.resolve()
+    if reused:
+        print(f"reused {reused} rows from {csv_path}, computed {len(rows) - reused}"
+              + ("; every row came from the CSV: give --out NEW.csv (or delete it) to measure again"
+                 if reused == len(rows) else ""))
     for r in failed:
         print(f"  failed: {r['key']}: {r['error']}")
     print("Pareto frontier (ms_total against rmse_blurred, the error of the delivered image):")
     print(format_table(frontier))
     fig = figures.pareto_plot(rows, frontier, x="ms_total", y="rmse_blurred")
     figures.savefig(fig, cfg.pareto_png)
-    print(f"wrote {cfg.output}")
-    print(f"wrote {cfg.pareto_png}")
+    print(f"rows in {csv_path}")
+    print(f"wrote {cfg.pareto_png.resolve()}")
     return 0
+
+
+def _reusable_keys(path: Path, retry_errors: bool) -> set:
+    """The configuration keys that :func:`sweep` will read back from the CSV at ``path`` rather
+    than compute (none for a missing or unreadable file: sweep itself says what is wrong with it)."""
+    try:
+        earlier = read_csv(path) if path.is_file() else []
+    except (ValueError, KeyError, UnicodeDecodeError):
+        return set()
+    return {current_key(r["key"]) for r in earlier if not (retry_errors and r["error"])}

@@ -260,3 +260,26 @@ def test_printed_paths_are_resolved(tmp_path, monkeypatch, capsys):
     written = [line.strip() for line in text.split("wrote:")[1].splitlines() if line.strip()]
     assert written and all(Path(p).is_absolute() and ".." not in p and Path(p).is_file() for p in written)
     assert str(tmp_path / "x" / "courtyard.exr") in written
+
+
+def test_a_sweep_rerun_says_how_many_rows_it_reused(tmp_path, capsys, monkeypatch):
+    """The second run of a sweep computes nothing and says so, with the CSV's resolved path; a
+    grid that grew says how many rows were reused and how many computed."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "cfg").mkdir()
+    toml = tmp_path / "cfg" / "tiny.toml"
+    body = ('[scene]\nbuiltin = "courtyard"\n[camera]\nwidth = 16\nheight = 12\n[sweep]\ndirections = {}\n'
+            'steps = [2]\nrepeats = 3\nwarmup = 0\nreference_samples = 8\noutput = "../out/tiny.csv"\n')
+    toml.write_text(body.format("[1, 2]"))
+    assert main(["sweep", "cfg/tiny.toml", "--device", "cpu"]) == 0
+    first = capsys.readouterr().out
+    csv = tmp_path / "out" / "tiny.csv"
+    assert "reused" not in first and f"rows in {csv}" in first and ".." not in first.split("rows in")[1]
+    assert main(["sweep", "cfg/tiny.toml", "--device", "cpu"]) == 0
+    again = capsys.readouterr().out
+    assert f"reused 2 rows from {csv}, computed 0; every row came from the CSV" in again
+    toml.write_text(body.format("[1, 2, 3]"))
+    assert main(["sweep", "cfg/tiny.toml", "--device", "cpu"]) == 0
+    grown = capsys.readouterr().out
+    assert f"reused 2 rows from {csv}, computed 1\n" in grown
+    assert f"wrote {tmp_path / 'out' / 'tiny_pareto.png'}" in grown
