@@ -348,6 +348,33 @@ def cmd_sweep(args) -> int:
     return run_sweep_config(args)
 
 
+def cmd_tune(args) -> int:
+    from .tune import run_tune_config
+
+    return run_tune_config(args)
+
+
+def _add_tune(sub):
+    t = sub.add_parser("tune", help="tune a view to a time budget or an error target (an Optuna study; "
+                       "pip install 'hbao-warp[tune]')",
+                       description="Search the knobs a configuration uses for the most accurate one within a time "
+                       "budget, or the cheapest one within an error target, scored against the reference; write the "
+                       "chosen configuration as a TOML that render --config and sweep accept.")
+    t.add_argument("config", help="tuning TOML: a scene description plus a [tune] table (see data/tune_*.toml)")
+    t.add_argument("--budget-ms", type=float, help="time budget of the AO pass plus the blur, in ms")
+    t.add_argument("--target-rmse", type=float, help="error target: rmse_corrected of the blurred AO")
+    t.add_argument("--budget-samples", type=float, help="budget of the samples-a-pixel proxy (with --cost samples)")
+    t.add_argument("--cost", choices=("time", "samples"),
+                   help="what a configuration costs: 'time' (CUDA events, or CPU wall clock) or the 'samples' proxy")
+    t.add_argument("--trials", type=int, help="trials of the study in all, those already in the storage included")
+    t.add_argument("--workers", type=int, help="worker processes, one a GPU (never two timing on one)")
+    t.add_argument("--storage", help="journal file or database URL holding the study (default OUT/study.journal)")
+    t.add_argument("--out", help="output folder (default out/tune/CONFIG-STEM)")
+    t.add_argument("--device", help="Warp device")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_tune)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="hbao-warp",
@@ -362,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", help="CSV to append rows to (default: next to the config's output setting)")
     sw.add_argument("--device", help="Warp device")
     sw.set_defaults(func=cmd_sweep)
+    _add_tune(sub)
     return parser
 
 

@@ -1,0 +1,283 @@
+"""Tuning: the choice an exhaustive grid confirms, the Pareto set, resuming a killed study, two
+workers on one journal, the TOML that render and sweep accept, and bad input. Tiny views on the
+CPU; the cost is the deterministic samples-a-pixel proxy except where the time itself is tested
+(CPU wall clock is too noisy to rank configurations by)."""
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+optuna = pytest.importorskip("optuna", reason="the tune extra: pip install 'hbao-warp[tune]'")
+
+from hbao_warp import cli, metrics, pipeline
+from hbao_warp.config import load_config, scene_from_config
+from hbao_warp.io import read_exr
+from hbao_warp.params import HBAOParams
+from hbao_warp.sweep import read_csv
+from hbao_warp.tune import (
+    Evaluator,
+    open_storage,
+    _generalisation,
+    corrected_rmse,
+    evaluation_log_path,
+    parse_space,
+    resolve_views,
+    samples_per_pixel,
+    suggest,
+    tune,
+)
+
+W, H = 48, 36
+VIEW = {"scene": {"builtin": "courtyard"}, "camera": {"width": W, "height": H}, "params": {"radius": 0.5}}
+SPACE = {"directions": [1, 2, 4, 8], "steps": [1, 2, 4, 8], "blur_radius": [0, 2]}
+REF = dict(reference_samples=64, device="cpu", progress=False)
+
+
+def _dominates(a, b):
+    return a["cost"] <= b["cost"] and a["error"] <= b["error"] and (a["cost"] < b["cost"] or a["error"] < b["error"])
+
+
+def test_target_choice_is_the_cheapest_an_exhaustive_grid_finds(tmp_path):
+    target = 0.08
+    result = tune([VIEW], target_rmse=target, cost="samples", space=SPACE, trials=16, seed=1,
+                  reference_cache=tmp_path / "refs", **REF)
+    # The exhaustive grid over the same 32 configurations, scored by the same evaluator.
+    ev = Evaluator(device="cpu", cost="samples", reference_samples=64, reference_cache=tmp_path / "refs")
+    view = resolve_views([VIEW])[0]
+    grid = []
+    for d, s, b in itertools.product(*SPACE.values()):
+        r = ev.evaluate(view, view.scene.params.replace(directions=d, steps=s, blur_radius=b))
+        grid.append(r)
+    cheapest = min(r["cost"] for r in grid if r["error"] <= target)
+    chosen = result.chosen
+    assert chosen is not None and chosen["error"] <= target
+    # Stated tolerance: 16 trials of a 32-point space find a configuration within 1.5x the cheapest.
+    assert chosen["cost"] <= 1.5 * cheapest
+    # As measured: the chosen configuration scored again gives the recorded error and cost.
+    again = ev.evaluate(view, result.chosen_params)
+    assert again["error"] == pytest.approx(chosen["error"], rel=1e-12)
+    assert again["cost"] == chosen["cost"] == samples_per_pixel(result.chosen_params)
+    # The Pareto set is non-dominated, and every other trial is dominated by (or equal to) one of it.
+    front = result.pareto
+    assert not any(_dominates(a, b) for a in front for b in front)
+    for r in result.trials:
+        assert any(_dominates(p, r) or (p["cost"], p["error"]) == (r["cost"], r["error"]) for p in front)
+    assert chosen in front
+
+
+def test_budget_choice_meets_the_measured_time_and_a_rerun_resumes(tmp_path):
+    storage = tmp_path / "study.journal"
+    space = {"directions": [1, 4], "steps": [2, 8]}
+    first = tune([VIEW], target_rmse=0.5, space=space, trials=4, storage=storage, seed=0, **REF)
+    assert {r["clock"] for r in first.trials} == {"cpu-wall"} and first.clock == "cpu-wall"
+    budget = float(np.median([r["cost"] for r in first.trials]))
+    # The same study answers another goal: no trial is added, none lost.
+    second = tune([VIEW], budget_ms=budget, space=space, trials=4, storage=storage, seed=0, **REF)
+    assert [r["number"] for r in second.trials] == [r["number"] for r in first.trials]
+    within = [r for r in second.trials if r["cost"] <= budget]
+    assert second.chosen["cost"] <= budget
+    assert second.chosen["error"] == min(r["error"] for r in within)
+
+
+def test_two_workers_on_one_journal_evaluate_every_trial_once(tmp_path):
+    storage = tmp_path / "study.journal"
+    trials = 14
+    result = tune([VIEW], target_rmse=0.08, cost="samples", space=SPACE, trials=trials, storage=storage, workers=2,
+                  reference_cache=tmp_path / "refs", **REF)
+    study = optuna.load_study(study_name="hbao-warp-tune", storage=open_storage(storage))
+    states = [t.state.name for t in study.get_trials()]
+    assert states == ["COMPLETE"] * trials
+    log = [json.loads(line) for line in evaluation_log_path(storage).read_text().splitlines()]
+    numbers = [e["trial"] for e in log]
+    assert sorted(numbers) == list(range(trials))  # each trial evaluated exactly once, none lost
+    values = {t.number: list(t.values) for t in study.get_trials()}
+    assert all(e["values"] == values[e["trial"]] for e in log)
+    assert len(result.trials) == trials
+
+
+def _tune_toml(tmp_path, **tune_keys):
+    lines = ["[scene]", 'builtin = "courtyard"', "[camera]", f"width = {W}", f"height = {H}", "[params]", "radius = 0.5",
+             "[tune]", 'cost = "samples"', "reference_samples = 64"]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in tune_keys.items()]
+    lines += ["[tune.space]", "directions = [1, 2, 4, 8]", "steps = [1, 2, 4, 8]", "blur_radius = [0, 2]"]
+    path = tmp_path / "tune.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_killed_tune_resumes_and_keeps_every_finished_trial_once(tmp_path):
+    cfg = _tune_toml(tmp_path, target_rmse=0.08)
+    out, trials = tmp_path / "out", 40
+    storage = out / "study.journal"
+    log_path = evaluation_log_path(storage)
+    proc = subprocess.Popen([sys.executable, "-m", "hbao_warp.cli", "tune", str(cfg), "--trials", str(trials),
+                             "--device", "cpu", "--out", str(out), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if log_path.exists() and len(log_path.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the study finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = {e["trial"]: e["values"] for e in map(json.loads, log_path.read_text().splitlines())}
+    assert len(before) >= 3
+
+    code = cli.main(["tune", str(cfg), "--trials", str(trials), "--device", "cpu", "--out", str(out), "--no-progress"])
+    assert code == 0
+    study = optuna.load_study(study_name="hbao-warp-tune", storage=open_storage(storage))
+    done = [t for t in study.get_trials() if t.state.name == "COMPLETE"]
+    assert len(done) == trials and not [t for t in study.get_trials() if t.state.name == "RUNNING"]
+    kept = {t.number: list(t.values) for t in done}
+    for number, values in before.items():  # every trial finished before the kill, kept as it was
+        assert kept[number] == values
+    log = [json.loads(line)["trial"] for line in log_path.read_text().splitlines()]
+    assert len(log) == len(set(log)) and set(kept) <= set(log)
+
+
+def test_tuned_toml_round_trips_and_render_and_sweep_accept_it(tmp_path, capsys):
+    cfg = _tune_toml(tmp_path, target_rmse=0.08, trials=10, holdout_orbit=1)
+    out = tmp_path / "out"
+    assert cli.main(["tune", str(cfg), "--device", "cpu", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "tune.json").read_text())
+    chosen = summary["chosen"]
+    assert summary["clock"] == "samples-proxy" and {r["view"] for r in summary["holdout"]} == {"courtyard@orbit1"}
+    assert (out / "trials.csv").read_text().count("\n") == 11 and (out / "pareto.png").stat().st_size > 0
+
+    toml = out / "tuned.toml"
+    scene, camera, params = scene_from_config(load_config(toml), toml.parent)
+    view = resolve_views([VIEW])[0]
+    assert camera == view.scene.camera
+    assert params == view.scene.params.replace(**chosen["knobs"])
+
+    assert cli.main(["render", "--config", str(toml), "--device", "cpu", "--out", str(tmp_path / "render")]) == 0
+    rendered = read_exr(tmp_path / "render" / "courtyard.exr")["ao"]
+    expected = pipeline.render(view.scene.scene, view.scene.camera, params, device="cpu").ao
+    np.testing.assert_array_equal(rendered, expected)
+
+    csv_path = tmp_path / "sweep.csv"
+    assert cli.main(["sweep", str(toml), "--device", "cpu", "--out", str(csv_path)]) == 0
+    (row,) = read_csv(csv_path)
+    assert row["error"] == ""
+    # The sweep scores it against the same reference: the error tune recorded for it.
+    assert row["rmse_corrected_blurred"] == pytest.approx(chosen["views"][0]["error"], rel=1e-6)
+
+
+def test_corrected_rmse_is_the_sweeps_rmse_corrected():
+    view = resolve_views([VIEW])[0]
+    ev = Evaluator(device="cpu", cost="samples", reference_samples=32)
+    s = view.scene
+    result = pipeline.render(s.scene, s.camera, s.params, device="cpu")
+    ref = ev.reference_for(view, s.params, result.radius, result.gbuffer)
+    mask = result.mask & ref.mask
+    expected = metrics.compare(result.ao, ref.visibility, mask, ref_stderr=ref.stderr)["rmse_corrected"]
+    assert corrected_rmse(result.ao, ref, mask) == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_space_asks_only_for_the_knobs_a_configuration_uses():
+    knobs = parse_space(None)
+    base = HBAOParams()
+    # A FixedTrial refuses any knob it was not given: these are all a GTAO configuration asks for.
+    gtao = suggest(optuna.trial.FixedTrial({"estimator": "gtao", "directions": 3, "steps": 5, "blur_radius": 0}),
+                   knobs, base)
+    assert gtao["estimator"] == "gtao" and gtao["fast_math"] is False and gtao["ao_resolution"] == "full"
+    split = suggest(optuna.trial.FixedTrial({"estimator": "hbao", "formulation": "split", "directions": 2, "steps": 2,
+                                             "normal_rays": 3, "angle_bias": 0.0, "ao_resolution": "half",
+                                             "blur_radius": 2, "blur_sharpness": 10.0}), knobs, base)
+    HBAOParams(**split)  # a valid configuration: no fast math or deinterleaving with "split"
+    assert split["normal_rays"] == 3 and split["deinterleaved"] is False and split["fast_math"] is False
+    with pytest.raises(ValueError, match="normal_rays"):
+        suggest(optuna.trial.FixedTrial({"estimator": "hbao", "formulation": "split", "directions": 2, "steps": 2,
+                                         "angle_bias": 0.0, "ao_resolution": "full", "blur_radius": 0}), knobs, base)
+
+
+def test_a_chosen_configuration_that_misses_the_target_on_held_out_views_is_said_to():
+    holdout = [{"view": "v", "config": "chosen", "cost": 10.0, "error": 0.09},
+               {"view": "v", "config": "trial 3", "cost": 20.0, "error": 0.05},
+               {"view": "v", "config": "default", "cost": 50.0, "error": 0.04}]
+    ok, note = _generalisation(("target_rmse", 0.08), {"number": 1}, holdout)
+    assert ok is False and "only on its training views" in note and "trial 3" in note
+    ok, note = _generalisation(("budget_samples", 15.0), {"number": 1}, holdout)
+    assert ok is True
+    holdout[1]["cost"] = 12.0
+    ok, note = _generalisation(("budget_samples", 15.0), {"number": 1}, holdout)
+    assert ok is False and "trial 3 is more accurate" in note
+
+
+def test_a_budget_nothing_meets_names_the_fastest_configuration(tmp_path, capsys):
+    cfg = _tune_toml(tmp_path, trials=4)
+    code = cli.main(["tune", str(cfg), "--budget-samples", "0.5", "--device", "cpu", "--out", str(tmp_path / "o"),
+                     "--no-progress"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2 and len(err) == 1
+    assert "no configuration meets budget_samples=0.5" in err[0] and "the fastest, trial" in err[0]
+
+
+BAD_TUNE = [
+    (["--budget-samples", "10", "--target-rmse", "0.1"], ["one goal", "--target-rmse and --budget-samples"]),
+    ([], ["exactly one goal", "neither"]),
+    (["--target-rmse", "-0.1"], ["target_rmse", "> 0", "-0.1"]),
+    (["--budget-ms", "0.2"], ["budget_ms", "cost='time'"]),
+    (["--target-rmse", "0.1", "--trials", "0"], ["trials", ">= 1"]),
+    (["--target-rmse", "0.1", "--cost", "time", "--workers", "2"], ["workers=2", "one CPU", "corrupts the times"]),
+    (["--target-rmse", "0.1", "--storage", "sqlite:////no/such/folder/x.db"], ["storage", "cannot be opened"]),
+]
+
+
+@pytest.mark.parametrize("args,words", BAD_TUNE, ids=[" ".join(a) or "no goal" for a, _ in BAD_TUNE])
+def test_bad_tune_arguments_exit_2_with_one_line(args, words, tmp_path, capsys):
+    cfg = _tune_toml(tmp_path)
+    code = cli.main(["tune", str(cfg), "--device", "cpu", "--out", str(tmp_path / "o"), "--no-progress", *args])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2 and len(err) == 1, err
+    for w in words:
+        assert w in err[0]
+
+
+@pytest.mark.parametrize("space,words", [
+    ({"directions": [2], "colour": [1, 2]}, ["unknown knob 'colour'", "allowed", "directions"]),
+    ({}, ["space is empty"]),
+    ({"directions": 4}, ["leaves no knob free"]),
+    ({"directions": {"low": 0, "high": 8}}, ["directions", "[1, 256]", "got 0"]),
+    ({"fast_math": {"low": 0, "high": 1}}, ["fast_math", "list of values"]),
+])
+def test_bad_spaces_are_named(space, words, tmp_path, capsys):
+    with pytest.raises(ValueError) as info:
+        parse_space(space)
+    for w in words:
+        assert w in str(info.value)
+    # The same through the command line: one line, exit 2.
+    lines = ["[scene]", 'builtin = "courtyard"', "[tune]", "target_rmse = 0.1", "[tune.space]"]
+    lines += [f"{k} = {json.dumps(v) if not isinstance(v, dict) else '{' + ', '.join(f'{a} = {b}' for a, b in v.items()) + '}'}"
+              for k, v in space.items()]
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("\n".join(lines) + "\n" if space else "[scene]\nbuiltin = 'courtyard'\n[tune]\ntarget_rmse = 0.1\nspace = {}\n")
+    assert cli.main(["tune", str(cfg), "--device", "cpu", "--out", str(tmp_path / "o")]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and words[0] in err[0]
+
+
+def test_a_storage_holding_another_study_is_refused(tmp_path):
+    storage = tmp_path / "study.journal"
+    tune([VIEW], target_rmse=0.1, cost="samples", space={"directions": [1, 2]}, trials=2, storage=storage, **REF)
+    with pytest.raises(ValueError, match="already holds study 'hbao-warp-tune' for other views, space"):
+        tune([VIEW], target_rmse=0.1, cost="samples", space={"steps": [1, 2]}, trials=2, storage=storage, **REF)
+
+
+def test_without_optuna_tune_names_the_extra(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "optuna", None)
+    with pytest.raises(ImportError, match=r"hbao-warp\[tune\]"):
+        tune([VIEW], target_rmse=0.1, cost="samples", space=SPACE, trials=1, **REF)
+    cfg = _tune_toml(tmp_path, target_rmse=0.1)
+    assert cli.main(["tune", str(cfg), "--device", "cpu", "--out", str(tmp_path / "o")]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "pip install 'hbao-warp[tune]'" in err[0]
