@@ -305,8 +305,8 @@ def _scene_table_of(entry, base_dir) -> dict | None:
 
 
 def resolve_views(views, base_dir=".", what="views") -> list[TuneView]:
-    """:class:`TuneView`\\ s of ``views``: anything :func:`hbao_warp.sweep.resolve_scenes` takes."""
-    single = isinstance(views, (str, Path, dict, SweepScene)) or (
+    """:class:`TuneView`\\ s of ``views``: TuneViews, or anything :func:`hbao_warp.sweep.resolve_scenes` takes."""
+    single = isinstance(views, (str, Path, dict, SweepScene, TuneView)) or (
         isinstance(views, tuple) and len(views) in (3, 4) and isinstance(views[0], str))
     entries = [views] if single else list(views) if isinstance(views, (list, tuple)) else None
     if entries is None:
@@ -314,6 +314,8 @@ def resolve_views(views, base_dir=".", what="views") -> list[TuneView]:
                          f"tuple or a list of them; got {type(views).__name__}")
     if not entries:
         raise ValueError(f"{what} must name at least one view")
+    tables = {i: e.scene_table for i, e in enumerate(entries) if isinstance(e, TuneView)}
+    entries = [e.scene if isinstance(e, TuneView) else e for e in entries]
     try:
         scenes = resolve_scenes(entries, base_dir)
     except ValueError as exc:
@@ -321,7 +323,8 @@ def resolve_views(views, base_dir=".", what="views") -> list[TuneView]:
     # The radius in world units, as a sweep resolves it: every configuration of a view, and its
     # reference, then share one radius.
     scenes = [replace(s, params=s.params.replace(radius=s.params.resolve_radius(s.scene.width))) for s in scenes]
-    return [TuneView(s, _scene_table_of(e, base_dir)) for s, e in zip(scenes, entries)]
+    return [TuneView(s, tables[i] if i in tables else _scene_table_of(e, base_dir))
+            for i, (s, e) in enumerate(zip(scenes, entries))]
 
 
 def orbit_views(views: list[TuneView], count: int, degrees: float) -> list[TuneView]:
@@ -874,6 +877,11 @@ def tune(
     held_by = study.user_attrs.get("fingerprint")
     if held_by is None:
         study.set_user_attr("fingerprint", fingerprint)
+        default = _default_trial(knobs, train[0].scene.params)
+        if default is not None:
+            # The default configuration is the first trial: the study then always holds the
+            # point that "tuned against default" is measured from.
+            study.enqueue_trial(default)
     elif held_by != fingerprint:
         raise ValueError(f"storage {str(storage)!r} already holds study {study_name!r} for other views, space, cost or "
                          "reference settings; give another storage or study_name")
@@ -888,6 +896,20 @@ def tune(
         _work(study, spec, 0, evaluator, False)  # what a killed worker left: its stale trial, retried here
 
     return _report(study, train, held, knobs, goal, cost, evaluator, spec, out)
+
+
+def _default_trial(knobs: dict, base: HBAOParams) -> dict | None:
+    """The sampled knobs' values of ``base``, or None where one lies outside the space."""
+    values = {}
+    for name, knob in knobs.items():
+        value = getattr(base, name)
+        if knob.is_fixed or (knob.choices is not None and len(knob.choices) == 1):
+            continue
+        inside = value in knob.choices if knob.choices is not None else knob.low <= value <= knob.high
+        if not inside:
+            return None
+        values[name] = value
+    return values
 
 
 def _pretrace(evaluator: Evaluator, views: list[TuneView], knobs: dict) -> None:

@@ -281,3 +281,33 @@ def test_without_optuna_tune_names_the_extra(tmp_path, monkeypatch, capsys):
     assert cli.main(["tune", str(cfg), "--device", "cpu", "--out", str(tmp_path / "o")]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and "pip install 'hbao-warp[tune]'" in err[0]
+
+
+def test_the_default_configuration_is_the_first_trial():
+    space = {"directions": [4, 8], "steps": [4, 8], "blur_radius": [0, 4]}
+    result = tune([VIEW], target_rmse=0.1, cost="samples", space=space, trials=2, **REF)
+    first = min(result.trials, key=lambda r: r["number"])
+    assert first["number"] == 0
+    assert (first["knobs"]["directions"], first["knobs"]["steps"], first["knobs"]["blur_radius"]) == (8, 8, 4)
+    assert first["cost"] == result.default["cost"] and first["error"] == pytest.approx(result.default["error"], rel=1e-12)
+
+
+def test_tune_defaults_script_runs_its_studies(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    cfg = tmp_path / "study.toml"
+    cfg.write_text("\n".join([
+        "[params]", "radius_fraction = 0.25", "[tune]",
+        f"scenes = [{json.dumps(str(root / 'data' / 'courtyard.toml'))}, {json.dumps(str(root / 'data' / 'room.toml'))}]",
+        'cost = "time"', "trials = 3", "repeats = 3", "reference_samples = 16", "holdout_orbit = 1",
+        "[tune.space]", "directions = [2, 4]", "steps = [2, 4]"]) + "\n")
+    out = tmp_path / "r.json"
+    run = subprocess.run([sys.executable, str(root / "benchmarks" / "tune_defaults.py"), str(cfg), "--device", "cpu",
+                          "--size", "32x24", "--budgets", "1000", "--out", str(tmp_path / "o"), "--json", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert set(report["per_scene"]["32x24"]) == {"courtyard", "room"}
+    room = report["per_scene"]["32x24"]["room"]
+    # A budget of 1000 ms holds every CPU trial at 32x24: the choice is the most accurate trial.
+    assert room["budget 1000 ms"]["chosen"]["error"] == min(p["error"] for p in room["budget 1000 ms"]["pareto"])
+    assert report["across"]["32x24"]["clock"] == "cpu-wall"
