@@ -22,7 +22,9 @@ from .pipeline import Frame, RenderResult, hbao, render
 from .raster import GBuffer, rasterize
 from .reference import reference_ao
 from .scene import Scene, builtin_camera, builtin_scene, camera_orbit, load_scene
+from .oracles import oracle_ladder
 from .sweep import decompose_error, pareto, sweep
+from .tune import tune
 
 __version__ = "0.1.0"
 
@@ -32,7 +34,7 @@ __all__ = [
     "hbao", "hbao_raw", "AOResult", "AOPlan", "TemporalAO", "bilateral_blur", "composite", "render", "Frame",
     "RenderResult",
     # ground truth, scores, studies
-    "reference_ao", "compare", "sweep", "pareto", "decompose_error",
+    "reference_ao", "compare", "sweep", "pareto", "decompose_error", "oracle_ladder", "tune",
     # your own estimator
     "Estimator", "register_estimator",
     # files

@@ -34,13 +34,25 @@ def _check_int(name, value, lo, hi):
         raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
+def _range_words(lo, hi, lo_open, hi_open) -> str:
+    """A range as people write it: "a positive number", "a number in [0, 60]"."""
+    if hi >= FLOAT32_MAX:  # bounded above only by what float32 holds
+        if lo == 0:
+            return "a positive number" if lo_open else "a number >= 0"
+        return f"a number {'>' if lo_open else '>='} {lo:g}"
+    lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
+    return f"a number in {lb}{lo:g}, {hi:g}{rb}"
+
+
 def _check_float(name, value, lo, hi, lo_open=False, hi_open=False):
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if ok:
         ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
     if not ok:
-        lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
-        raise ValueError(f"{name} must be a finite number in {lb}{lo}, {hi}{rb}, got {value!r}")
+        words = _range_words(lo, hi, lo_open, hi_open)
+        if hi == FLOAT32_MAX and isinstance(value, (int, float)) and math.isfinite(value) and value > hi:
+            words += f" (at most {FLOAT32_MAX:.2g}, the largest float32)"
+        raise ValueError(f"{name} must be {words}, got {value!r}")
 
 
 def _check_choice(name, value, choices):
@@ -61,7 +73,7 @@ class HBAOParams:
     steps:
         Samples per slice, ``Ns``, in [1, 256]. Step length ``R_px / (Ns + 1)``, first step jittered.
     radius:
-        Sphere of influence ``R`` in world units, in (0, 3.4e38] (finite in float32). ``None``
+        Sphere of influence ``R`` in world units, a positive number (finite in float32). ``None``
         means a quarter of the scene's width (the seed's choice); where no scene is known, of the
         G-buffer's covered extent.
     angle_bias:
@@ -100,10 +112,10 @@ class HBAOParams:
         the estimator unbiased.
     estimator:
         ``"hbao"`` (default; ``formulation`` picks which), or a baseline in the same harness
-        (:mod:`hbao_warp.baselines`): ``"gtao"`` (Jimenez et al. 2016, cosine-weighted),
+        (:mod:`hbao_warp.ao.estimators`): ``"gtao"`` (Jimenez et al. 2016, cosine-weighted),
         ``"bitmask"`` (visibility bitmask, Therrien et al. 2023, cosine by default) or
         ``"ssao_so"`` (Shanmugam and Okan 2007, eye-space micro-spheres). Each is scored against
-        the reference with its own weighting (:func:`hbao_warp.baselines.reference_settings`).
+        the reference with its own weighting (:func:`reference_settings`).
     thickness:
         Bitmask only: assumed thickness of every surface in world units, > 0; ``None`` means
         0.25 R.
@@ -117,15 +129,15 @@ class HBAOParams:
         GTAO only: XeGTAO's falloff ramp as a fraction of R in (0, 1]; ``None`` uses ``attenuation``.
     ao_resolution:
         ``"full"`` (default) or ``"half"``: estimate on a 2x-downsampled G-buffer and upsample with
-        depth-aware weights (:mod:`hbao_warp.upsample`), about 4x less AO work for a slightly
+        depth-aware weights (:mod:`hbao_warp.ao.upsample`), about 4x less AO work for a slightly
         softer image. (Named apart from the image resolution, which the camera sets.)
     deinterleaved:
         ``True`` runs "horizon" on 4x4 interleaved quarter-resolution layers, one direction set
-        per layer (:mod:`hbao_warp.deinterleave`): cache-friendly at large radii, a different
+        per layer (:mod:`hbao_warp.ao.deinterleave`): cache-friendly at large radii, a different
         noise pattern, the same image after the blur within tolerance. "horizon" only: "split"
         slices follow each pixel's normal, so a layer's samples are not coherent anyway.
     fast_math:
-        ``True`` (``"horizon"`` only) uses the lean kernel of :mod:`hbao_warp.lean`: per-sample
+        ``True`` (``"horizon"`` only) uses the lean kernel of :mod:`hbao_warp.ao.lean`: per-sample
         arithmetic cut to one division (affine view rays along a slice, squared tests), compiled
         with fast math on CUDA. The same texels at the same steps; values equal to float32
         rounding, not bit for bit. About 2x faster than the exact kernel on an H100. Also applies

@@ -1,4 +1,4 @@
-"""Previous-frame reuse (hbao_warp.temporal): the frame-shifted noise, the reprojection and its
+"""Previous-frame reuse (hbao_warp.ao.temporal): the frame-shifted noise, the reprojection and its
 disocclusion test, the moving average, and the accumulated image against the ray tracer."""
 
 import math

@@ -1,4 +1,4 @@
-"""Lean "horizon" kernels: the estimator of :data:`hbao_warp.ao.horizon_kernel` with the per-sample
+"""Lean "horizon" kernels: the estimator of :data:`hbao_warp.ao.estimators.HORIZON` with the per-sample
 arithmetic cut to what it needs, compiled with fast math (``HBAOParams(fast_math=True)``).
 
 Why these exist. The exact kernel rebuilds every sample from scratch: two view rays, two
@@ -29,7 +29,7 @@ in a module of its own, so the option does not reach any other kernel.
 
 Two layouts. :data:`horizon_lean_kernel` reads the packed depth (the covered depth, 0 where there
 is no surface) with per-pixel noise. :data:`horizon_lean_layered_kernel` reads 16 deinterleaved
-quarter-resolution layers with one noise draw per layer (:mod:`hbao_warp.deinterleave`), so the
+quarter-resolution layers with one noise draw per layer (:mod:`hbao_warp.ao.deinterleave`), so the
 threads of a warp step together through neighbouring texels.
 """
 
@@ -47,7 +47,7 @@ GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 @wp.func
 def lean_offset(zt: float, ray_q: wp.vec3, l_q: float, tx: float, ty: float, texel_ray: wp.vec4, l_c: float, n_p: float,
                 planar: bool, p: wp.vec3, layered: bool) -> wp.vec3:
-    """``h``, the offset from P of the height-field point of :func:`hbao_warp.ao.surface_at` for a
+    """``h``, the offset from P of the height-field point of :func:`hbao_warp.ao.device.surface_at` for a
     texel of depth ``zt``: its height above the tangent plane moved onto the ray ``ray_q`` through
     the step position, or the texel's own point on its centre ray (``texel_ray`` at the texel's
     coordinates ``(tx, ty)``, see :func:`lean_step`) where the plane faces away, grazes either ray

@@ -71,14 +71,14 @@ def horizon_noise(shape, seed: int = 0, directions: int = 8, jitter: bool = True
 
 class FullResAO:
     """The interleaved AO pass over given (H, W) buffers: the exact kernel or (``fast_math``) the
-    lean fast-math kernel of :mod:`hbao_warp.lean`.
+    lean fast-math kernel of :mod:`hbao_warp.ao.lean`.
 
     ``depth_is_packed`` says ``depth`` already holds the covered depth (0 = no surface; the
     half-resolution buffers are made that way), so the lean kernel needs no pack pass.
     ``max_radius_px`` is the cap in this buffer's pixels (``inf`` for none); the buffer's diagonal
     caps it too, as in :func:`~hbao_warp.ao.hbao_raw`. ``out`` (H, W) float32 is written by
-    :meth:`run`. ``max_registers`` caps the lean kernel's registers (:func:`~hbao_warp.lean.lean_kernels`;
-    "auto": :func:`~hbao_warp.lean.plan_registers` for this buffer's size).
+    :meth:`run`. ``max_registers`` caps the lean kernel's registers (:func:`~hbao_warp.ao.lean.lean_kernels`;
+    "auto": :func:`~hbao_warp.ao.lean.plan_registers` for this buffer's size).
     """
 
     def __init__(self, depth, normal, mask, intrinsics, params: HBAOParams, radius: float, device,
@@ -133,7 +133,7 @@ class FullResAO:
         """Launch the gather floor of this pass into ``out`` (allocated if None) and return it:
         the generic pass reads mask + depth, the lean (fast-math) one packs first (as :meth:`run`
         does) and has the lean kernel's own loop and loads
-        (:data:`~hbao_warp.lean.lean_gather_floor_kernel`). ``steps`` overrides the samples per
+        (:data:`~hbao_warp.ao.lean.lean_gather_floor_kernel`). ``steps`` overrides the samples per
         direction (for "split", whose addresses depend on the horizon found, the benchmark reads
         ``steps * (1 + normal_rays)`` texels per direction along the screen-space directions
         instead)."""
@@ -169,9 +169,9 @@ class AOPlan:
     """The raw AO of one G-buffer with the variant ``params`` selects, every buffer allocated once.
 
     ``params.ao_resolution`` "half" runs the AO on a 2x-downsampled G-buffer and upsamples it
-    (:mod:`hbao_warp.upsample`); ``params.deinterleaved`` runs it on 4x4 interleaved layers
-    (:mod:`hbao_warp.deinterleave`); ``params.fast_math`` uses the lean kernels of
-    :mod:`hbao_warp.lean`. ``params.normals == "depth"`` reconstructs the normals on every run.
+    (:mod:`hbao_warp.ao.upsample`); ``params.deinterleaved`` runs it on 4x4 interleaved layers
+    (:mod:`hbao_warp.ao.deinterleave`); ``params.fast_math`` uses the lean kernels of
+    :mod:`hbao_warp.ao.lean`. ``params.normals == "depth"`` reconstructs the normals on every run.
     :meth:`run` launches only, returns ``out`` ((H, W) float32, written in place), and is safe to
     capture in a CUDA graph.
     """
@@ -214,7 +214,7 @@ class DeinterleavedAO:
 
     ``max_radius_px`` is the cap in this buffer's pixels (``inf`` for none); the diagonal caps it
     too. ``depth_is_packed`` says ``depth`` already holds the covered depth (0 = no surface), so the
-    mask need not be read (:class:`~hbao_warp.lean.Deinterleave` reads it all the same where the
+    mask need not be read (:class:`~hbao_warp.ao.lean.Deinterleave` reads it all the same where the
     width is a multiple of 4: one mask word there stands for four depths).
     """
 
@@ -254,7 +254,7 @@ class DeinterleavedAO:
         return self.out
 
     def floor(self, out=None, steps: int | None = None) -> wp.array:
-        """The layered gather floor (:data:`~hbao_warp.lean.lean_layered_gather_floor_kernel`: the
+        """The layered gather floor (:data:`~hbao_warp.ao.lean.lean_layered_gather_floor_kernel`: the
         kernel's loop and loads, no AO math) into ``out`` (allocated if None), after the
         deinterleave pass that :meth:`run` also does."""
         p = self.params

@@ -203,7 +203,7 @@ class TemporalAO:
     "stratified" runs the generic "horizon" kernel with the frame's shifts: it needs
     ``estimator="hbao"``, ``formulation="horizon"``, full resolution, interleaved, exact math and
     G-buffer normals. "independent" takes any ``params``; with a performance variant
-    (:func:`~hbao_warp.fast.uses_ao_plan`) each frame builds its plan, so it allocates.
+    (:func:`~hbao_warp.ao.plan.uses_ao_plan`) each frame builds its plan, so it allocates.
     ``clamp_frames`` clamps every frame's visibility before the average ("stratified" only;
     "independent" frames come clamped). ``radius`` (world units) overrides the one ``params``
     and the first G-buffer give.
