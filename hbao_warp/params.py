@@ -8,15 +8,19 @@ from dataclasses import asdict, dataclass, replace
 FORMULATIONS = ("horizon", "split")
 # "hbao" is this toolkit's subject; the others are baselines and successors in the same harness
 # (hbao_warp.ao.estimators), each scored against the reference with its own weighting.
-ESTIMATORS = ("hbao", "gtao", "bitmask", "ssao_so")
+ESTIMATORS = ("hbao", "gtao", "bitmask", "ssao_so", "bitmask_layers")
 # Names that select HBAO with a given formulation.
 HBAO_ALIASES = FORMULATIONS
 SECTOR_WEIGHTINGS = ("cosine", "uniform")
 # The weighting of the reference each estimator is scored against, and whether its reference
 # uses HBAOParams.attenuation ("params") or none; register_estimator_name adds a user's.
 _WEIGHTING = {"hbao": "uniform", "horizon": "uniform", "split": "uniform", "gtao": "cosine", "bitmask": "cosine",
-              "ssao_so": "cosine"}
-_ATTENUATION = {"bitmask": "none"}
+              "ssao_so": "cosine", "bitmask_layers": "cosine"}
+_ATTENUATION = {"bitmask": "none", "bitmask_layers": "none"}
+# Estimators that read the rasteriser's depth layers (HBAOParams.layers >= 2).
+LAYERED_ESTIMATORS = ("bitmask_layers",)
+MAX_LAYERS = 8
+MAX_GUARD_PIXELS = 16384
 _USER_ESTIMATORS: list[str] = []
 ATTENUATIONS = ("quadratic", "linear", "none")
 NORMAL_SOURCES = ("gbuffer", "depth")
@@ -127,6 +131,15 @@ class HBAOParams:
         GTAO only: albedo in [0, 1] for the published multi-bounce cubic fit; ``None`` is off.
     falloff_range:
         GTAO only: XeGTAO's falloff ramp as a fraction of R in (0, 1]; ``None`` uses ``attenuation``.
+    guard_band:
+        Scene knowledge beyond the viewport: the rasteriser renders a margin of this many pixels
+        (an integer in [0, 16384]) or this fraction of the image's larger side (a float in [0, 1])
+        around it, and every exact estimator reads into it, so that occluders just off screen
+        count. 0 (default) is the one-viewport G-buffer of the seed.
+    layers:
+        Depth layers the rasteriser peels, in [1, 8], each with its back face (so its thickness).
+        1 (default) is the one depth layer every screen-space estimator sees; estimators that read
+        layers (``"bitmask_layers"``) need 2 or more.
     ao_resolution:
         ``"full"`` (default) or ``"half"``: estimate on a 2x-downsampled G-buffer and upsample with
         depth-aware weights (:mod:`hbao_warp.ao.upsample`), about 4x less AO work for a slightly
@@ -168,6 +181,8 @@ class HBAOParams:
     ao_resolution: str = "full"
     deinterleaved: bool = False
     fast_math: bool = False
+    guard_band: int | float = 0
+    layers: int = 1
 
     def __post_init__(self):
         _check_int("directions", self.directions, 1, 256)
@@ -202,6 +217,21 @@ class HBAOParams:
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.deinterleaved and self.formulation != "horizon":
             raise ValueError("deinterleaved=True needs formulation 'horizon' (allowed: deinterleaved=False with 'split')")
+        if isinstance(self.guard_band, bool) or not isinstance(self.guard_band, (int, float)):
+            raise ValueError(f"guard_band must be a pixel count (an integer in [0, {MAX_GUARD_PIXELS}]) or a fraction of "
+                             f"the image's larger side (a float in [0, 1]), got {self.guard_band!r}")
+        if isinstance(self.guard_band, int):
+            _check_int("guard_band", self.guard_band, 0, MAX_GUARD_PIXELS)
+        else:
+            _check_float("guard_band", self.guard_band, 0.0, 1.0)
+        _check_int("layers", self.layers, 1, MAX_LAYERS)
+        if self.estimator in LAYERED_ESTIMATORS and self.layers < 2:
+            raise ValueError(f"estimator {self.estimator!r} reads depth layers: layers must be in [2, {MAX_LAYERS}], "
+                             f"got {self.layers}")
+        variant = self.fast_math or self.deinterleaved or self.ao_resolution != "full"
+        if self.guard_band and variant:
+            raise ValueError("guard_band needs the exact kernels (allowed: guard_band=0 with fast_math, deinterleaved "
+                             "or ao_resolution='half')")
         if self.fast_math and self.formulation != "horizon":
             raise ValueError("fast_math=True needs formulation 'horizon' (allowed: fast_math=False with 'split')")
 
@@ -212,6 +242,11 @@ class HBAOParams:
         if not (math.isfinite(scene_width) and scene_width > 0):
             raise ValueError(f"radius is None and the scene width {scene_width!r} gives no default; set radius > 0")
         return 0.25 * float(scene_width)
+
+    def raster_options(self) -> dict:
+        """What the rasteriser must know of the scene for these parameters, as keywords of
+        :func:`hbao_warp.rasterize`: the guard band and, where more than one, the depth layers."""
+        return {"guard_band": self.guard_band, "layers": self.layers if self.layers > 1 else None}
 
     def replace(self, **changes) -> "HBAOParams":
         return replace(self, **changes)
@@ -250,7 +285,7 @@ def weighting_of(estimator: str, sector_weighting: str = "cosine") -> str:
     if estimator not in _WEIGHTING:
         allowed = ", ".join(map(repr, estimator_names() + HBAO_ALIASES))
         raise ValueError(f"estimator must be one of {allowed}; got {estimator!r}")
-    if estimator == "bitmask":
+    if estimator in ("bitmask", "bitmask_layers"):
         _check_choice("sector_weighting", sector_weighting, SECTOR_WEIGHTINGS)
         return sector_weighting
     return _WEIGHTING[estimator]

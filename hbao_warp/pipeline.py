@@ -179,7 +179,8 @@ def render(
     dev = resolve_device(device)
     timer = StageTimer(dev)
     if gbuffer is None:
-        gbuffer = rasterize(scene, camera, device=dev, smooth_normals=smooth_normals, timer=timer)
+        gbuffer = rasterize(scene, camera, device=dev, smooth_normals=smooth_normals, timer=timer,
+                            **params.raster_options())
     ao = hbao(gbuffer, camera, params, device=dev, timer=timer)
     with timer.stage("composite"):
         rgb = composite(ao.blurred, gbuffer, device=dev)
@@ -210,7 +211,8 @@ class Frame:
     def __init__(self, scene, camera: Camera, params: HBAOParams | None = None, device=None, smooth_normals=False):
         self.params = params_or_default(params)
         self.device = resolve_device(device)
-        self.rasterizer = Rasterizer(scene, camera, device=self.device, smooth_normals=smooth_normals)
+        self.rasterizer = Rasterizer(scene, camera, device=self.device, smooth_normals=smooth_normals,
+                                     **self.params.raster_options())
         self.gbuffer = self.rasterizer.gbuffer
         self.radius = self.params.resolve_radius(scene.width)
         shape = (camera.height, camera.width)

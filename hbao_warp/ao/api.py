@@ -9,7 +9,7 @@ import warp as wp
 
 from .._memory import gbuffer_arrays, output_array
 from ..params import HBAOParams, params_or_default
-from ..raster import GBuffer
+from ..raster import GBuffer, guard_band_pixels
 from .estimators import GTAO, estimator_of
 from .gbuffer import depth_normals, resolve_ao_radius
 from .kernels import ao_constants, check_finite, compiled_kernel, gbuffer_view, launch_ao, make_kernel
@@ -26,17 +26,43 @@ class AOResult:
     radius: float
 
 
+def scene_knowledge(gbuffer: GBuffer, params: HBAOParams, estimator):
+    """The G-buffer the AO kernel reads for ``params`` (the guard band's grown one where
+    ``params.guard_band`` asks for it) and its depth layers (None unless the estimator reads
+    them); ValueError naming what the G-buffer lacks."""
+    source = gbuffer
+    if params.guard_band:
+        want = guard_band_pixels(params.guard_band, gbuffer.depth.shape[1], gbuffer.depth.shape[0])
+        if gbuffer.guard is None or gbuffer.margin != want:
+            raise ValueError(f"params.guard_band={params.guard_band!r} needs a G-buffer rasterised with that guard band "
+                             f"({want} pixels; rasterize(..., **params.raster_options())), got one with "
+                             f"{gbuffer.margin} pixels")
+        source = gbuffer.guard
+    layers = None
+    if estimator.reads == "layers":
+        layers = source.layers
+        if layers is None or layers.count < params.layers:
+            have = 1 if layers is None else layers.count
+            raise ValueError(f"estimator {estimator.name!r} reads {params.layers} depth layers; the G-buffer has {have} "
+                             "(rasterize(..., **params.raster_options()))")
+    return source, layers
+
+
 def _run_estimator(gbuffer, params, radius, device, out=None, want_bent=False):
     world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
-    dev, depth, normal, mask = gbuffer_arrays(gbuffer, device)
-    if params.normals == "depth":
-        normal = depth_normals(gbuffer, device=dev)
     estimator = estimator_of(params)
-    out = output_array(out, depth.shape, wp.float32, dev)
-    bent = wp.empty(depth.shape, dtype=wp.vec3, device=dev) if want_bent else None
-    c = ao_constants(params, depth.shape, gbuffer.intrinsics, world_radius, want_bent=want_bent)
+    source, layers = scene_knowledge(gbuffer, params, estimator)
+    dev, depth, normal, mask = gbuffer_arrays(source, device)
+    if params.normals == "depth":
+        normal = depth_normals(source, device=dev)
+    shape = tuple(gbuffer.depth.shape)
+    out = output_array(out, shape, wp.float32, dev)
+    bent = wp.empty(shape, dtype=wp.vec3, device=dev) if want_bent else None
+    c = ao_constants(params, shape, source.intrinsics, world_radius, want_bent=want_bent,
+                     margin=gbuffer.margin if source is not gbuffer else 0,
+                     layer_count=0 if layers is None else params.layers)
     kernel = make_kernel(estimator) if estimator.builtin else compiled_kernel(estimator, dev)
-    launch_ao(kernel, gbuffer_view(depth, normal, mask), c, out, dev, bent_out=bent)
+    launch_ao(kernel, gbuffer_view(depth, normal, mask, layers), c, out, dev, bent_out=bent)
     if not estimator.builtin:
         check_finite(estimator, out)
     return out, bent

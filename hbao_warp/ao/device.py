@@ -43,11 +43,15 @@ HIT_EPS = wp.constant(1.0e-4)
 
 @wp.struct
 class GBufferView:
-    """The G-buffer arrays an AO kernel reads: view-space depth (> 0), normal and coverage."""
+    """The G-buffer arrays an AO kernel reads: view-space depth (> 0), normal and coverage, and
+    the depth layers' front and back depths, (k, H, W), for estimators that read them (1 x 1 x 1
+    otherwise). With a guard band these are the grown image's (see ``AOConstants.margin``)."""
 
     depth: wp.array2d(dtype=float)
     normal: wp.array2d(dtype=wp.vec3)
     mask: wp.array2d(dtype=wp.bool)
+    front: wp.array3d(dtype=float)
+    back: wp.array3d(dtype=float)
 
 
 @wp.struct
@@ -60,7 +64,10 @@ class AOConstants:
     ``steps``, ``attenuation`` (0 none, 1 linear, 2 quadratic), ``seed``, ``jitter`` (0 or 1),
     ``rotation_shift`` and ``first_shift`` (fractions added to the pixel's two draws; previous-frame
     reuse turns them, 0 otherwise) and ``clamp_output`` (0 keeps the value before the final clamp
-    to [0, 1]). Estimator options: ``bias`` (HBAO's angle bias, radians), ``contrast`` and
+    to [0, 1]). ``margin``: the guard band's width, the offset of output pixel (i, j) in the
+    G-buffer arrays (0 without one); ``noise_width``: the output's width, which numbers the pixels
+    for the noise (so a guard band leaves the noise as it is); ``layer_count``: the depth layers
+    in ``GBufferView.front`` and ``back`` (0: none). Estimator options: ``bias`` (HBAO's angle bias, radians), ``contrast`` and
     ``normal_rays`` (HBAO), ``falloff_range`` (GTAO, 0 = off), ``albedo`` (GTAO's multi-bounce, < 0
     = off), ``want_bent`` (GTAO's bent normals), ``thickness`` (world units), ``sectors`` and
     ``cosine`` (the bitmask's sector count and weighting)."""
@@ -76,6 +83,9 @@ class AOConstants:
     rotation_shift: float
     first_shift: float
     clamp_output: int
+    margin: int
+    noise_width: int
+    layer_count: int
     bias: float
     contrast: float
     normal_rays: int
@@ -438,8 +448,9 @@ def sector_bits(first: int, last: int) -> wp.int64:
 
 @wp.func
 def pixel_at(g: GBufferView, c: AOConstants, i: int, j: int, z: float) -> Pixel:
-    """:class:`Pixel` of covered texel ``(i, j)`` at depth ``z``: the same point, normal, radius and
-    draws as :func:`pixel_draws` gives."""
+    """:class:`Pixel` of covered texel ``(i, j)`` of the G-buffer arrays at depth ``z``: the same
+    point, normal, radius and draws as :func:`pixel_draws` gives to output pixel
+    ``(i - margin, j - margin)``."""
     q = Pixel()
     q.i = i
     q.j = j
@@ -454,7 +465,7 @@ def pixel_at(g: GBufferView, c: AOConstants, i: int, j: int, z: float) -> Pixel:
     q.first = float(1.0)
     q.rng = wp.uint32(0)
     if c.jitter != 0:
-        state = wp.rand_init(c.seed, j * g.depth.shape[1] + i)
+        state = wp.rand_init(c.seed, (j - c.margin) * c.noise_width + (i - c.margin))
         q.rotation = wrap_unit(wp.randf(state) + c.rotation_shift)
         q.first = wrap_unit(wp.randf(state) + c.first_shift)
         q.rng = state

@@ -19,7 +19,9 @@ The protocol. The generated kernel reads a covered pixel into a :class:`~hbao_wa
     A = finish(acc, pixel, c)                              # clamped to [0, 1] by the kernel
 
 ``read`` is :func:`~hbao_warp.ao.device.surface_at` (``reads="surface"``: the height field on the
-exact slice) or :func:`~hbao_warp.ao.device.texel_point` (``reads="texel"``: the texel's centre).
+exact slice) or :func:`~hbao_warp.ao.device.texel_point` (``reads="texel"``: the texel's centre);
+``reads="layers"`` reads every depth layer of the texel and calls ``layer_sample(s, pixel, c,
+front, back, front - p, |front - p|, offset, side)`` for each (``back`` 0: solid to the far plane).
 An estimator that marches its own rays (``march="custom"``, like the seed's "split") gives
 ``slice_march(acc, pixel, c, g, k) -> acc`` instead of ``begin_slice``/``sample``/``end_slice``.
 ``weighting`` says which reference it estimates (``"uniform"`` solid angle or ``"cosine"``), so the
@@ -55,6 +57,12 @@ The built-ins:
     of equal measure (cosine-weighted or solid angle), a sector is occluded when its centre lies in
     some sample's interval, and the slice's visibility is the fraction of free sectors. No falloff:
     scored against the reference with ``attenuation="none"``.
+``bitmask_layers``, cosine or uniform sectors (Bavoil and Sainz's multi-layer idea on the bitmask).
+    The bitmask's slices and sectors, but each step reads every depth layer of its texel with the
+    back face the rasteriser found behind it: a sample occludes only the angles between its real
+    front and back faces, so light passes behind a thin occluder and the surface beneath it is
+    seen. ``HBAOParams.layers`` (2 or more) says how many layers the rasteriser peels; beyond the
+    last one nothing is assumed.
 ``ssao_so`` (Shanmugam and Okan 2007), cosine.
     Every sample of an ``Nd`` x ``Ns`` polar kernel is the eye-space point of its texel, taken as a
     sphere whose cross-section is the world area of the kernel cell it stands for; a sphere of
@@ -100,7 +108,7 @@ from ..camera import project
 wp.set_module_options({"enable_backward": False})
 
 WEIGHTINGS = ("uniform", "cosine")
-READS = ("surface", "texel")
+READS = ("surface", "texel", "layers")
 MARCHES = ("screen", "custom")
 _SCREEN_FUNCS = ("start", "begin_slice", "sample", "end_slice", "finish")
 
@@ -125,6 +133,7 @@ class Estimator:
     slice_march: object = None
     active: object = None
     bent: object = None
+    layer_sample: object = None
     sides: int = 1
     reads: str = "surface"
     march: str = "screen"
@@ -151,6 +160,8 @@ class Estimator:
         if self.attenuation not in ("params", "none"):
             raise ValueError(f"{where}: attenuation must be 'params' or 'none', got {self.attenuation!r}")
         needed = ("start", "slice_march", "finish") if self.march == "custom" else _SCREEN_FUNCS
+        if self.reads == "layers":
+            needed = tuple(n for n in needed if n != "sample") + ("layer_sample",)
         for name in needed + tuple(n for n in ("active", "bent") if getattr(self, n) is not None):
             if not isinstance(getattr(self, name), wp.Function):
                 got = getattr(self, name)
@@ -475,12 +486,9 @@ def bitmask_active(s: BitmaskSlice) -> bool:
 
 
 @wp.func
-def bitmask_sample(s: BitmaskSlice, pixel: Pixel, c: AOConstants, q: wp.vec3, h: wp.vec3, r: float, offset: float,
-                   side: int) -> BitmaskSlice:
-    """The sample occludes the sectors whose centres lie between its front and back faces."""
-    back = q + c.thickness * wp.normalize(q) - pixel.p
-    a_front = slice_angle(h, s.view, s.t)
-    a_back = slice_angle(back, s.view, s.t)
+def occlude_sectors(s: BitmaskSlice, c: AOConstants, a_front: float, a_back: float) -> BitmaskSlice:
+    """Set the bits of the sectors whose centres lie between the slice angles of an occluder's
+    front and back faces."""
     a0 = wp.clamp(wp.min(a_front, a_back), s.lo, s.hi)
     a1 = wp.clamp(wp.max(a_front, a_back), s.lo, s.hi)
     # Sector k is occluded when its centre (k + 0.5) / N lies in [f0, f1): round both ends.
@@ -492,6 +500,26 @@ def bitmask_sample(s: BitmaskSlice, pixel: Pixel, c: AOConstants, q: wp.vec3, h:
     if last_bit > first_bit:
         s.bits = s.bits | sector_bits(first_bit, last_bit)
     return s
+
+
+@wp.func
+def bitmask_sample(s: BitmaskSlice, pixel: Pixel, c: AOConstants, q: wp.vec3, h: wp.vec3, r: float, offset: float,
+                   side: int) -> BitmaskSlice:
+    """The sample occludes the sectors between its front face and a back face ``thickness`` behind."""
+    back = q + c.thickness * wp.normalize(q) - pixel.p
+    return occlude_sectors(s, c, slice_angle(h, s.view, s.t), slice_angle(back, s.view, s.t))
+
+
+@wp.func
+def bitmask_layer_sample(s: BitmaskSlice, pixel: Pixel, c: AOConstants, front: wp.vec3, back: wp.vec3, h: wp.vec3,
+                         r: float, offset: float, side: int) -> BitmaskSlice:
+    """A depth layer occludes the sectors between its front and back faces as the rasteriser
+    found them; one with no back face is solid to the far plane, seen from P towards its own view
+    ray's direction."""
+    far = wp.normalize(front)
+    if back[2] != 0.0:
+        far = back - pixel.p
+    return occlude_sectors(s, c, slice_angle(h, s.view, s.t), slice_angle(far, s.view, s.t))
 
 
 @wp.func
@@ -579,7 +607,14 @@ SSAO_SO = Estimator("ssao_so", "cosine", start=spheres_start, begin_slice=sphere
                     doc="eye-space micro-spheres without visibility (Shanmugam and Okan 2007)")
 
 
-BUILTIN = {e.name: e for e in (HORIZON, SPLIT, GTAO, BITMASK, SSAO_SO)}
+BITMASK_LAYERS = Estimator("bitmask_layers", "cosine", start=view_slices_start, begin_slice=bitmask_begin,
+                           layer_sample=bitmask_layer_sample, end_slice=bitmask_end, finish=bitmask_finish,
+                           active=bitmask_active, sides=2, reads="layers", attenuation="none",
+                           options=("layers", "sectors", "sector_weighting"),
+                           doc="visibility bitmask over the rasteriser's depth layers and their back faces")
+
+
+BUILTIN = {e.name: e for e in (HORIZON, SPLIT, GTAO, BITMASK, SSAO_SO, BITMASK_LAYERS)}
 _REGISTRY: dict[str, Estimator] = dict(BUILTIN)
 
 

@@ -21,6 +21,7 @@ import warp as wp
 
 from ..params import ATTENUATION_CODE
 
+from ..camera import unproject
 from .device import (REL_EPS, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
                      smaller_difference, surface_at, texel_load, texel_point)
 from .estimators import Estimator
@@ -50,6 +51,7 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
     custom = est.march == "custom"
     two_sided = est.sides == 2
     texel = est.reads == "texel"
+    layered = est.reads == "layers"
     has_active = est.active is not None
     has_bent = est.bent is not None and not floor
     # wp.static needs a callable for every name even on branches that are compiled out.
@@ -61,9 +63,10 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
     active = est.active or est.start
     finish = est.finish
     bent = est.bent or est.start
+    layer_sample = est.layer_sample or est.start
 
     def ao_kernel(g: GBufferView, c: AOConstants, out: wp.array2d(dtype=float), bent_out: wp.array2d(dtype=wp.vec3)):
-        j, i = wp.tid()
+        j, i = wp.tid()  # the output pixel; (gi, gj) in the G-buffer arrays, past the guard band
         if wp.static(floor):
             out[j, i] = 0.0
         else:
@@ -71,10 +74,12 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
         if wp.static(has_bent):
             if c.want_bent != 0:
                 bent_out[j, i] = wp.vec3(0.0)
-        z = covered_depth(g.depth, g.mask, i, j)
+        gi = i + c.margin
+        gj = j + c.margin
+        z = covered_depth(g.depth, g.mask, gi, gj)
         if z == 0.0:
             return
-        pixel = wp.static(pixel_at)(g, c, i, j, z)
+        pixel = wp.static(pixel_at)(g, c, gi, gj, z)
         if wp.static(has_bent):
             if c.want_bent != 0:
                 bent_out[j, i] = pixel.n
@@ -103,13 +108,39 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
                                 qx = pixel.px + sign * offset * dx
                                 qy = pixel.py + sign * offset * dy
                             if wp.static(floor):
-                                loads += texel_load(g.depth, g.mask, qx, qy, i, j)
+                                loads += texel_load(g.depth, g.mask, qx, qy, gi, gj)
+                            elif wp.static(layered):
+                                # Every layer of the texel: its front face (layer 0 read on the
+                                # exact slice, as the one-layer estimators read it) and its back.
+                                ti = int(qx)
+                                tj = int(qy)
+                                if qx >= 0.0 and qy >= 0.0 and ti < g.depth.shape[1] and tj < g.depth.shape[0] and (
+                                        ti != gi or tj != gj):
+                                    for layer in range(c.layer_count):
+                                        zf = g.front[layer, tj, ti]
+                                        if not (zf > 0.0 and wp.isfinite(zf)):
+                                            break
+                                        front = unproject(float(ti) + 0.5, float(tj) + 0.5, zf, c.intr)
+                                        if layer == 0:
+                                            front = surface_at(g.depth, g.mask, qx, qy, gi, gj, pixel.p, pixel.n, c.intr)
+                                            if front[2] == 0.0:
+                                                break
+                                        zb = g.back[layer, tj, ti]
+                                        back = wp.vec3(0.0)
+                                        if zb > 0.0 and wp.isfinite(zb):
+                                            back = unproject(float(ti) + 0.5, float(tj) + 0.5, zb, c.intr)
+                                        h = front - pixel.p
+                                        r = wp.length(h)
+                                        if r < c.radius and r > REL_EPS * z:
+                                            s = wp.static(layer_sample)(s, pixel, c, front, back, h, r, offset, side)
+                                        if back[2] == 0.0:
+                                            break  # solid to the far plane: nothing behind it is seen
                             else:
                                 q = wp.vec3(0.0)
                                 if wp.static(texel):
-                                    q = texel_point(g.depth, g.mask, qx, qy, i, j, c.intr)
+                                    q = texel_point(g.depth, g.mask, qx, qy, gi, gj, c.intr)
                                 else:
-                                    q = surface_at(g.depth, g.mask, qx, qy, i, j, pixel.p, pixel.n, c.intr)
+                                    q = surface_at(g.depth, g.mask, qx, qy, gi, gj, pixel.p, pixel.n, c.intr)
                                 if q[2] == 0.0:
                                     continue  # outside, background or own texel: neither occludes nor stops
                                 h = q - pixel.p
@@ -192,12 +223,13 @@ def bitmask_thickness(radius: float, thickness: float | None = None) -> float:
 
 def ao_constants(params, shape, intrinsics, radius: float, max_radius_px: float | None = None, *,
                  clamp_output: bool = True, rotation_shift: float = 0.0, first_shift: float = 0.0,
-                 want_bent: bool = False) -> AOConstants:
+                 want_bent: bool = False, margin: int = 0, layer_count: int = 0) -> AOConstants:
     """The :class:`~hbao_warp.ao.device.AOConstants` of ``params`` for an (H, W) ``shape`` buffer
     with ``intrinsics`` and world ``radius``. The projected radius is capped at ``max_radius_px``
     (this buffer's pixels; None: ``params.max_radius_pixels``) and, for every estimator, at the
     buffer's diagonal: no sample can land further away, so a larger projected radius would only
-    step off the image."""
+    step off the image. ``margin``: the guard band of the G-buffer the kernel reads, whose
+    ``intrinsics`` these then are; ``shape`` stays the output's (the viewport's)."""
     c = AOConstants()
     c.intr = wp.vec4(*[float(x) for x in intrinsics])
     c.radius = float(radius)
@@ -212,6 +244,9 @@ def ao_constants(params, shape, intrinsics, radius: float, max_radius_px: float 
     c.rotation_shift = float(rotation_shift)
     c.first_shift = float(first_shift)
     c.clamp_output = int(bool(clamp_output))
+    c.margin = int(margin)
+    c.noise_width = int(shape[1])
+    c.layer_count = int(layer_count)
     c.bias = math.radians(params.angle_bias)
     c.contrast = float(params.contrast)
     c.normal_rays = int(params.normal_rays)
@@ -224,12 +259,26 @@ def ao_constants(params, shape, intrinsics, radius: float, max_radius_px: float 
     return c
 
 
-def gbuffer_view(depth, normal, mask) -> GBufferView:
+def gbuffer_view(depth, normal, mask, layers=None) -> GBufferView:
+    """The :class:`GBufferView` of these arrays, with the front and back depths of ``layers``
+    (a :class:`~hbao_warp.raster.DepthLayers`) or 1 x 1 x 1 stand-ins."""
     g = GBufferView()
     g.depth = depth
     g.normal = normal
     g.mask = mask
+    if layers is None:
+        g.front = g.back = _layer_stand_in(depth.device)
+    else:
+        g.front = layers.front_depth if layers.front_depth.device == depth.device else layers.front_depth.to(depth.device)
+        g.back = layers.back_depth if layers.back_depth.device == depth.device else layers.back_depth.to(depth.device)
     return g
+
+
+def _layer_stand_in(device) -> wp.array:
+    key = ("layers", str(device))
+    if key not in _STAND_INS:
+        _STAND_INS[key] = wp.zeros((1, 1, 1), dtype=float, device=device)
+    return _STAND_INS[key]
 
 
 def launch_ao(kernel: wp.Kernel, g: GBufferView, c: AOConstants, out, device, bent_out=None) -> None:
@@ -265,7 +314,7 @@ def check_finite(estimator: Estimator, out) -> None:
                          f"(the first at pixel x={i}, y={j}); its finish must return a finite visibility")
 
 
-_STAND_INS: dict[str, wp.array] = {}
+_STAND_INS: dict = {}
 
 
 def _bent_stand_in(device) -> wp.array:
