@@ -127,3 +127,24 @@ def init_warp() -> None:
     for line in lines:
         if "Could not find or load the NVIDIA CUDA driver" not in line:
             print(line, file=sys.stderr)
+
+
+# Bytes a rendered pixel takes at most, the device buffers of every stage together (G-buffer,
+# sort keys, raw, blurred and composited AO, the reference's float64 sums) with room for their
+# host copies: a frame is refused before anything is allocated when it cannot fit.
+FRAME_BYTES_PER_PIXEL = 256
+
+
+def check_frame_memory(width: int, height: int, device=None, what: str = "the image") -> None:
+    """Raise ``ValueError`` naming the size when a ``width`` x ``height`` frame's buffers would not
+    fit in the free memory of ``device`` (checked before they are allocated, so an impossible
+    size is one clear error instead of a failed allocation midway)."""
+    dev = resolve_device(device)
+    need = int(width) * int(height) * FRAME_BYTES_PER_PIXEL
+    try:
+        free = int(dev.free_memory)
+    except Exception:  # a device that cannot say: the allocation itself will tell
+        return
+    if free > 0 and need > free:
+        raise ValueError(f"{what} of {width}x{height} pixels needs about {need / 2**30:.3g} GiB on {dev.alias}, "
+                         f"which has {free / 2**30:.3g} GiB free; choose a smaller width and height")

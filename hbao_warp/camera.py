@@ -87,6 +87,9 @@ class Camera:
     def __post_init__(self):
         eye, target, up = _vec3("eye", self.eye), _vec3("target", self.target), _vec3("up", self.up)
         _check_image(self.width, self.height, self.fov_y)
+        for name, value in (("near", self.near), ("far", self.far)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{name} must be a number (the depth range is 0 < near < far), got {value!r}")
         near, far = float(self.near), float(self.far)
         if not (math.isfinite(near) and math.isfinite(far) and 0.0 < near < far):
             raise ValueError(f"near and far must satisfy 0 < near < far (finite), got near={near}, far={far}")

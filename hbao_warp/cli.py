@@ -10,6 +10,7 @@ import math
 import os
 import re
 import sys
+import warnings
 from pathlib import Path
 
 from .params import AO_RESOLUTIONS, ATTENUATIONS, ESTIMATORS, FORMULATIONS, NORMAL_SOURCES, SECTOR_WEIGHTINGS, HBAOParams
@@ -85,8 +86,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
 
 
-# Most rays a pixel `render --reference` traces (a 4K frame at this count is minutes on a GPU).
-MAX_REFERENCE_RAYS = 65536
+# Most rays a pixel `render --reference` traces: the reference's own bound, the same for the API and sweeps.
+from .reference import REFERENCE_MAX_SAMPLES as MAX_REFERENCE_RAYS  # noqa: E402
 
 
 def _add_render(sub):
@@ -263,16 +264,19 @@ def _scene_camera_params(args):
     _check_flags_apply(args, params)
     if args.reference_cache and args.reference is None:
         raise ValueError("--reference-cache keeps the traced references: give --reference RAYS too")
-    if args.reference is not None and not 1 <= args.reference <= MAX_REFERENCE_RAYS:
-        raise ValueError(f"--reference takes the rays a pixel of the reference, an integer in [1, {MAX_REFERENCE_RAYS}], "
-                         f"got {args.reference}")
+    if args.reference is not None:
+        from .reference import check_reference_work
+
+        check_reference_work(args.reference, camera.width, camera.height, "--reference")
     return scene, camera, params
 
 
 def cmd_render(args) -> int:
+    from ._device import check_frame_memory
     from .pipeline import render
 
     scene, camera, params = _scene_camera_params(args)
+    check_frame_memory(camera.width, camera.height, args.device, "--width x --height")
     result = render(scene, camera, params, device=args.device, smooth_normals=args.smooth_normals)
     # The frame is written before the reference is traced, so that a failed or stopped trace loses nothing.
     paths = result.save(args.out, prefix=scene.name)
@@ -305,8 +309,8 @@ def _reference_report(scene, camera, params, result, args) -> list:
     cached = False
     if args.reference_cache:
         path = reference_cache_path(scene, camera, result.radius, args.reference_cache, **kw)
-        cached = path.is_file()
         ref = reference_ao_cached(scene, camera, result.radius, args.reference_cache, path=path, **kw)
+        cached = ref.cached  # an entry that failed its checks was traced again
     else:
         ref = reference_ao(scene, camera, result.radius, **kw)
     paths = result.save(args.out, prefix=scene.name, reference=ref)  # written before anything is printed
@@ -388,27 +392,87 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("config", help="sweep TOML (see data/sweep_*.toml)")
     sw.add_argument("--out", help="CSV to append rows to (default: next to the config's output setting)")
     sw.add_argument("--device", help="Warp device")
+    sw.add_argument("--keep-errors", action="store_true",
+                    help="keep the rows of configurations that failed before (default: compute them again)")
+    sw.add_argument("--allow-outside-paths", action="store_true",
+                    help="let the TOML's output, pareto_png and reference_cache lie outside its folder, the "
+                    "current folder and --out's folder")
     sw.set_defaults(func=cmd_sweep)
     _add_tune(sub)
     return parser
 
 
+# What an OS error means for the user, by errno; the others keep the system's own words.
+_OS_ERROR_WORDS = {
+    "EEXIST": "a file is where a folder is needed",
+    "ENOTDIR": "a file is where a folder is needed",
+    "EISDIR": "is a folder, not a file",
+    "ENOSPC": "no space left on the device (nothing half-written was kept)",
+    "EDQUOT": "disk quota exceeded (nothing half-written was kept)",
+    "EROFS": "the file system is read-only",
+    "EACCES": "permission denied",
+    "EPERM": "operation not permitted",
+    "ENOENT": "no such file or folder",
+}
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line saying what went wrong: the message of a refused value, the path and the reason of
+    an OS error, what ran out for a failed allocation."""
+    import errno
+
+    if isinstance(exc, OSError) and exc.errno is not None:
+        name = errno.errorcode.get(exc.errno, "")
+        words = _OS_ERROR_WORDS.get(name, exc.strerror or str(exc))
+        where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+        text = f"{where}: {words}" if where else words
+    elif isinstance(exc, MemoryError):
+        text = "out of memory" + (f" ({exc})" if str(exc) else "") + "; choose a smaller image or fewer samples"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
+
+
+def _is_allocation_failure(exc: BaseException) -> bool:
+    """Warp reports a failed device allocation as a RuntimeError naming the bytes."""
+    return isinstance(exc, RuntimeError) and "allocate" in str(exc).lower()
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning (a cache entry set aside, a CSV line skipped) as one line of stderr."""
+    print(f"hbao-warp: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    """Run the command; every failure ends in one line on stderr: exit 2 for what the user can
+    change (a value, a path, a full disk, too little memory), 1 for a bug in the toolkit."""
     parser = build_parser()
     args = parser.parse_args(argv)
     from ._device import init_warp
 
-    init_warp()
     try:
-        return args.func(args)
-    except (ValueError, FileNotFoundError, ImportError) as exc:
-        print(f"hbao-warp: error: {exc}", file=sys.stderr)
-        return 2
+        with warnings.catch_warnings():
+            warnings.showwarning = _warning_line
+            init_warp()
+            return args.func(args)
     except BrokenPipeError:
         # The reader of stdout went away (`hbao-warp render | head`): each stage's files are written
         # before it prints, so end quietly, with stdout sent nowhere so that the interpreter's
         # final flush does not fail too.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except KeyboardInterrupt:
+        print("hbao-warp: interrupted (every file written so far is complete)", file=sys.stderr)
+        return 130
+    except (ValueError, ImportError, OSError, MemoryError) as exc:
+        print(f"hbao-warp: error: {describe_error(exc)}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if _is_allocation_failure(exc):
+            print(f"hbao-warp: error: out of memory: {describe_error(exc)}; choose a smaller image", file=sys.stderr)
+            return 2
+        print(f"hbao-warp: internal error: {type(exc).__name__}: {describe_error(exc)} (a bug in hbao-warp: "
+              f"please report it with the command line that gave it)", file=sys.stderr)
         return 1
 
 

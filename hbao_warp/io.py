@@ -19,8 +19,13 @@ can open and the caller's matplotlib backend is left alone. Every preview helper
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import os
+import re
+import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterator
 
 import matplotlib
 import matplotlib.image
@@ -44,6 +49,134 @@ ERROR_BACKGROUND_RGB = (0.5, 0.5, 0.5)
 ERROR_CMAP = "RdBu_r"
 # Default colour range of a signed AO error image: errors beyond it saturate.
 ERROR_LIMIT = 0.25
+
+
+# ------------------------------------------------------------------------------- atomic writes
+
+# A temporary file is named ``.<final name>.<pid>.<random>.tmp`` in the final file's folder, so a
+# later writer of the same folder can tell whose it was and remove it once that process is gone.
+_TEMP_PATTERN = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[^.]+\.tmp$")
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # a live process of another user
+        return True
+    return True
+
+
+def remove_stale_temps(folder, name: str | None = None) -> list[Path]:
+    """Remove the temporary files that :func:`atomic_path` left in ``folder`` from processes that
+    no longer run (killed mid-write); only those of final file ``name`` if given. Returns them."""
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for entry in entries:
+        m = _TEMP_PATTERN.match(entry.name)
+        if m is None or (name is not None and m["name"] != name) or not entry.is_file(follow_symlinks=False):
+            continue
+        if not _process_alive(int(m["pid"])):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+    return removed
+
+
+def _fsync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # a platform without folder descriptors: the rename is still atomic
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path) -> Iterator[Path]:
+    """A temporary path in ``path``'s folder to write the whole file to; when the block ends
+    without an exception it is flushed to disk and renamed to ``path``, otherwise removed.
+
+    Nothing half-written is ever found at ``path``, whatever stops the write (a full disk, an
+    error, a kill: a killed writer's temporary file is removed by the next write of ``path``).
+    A symlink at ``path`` is replaced, never followed. The parent folder is created if needed.
+    """
+    path = Path(path)
+    folder = path.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    if path.is_dir() and not path.is_symlink():
+        raise IsADirectoryError(21, "is a folder, not a file", str(path))
+    remove_stale_temps(folder, path.name)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # what an ordinary open() would have given
+        yield Path(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.filename is None and exc.errno is not None:
+            # A failed write() names no file (a full disk): name the one that was being written.
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
+    _fsync_folder(folder)
+
+
+@contextlib.contextmanager
+def atomic_open(path, mode: str = "wb", **kw):
+    """``open`` of a temporary file that becomes ``path`` when the block ends without an
+    exception (see :func:`atomic_path`)."""
+    if not mode.startswith("w"):
+        raise ValueError(f"mode must be a write mode ('w', 'wb', ...), got {mode!r}")
+    with atomic_path(path) as tmp, open(tmp, mode, **kw) as f:
+        yield f
+
+
+@contextlib.contextmanager
+def _library_output_captured() -> Iterator[list]:
+    """Collect what a library prints during the block, on file descriptor 2 (OpenEXR's C core)
+    and on ``sys.stdout`` (its Python binding), so that the caller can put it in its own message
+    instead of the reader seeing it loose on the terminal."""
+    import io as _stdio
+    import sys
+
+    lines: list[str] = []
+    printed = _stdio.StringIO()
+    try:
+        saved = os.dup(2)
+    except OSError:
+        saved = None
+    with tempfile.TemporaryFile() as sink, contextlib.redirect_stdout(printed):
+        if saved is not None:
+            sys.stderr.flush()
+            os.dup2(sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            if saved is not None:
+                os.dup2(saved, 2)
+                os.close(saved)
+            sink.seek(0)
+            text = printed.getvalue() + sink.read().decode("utf-8", "replace")
+            lines.extend(line.strip() for line in text.splitlines() if line.strip())
 
 
 # --------------------------------------------------------------------------------------- EXR
@@ -73,7 +206,8 @@ def write_exr(path, channels: dict[str, np.ndarray], attributes: dict | None = N
     """Write ``channels`` (name -> (H, W) or (H, W, 3) array) as one EXR file; return its path.
 
     ``attributes`` are extra header entries (str, int, float or a list of floats). The parent
-    folder is created if needed. Raises ``ValueError`` if the arrays do not share one (H, W).
+    folder is created if needed; the file is written whole or not at all (:func:`atomic_path`).
+    Raises ``ValueError`` if the arrays do not share one (H, W).
     """
     if not channels:
         raise ValueError("channels must hold at least one array")
@@ -106,24 +240,54 @@ def write_exr(path, channels: dict[str, np.ndarray], attributes: dict | None = N
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update(attributes or {})
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with OpenEXR.File(header, planes) as exr:
-        exr.write(str(path))
+    with atomic_path(path) as tmp, OpenEXR.File(header, planes) as exr:
+        try:
+            exr.write(str(tmp))
+        except RuntimeError as exc:  # OpenEXR reports a failed write (a full disk) in words only
+            raise _os_error_of(exc, path) from exc
     return path
 
 
-def _open_exr(path) -> "OpenEXR.File":
+# The system's words for an error, as OpenEXR quotes them, and its errno.
+_ERRNO_WORDS = {os.strerror(code): code for code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES,
+                                                      errno.EIO, errno.EFBIG)}
+
+
+def _os_error_of(exc: Exception, path: Path) -> OSError:
+    """The OSError (with its errno and the final path) that a library's RuntimeError describes."""
+    text = str(exc)
+    for words, code in _ERRNO_WORDS.items():
+        if words.lower() in text.lower():
+            return OSError(code, words, str(path))
+    return OSError(errno.EIO, f"could not write the EXR file: {text}", str(path))
+
+
+def _read_exr_file(path) -> tuple[dict[str, np.ndarray], dict]:
+    """The channels (regrouped) and the header of an EXR file; a missing, truncated or damaged
+    file is one ``ValueError`` naming the path and OpenEXR's first complaint (which it would
+    otherwise print on stderr itself)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"path {str(path)!r} is not an existing EXR file")
-    try:
-        # separate_channels keeps every channel on its own; we regroup them ourselves so that
-        # X/Y/Z vectors come back the same way as R/G/B colours.
-        import OpenEXR
+    import OpenEXR
 
-        return OpenEXR.File(str(path), separate_channels=True)
-    except Exception as exc:  # OpenEXR raises RuntimeError for unreadable files
-        raise ValueError(f"path {str(path)!r} is not a readable EXR file: {exc}") from exc
+    with _library_output_captured() as printed:
+        try:
+            # separate_channels keeps every channel on its own; we regroup them ourselves so that
+            # X/Y/Z vectors come back the same way as R/G/B colours.
+            with OpenEXR.File(str(path), separate_channels=True) as exr:
+                data = _channels_of(exr)
+                header = dict(exr.header())  # the File's own dict is emptied when it closes
+            failure = None
+        except Exception as exc:  # OpenEXR raises RuntimeError or ValueError for unreadable files
+            failure = exc
+    if failure is None and printed:  # pixels it could not read come back as zeros, with a warning
+        failure = printed[0]
+    if failure is not None:
+        reason = printed[-1] if printed else str(failure)
+        reason = reason.replace(f"{path}: ", "")
+        raise ValueError(f"path {str(path)!r} is not a readable EXR file (truncated or damaged?): {reason}")
+    return data, header
 
 
 def _channels_of(exr: "OpenEXR.File") -> dict[str, np.ndarray]:
@@ -160,8 +324,7 @@ def read_exr(path) -> dict[str, np.ndarray]:
     Float channels come back as float32, UINT channels as int32. Raises ``ValueError`` naming the
     path if the file is missing or unreadable.
     """
-    with _open_exr(path) as exr:
-        return _channels_of(exr)
+    return _read_exr_file(path)[0]
 
 
 # --------------------------------------------------------------------------------------- PNG
@@ -171,7 +334,8 @@ def write_png(path, image, vmin=None, vmax=None, cmap=None) -> Path:
     """Write an (H, W) grayscale or (H, W, 3) RGB image as an 8-bit RGB PNG; return its path.
 
     Values are mapped from [vmin, vmax] (default [0, 1]) to [0, 1] and clipped. ``cmap`` (a
-    matplotlib colormap name) colours a grayscale image; without it the image is grey.
+    matplotlib colormap name) colours a grayscale image; without it the image is grey. The file
+    is written whole or not at all (:func:`atomic_path`).
     Raises ``ValueError`` for non-finite values, a bad shape or vmax <= vmin.
     """
     image = np.asarray(image, dtype=np.float64)
@@ -197,8 +361,8 @@ def write_png(path, image, vmin=None, vmax=None, cmap=None) -> Path:
     # Quantise by rounding ourselves, so a round trip is off by at most half a step.
     rgb8 = np.round(rgb * 255.0).astype(np.uint8)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    matplotlib.image.imsave(path, rgb8, format="png")
+    with atomic_path(path) as tmp:
+        matplotlib.image.imsave(tmp, rgb8, format="png")
     return path
 
 
@@ -382,9 +546,7 @@ def load_gbuffer_exr(path) -> dict[str, np.ndarray]:
     int32, intrinsics (4,) float64 and, if stored, scene_width () float64. Raises ``ValueError``
     if the file is unreadable or lacks one of the G-buffer channels.
     """
-    with _open_exr(path) as exr:
-        data = _channels_of(exr)
-        header = dict(exr.header())  # the File's own dict is emptied when it closes
+    data, header = _read_exr_file(path)
     missing = [n for n in ("depth", "normal", "mask", "triangle_id") if n not in data]
     if missing or "intrinsics" not in header:
         what = ", ".join(missing + ([] if "intrinsics" in header else ["intrinsics attribute"]))

@@ -17,9 +17,11 @@ Design choices:
   round trip to world coordinates (and the float32 positions stay small near the camera).
 * Self-intersection: the ray starts at ``P + n * eps`` and hits closer than ``eps`` along the
   ray are ignored (the query starts ``eps`` further along the ray), with
-  ``eps = 1e-4 * (|P| + min(R, |P|))``, relative to the distance from the camera (float32
-  positions carry errors relative to it; capping R's share keeps a huge radius from pushing
-  the origin off the geometry). An open plane therefore gives exactly ``A = 1``. Occluders
+  ``eps = 1e-4 * (|P| + min(R, |P|)) + 32 * 2^-24 * max |v|``: a part relative to the distance
+  from the camera (float32 positions carry errors relative to it; capping R's share keeps a
+  huge radius from pushing the origin off the geometry), and a part for the rounding of the
+  view-space vertices ``v`` themselves, which holds when the eye is within 1e-6 of a surface
+  and ``|P|`` is tiny. An open plane therefore gives exactly ``A = 1``. Occluders
   nearer than ``eps`` (far below a pixel's footprint) are missed. The normal is taken as
   given: with interpolated (smooth) G-buffer normals, rays below a triangle's own plane see
   the mesh itself, so use geometric normals (the rasteriser's default) for ground truth.
@@ -39,10 +41,11 @@ Design choices:
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
-import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,12 +64,29 @@ WEIGHTINGS = ("uniform", "cosine")
 SAMPLERS = ("random", "stratified")
 WEIGHTING_CODE = {"uniform": 0, "cosine": 1}
 
-# Relative self-intersection offset: eps = EPS_REL * (|P| + min(R, |P|)).
+# Self-intersection offset: eps = EPS_REL * (|P| + min(R, |P|)) + mesh_eps, where mesh_eps is
+# EPS_MESH_ULPS float32 rounding steps of the largest view-space vertex coordinate: the triangles'
+# own rounding, which does not shrink with |P| when the eye is close to a surface.
 EPS_REL = 1e-4
+EPS_MESH_ULPS = 32
+
+
+def mesh_epsilon(view_points) -> float:
+    """The absolute part of the self-intersection offset for a mesh with these view-space vertices."""
+    return EPS_MESH_ULPS * 2.0**-24 * float(np.max(np.abs(np.asarray(view_points, dtype=np.float32))))
 # Batches a stratified run takes before its batch-mean error estimate is trusted for stopping.
 MIN_STRATIFIED_BATCHES = 8
-# Bump when the estimator changes, so disk caches made by an older version are not reused.
-CACHE_VERSION = 2
+# Bump when the estimator or the cache format changes, so entries made by an older version are
+# not reused (they are named by another key, and their recorded provenance differs).
+CACHE_VERSION = 3
+# The bounds on work, the same for the API, sweeps and the command line: rays a pixel, and rays
+# of one reference in all (a 1920x1080 frame at 32768 rays a pixel).
+REFERENCE_MAX_SAMPLES = 65536
+REFERENCE_MAX_RAYS = 2**36
+
+
+class ReferenceCacheWarning(UserWarning):
+    """A reference cache entry failed its checks: it was set aside and the reference traced again."""
 
 
 @dataclass
@@ -80,6 +100,7 @@ class ReferenceResult:
     mask: (H, W) bool coverage (the G-buffer's).
     radius, weighting, attenuation, sampler, seed: what was estimated.
     elapsed_ms: wall time of the call (mesh build and tracing; the G-buffer if rasterised here).
+    cached: True when :func:`reference_ao_cached` read it from its cache instead of tracing it.
     """
 
     visibility: np.ndarray
@@ -93,6 +114,7 @@ class ReferenceResult:
     elapsed_ms: float
     sampler: str = "random"
     seed: int = 0
+    cached: bool = False
 
     @property
     def max_stderr(self) -> float:
@@ -166,6 +188,7 @@ def _trace_batch(
     batch: int,
     batch_seed: int,
     eps_rel: float,
+    eps_abs: float,
     acc_sum: wp.array2d(dtype=wp.float64),
     acc_sq: wp.array2d(dtype=wp.float64),
     acc_batch_sq: wp.array2d(dtype=wp.float64),
@@ -176,7 +199,7 @@ def _trace_batch(
     p = unproject(float(i) + 0.5, float(j) + 0.5, depth[j, i], intr)
     n = wp.normalize(normal[j, i])
     frame = tangent_frame(n)
-    eps = eps_rel * (wp.length(p) + wp.min(radius, wp.length(p)))
+    eps = eps_rel * (wp.length(p) + wp.min(radius, wp.length(p))) + eps_abs
     origin = p + n * eps
 
     state = wp.rand_init(batch_seed, j * depth.shape[1] + i)
@@ -264,11 +287,11 @@ _MESH_CACHE: dict = {}
 _MESH_CACHE_SIZE = 4
 
 
-def _view_mesh(scene, camera: Camera, device) -> wp.Mesh:
+def _view_mesh(scene, camera: Camera, device) -> tuple[wp.Mesh, float]:
     key = (id(scene), camera, str(device))
     hit = _MESH_CACHE.get(key)
     if hit is not None and hit[0] is scene:
-        return hit[1]
+        return hit[1], hit[2]
     points = camera.to_view(scene.vertices).astype(np.float32)
     mesh = wp.Mesh(
         points=wp.array(points, dtype=wp.vec3, device=device),
@@ -276,8 +299,8 @@ def _view_mesh(scene, camera: Camera, device) -> wp.Mesh:
     )
     if len(_MESH_CACHE) >= _MESH_CACHE_SIZE:
         _MESH_CACHE.pop(next(iter(_MESH_CACHE)))
-    _MESH_CACHE[key] = (scene, mesh)
-    return mesh
+    _MESH_CACHE[key] = (scene, mesh, mesh_epsilon(points))
+    return mesh, _MESH_CACHE[key][2]
 
 
 def _batch_seed(seed: int, batch_index: int) -> int:
@@ -295,6 +318,18 @@ def _check_int(name, value, lo, hi=None):
         raise ValueError(f"{name} must be an integer {rng}, got {value!r}")
 
 
+def check_reference_work(samples, width: int, height: int, name: str = "samples") -> None:
+    """ValueError naming ``name`` unless ``samples`` rays a pixel of a ``width`` x ``height`` image
+    is within the bounds on work: 1 to ``REFERENCE_MAX_SAMPLES`` a pixel and at most
+    ``REFERENCE_MAX_RAYS`` in all."""
+    _check_int(f"{name} (rays a pixel of the reference)", samples, 1, REFERENCE_MAX_SAMPLES)
+    total = int(samples) * int(width) * int(height)
+    if total > REFERENCE_MAX_RAYS:
+        raise ValueError(f"{name}={samples} rays a pixel at {width}x{height} is {total:.3g} rays, more than the "
+                         f"limit of {REFERENCE_MAX_RAYS:.3g} (hbao_warp.reference.REFERENCE_MAX_RAYS); "
+                         f"trace fewer rays a pixel or a smaller image")
+
+
 def _validate(radius, weighting, attenuation, samples, target_stderr, batch, seed, sampler="random"):
     if not (isinstance(radius, (int, float, np.floating)) and not isinstance(radius, bool)
             and math.isfinite(radius) and radius > 0):
@@ -305,7 +340,7 @@ def _validate(radius, weighting, attenuation, samples, target_stderr, batch, see
         raise ValueError(f"attenuation must be one of {', '.join(map(repr, ATTENUATIONS))}; got {attenuation!r}")
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {', '.join(map(repr, SAMPLERS))}; got {sampler!r}")
-    _check_int("samples", samples, 1)
+    _check_int("samples", samples, 1, REFERENCE_MAX_SAMPLES)
     _check_int("batch", batch, 1)
     _check_int("seed", seed, 0, 2**31 - 1)
     if target_stderr is not None and not (
@@ -356,7 +391,7 @@ class RayTracer:
         self.radius = float(radius)
         self.weighting, self.attenuation = weighting, attenuation
         self.gbuffer, (self.depth, self.normal, self.mask) = _gbuffer_for(scene, camera, gbuffer, self.device)
-        self.mesh = _view_mesh(scene, camera, self.device)
+        self.mesh, self.eps_abs = _view_mesh(scene, camera, self.device)
         self.shape = (camera.height, camera.width)
         self.acc = [wp.zeros(self.shape, dtype=wp.float64, device=self.device) for _ in range(3)]
         self.visibility = wp.zeros(self.shape, dtype=wp.float32, device=self.device)
@@ -376,7 +411,8 @@ class RayTracer:
         wp.launch(_trace_batch, dim=self.shape, device=self.device,
                   inputs=[self.mesh.id, self.depth, self.normal, self.mask, wp.vec4(*self.gbuffer.intrinsics),
                           self.radius, WEIGHTING_CODE[self.weighting], ATTENUATION_CODE[self.attenuation],
-                          int(stratified), rays, _batch_seed(seed, batch_index), EPS_REL, *self.acc])
+                          int(stratified), rays, _batch_seed(seed, batch_index), EPS_REL, self.eps_abs,
+                          *self.acc])
 
     def statistics(self, batches: int, batch: int, stratified: bool = True, target_stderr: float | None = None) -> None:
         """``visibility`` and ``stderr`` from the sums of ``batches`` launches of ``batch`` rays, and
@@ -427,8 +463,9 @@ def reference_ao(
     attenuation:
         ``"quadratic"`` ``1 - r^2/R^2``, ``"linear"`` ``1 - r/R`` or ``"none"``.
     samples:
-        Most rays per pixel, >= 1; rounded up to whole batches (``batch`` is lowered to
-        ``samples`` if larger).
+        Most rays per pixel, 1 to ``REFERENCE_MAX_SAMPLES``, and at most ``REFERENCE_MAX_RAYS``
+        over the image (:func:`check_reference_work`); rounded up to whole batches (``batch`` is
+        lowered to ``samples`` if larger).
     target_stderr:
         Stop as soon as every covered pixel's standard error is at most this (> 0), checked
         after every batch from the second on (from the 8th with ``sampler="stratified"``).
@@ -443,6 +480,8 @@ def reference_ao(
     """
     t0 = time.perf_counter()
     _validate(radius, weighting, attenuation, samples, target_stderr, batch, seed, sampler)
+    check_scene_and_camera(scene, camera)
+    check_reference_work(samples, camera.width, camera.height)
     tracer = RayTracer(scene, camera, radius, weighting, attenuation, gbuffer=gbuffer, device=device)
     stratified = sampler == "stratified"
     batch = min(batch, samples)
@@ -479,68 +518,182 @@ def reference_ao(
 # -- disk cache -----------------------------------------------------------------------------
 
 
-def reference_key(scene, camera: Camera, radius, weighting="uniform", attenuation="quadratic", samples=256,
-                  target_stderr=None, batch=32, seed=0, gbuffer=None, sampler="random") -> str:
-    """Hex digest identifying a reference image: geometry, camera, estimator settings (and G-buffer)."""
-    check_scene_and_camera(scene, camera)
+def _scene_digest(scene) -> str:
     h = hashlib.sha256()
-    h.update(f"hbao-warp-reference-v{CACHE_VERSION}".encode())
     h.update(np.ascontiguousarray(scene.vertices, dtype=np.float32).tobytes())
     h.update(np.ascontiguousarray(scene.faces, dtype=np.int32).tobytes())
-    cam = (camera.eye, camera.target, camera.up, camera.fov_y, camera.width, camera.height, camera.near, camera.far)
-    settings = (float(radius), weighting, attenuation, int(samples),
-                None if target_stderr is None else float(target_stderr), int(batch), int(seed), sampler)
-    h.update(repr((cam, settings)).encode())
+    return h.hexdigest()
+
+
+def reference_provenance(scene, camera: Camera, radius, weighting="uniform", attenuation="quadratic", samples=256,
+                         target_stderr=None, batch=32, seed=0, gbuffer=None, sampler="random") -> dict:
+    """What a reference image is computed from, as plain JSON values: the cache format version,
+    the scene's hash, the camera (pose, field of view, resolution, depth range), the radius,
+    attenuation, weighting, samples, target_stderr, batch, seed, sampler, and a given
+    G-buffer's hash. A cache entry records it; the loader compares every field."""
+    check_scene_and_camera(scene, camera)
+    digest = None
     if gbuffer is not None:
         g = gbuffer.numpy()
+        h = hashlib.sha256()
         for name in ("depth", "normal", "mask"):
             h.update(np.ascontiguousarray(g[name]).tobytes())
-    return h.hexdigest()
+        digest = h.hexdigest()
+    return {
+        "format_version": CACHE_VERSION,
+        "scene_sha256": _scene_digest(scene),
+        "camera": {"eye": [float(x) for x in camera.eye], "target": [float(x) for x in camera.target],
+                   "up": [float(x) for x in camera.up], "fov_y": float(camera.fov_y), "near": float(camera.near),
+                   "far": float(camera.far)},
+        "resolution": [int(camera.width), int(camera.height)],
+        "radius": float(radius),
+        "attenuation": attenuation,
+        "weighting": weighting,
+        "samples": int(samples),
+        "target_stderr": None if target_stderr is None else float(target_stderr),
+        "batch": int(batch),
+        "seed": int(seed),
+        "sampler": sampler,
+        "gbuffer_sha256": digest,
+    }
+
+
+def _provenance_text(provenance: dict) -> str:
+    return json.dumps(provenance, sort_keys=True, separators=(",", ":"))
+
+
+def reference_key(scene, camera: Camera, radius, weighting="uniform", attenuation="quadratic", samples=256,
+                  target_stderr=None, batch=32, seed=0, gbuffer=None, sampler="random") -> str:
+    """Hex digest identifying a reference image: the hash of its :func:`reference_provenance`."""
+    provenance = reference_provenance(scene, camera, radius, weighting, attenuation, samples, target_stderr, batch,
+                                      seed, gbuffer, sampler)
+    return hashlib.sha256(_provenance_text(provenance).encode()).hexdigest()
+
+
+_KEYED = ("weighting", "attenuation", "samples", "target_stderr", "batch", "seed", "gbuffer", "sampler")
 
 
 def reference_cache_path(scene, camera: Camera, radius, cache_dir, **kw) -> Path:
     """Where :func:`reference_ao_cached` keeps the reference of these :func:`reference_ao` arguments."""
-    keyed = {k: kw[k] for k in ("weighting", "attenuation", "samples", "target_stderr", "batch", "seed",
-                                "gbuffer", "sampler") if k in kw}
+    keyed = {k: kw[k] for k in _KEYED if k in kw}
     return Path(cache_dir) / f"{reference_key(scene, camera, radius, **keyed)}.npz"
+
+
+class _BadEntry(Exception):
+    """Why a cache entry cannot be used."""
+
+
+_ENTRY_FIELDS = ("visibility", "stderr", "samples", "converged", "mask", "radius", "weighting", "attenuation",
+                 "elapsed_ms", "sampler", "seed", "provenance")
+
+
+def _read_entry(path: Path, provenance: dict, mask) -> ReferenceResult:
+    """The cache entry at ``path``, checked against what it must be; raises ``_BadEntry``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in _ENTRY_FIELDS if k not in z.files]
+            if missing:
+                raise _BadEntry(f"lacks {', '.join(missing)} (written by an older version or damaged)")
+            data = {k: z[k] for k in _ENTRY_FIELDS}
+    except _BadEntry:
+        raise
+    except Exception as exc:  # a truncated, zeroed or foreign file: zipfile, zlib and numpy errors alike
+        raise _BadEntry(f"is not a readable cache entry ({type(exc).__name__}: {exc})") from None
+    try:
+        recorded = json.loads(str(data["provenance"]))
+    except ValueError:
+        raise _BadEntry("has an unreadable provenance record") from None
+    if not isinstance(recorded, dict):
+        raise _BadEntry("has an unreadable provenance record")
+    for name, want in provenance.items():
+        if recorded.get(name) != want:
+            raise _BadEntry(f"was computed with {name} = {recorded.get(name)!r}, not {want!r}")
+    shape = tuple(provenance["resolution"][::-1])
+    vis, err, cov = data["visibility"], data["stderr"], data["mask"]
+    for name, array, kinds in (("visibility", vis, "f"), ("stderr", err, "f"), ("mask", cov, "b")):
+        if array.shape != shape or array.dtype.kind != kinds:
+            raise _BadEntry(f"holds {name} of shape {array.shape} and dtype {array.dtype}, not {shape} "
+                            f"{'float' if kinds == 'f' else 'bool'}")
+    if not (np.all(np.isfinite(vis)) and np.all(np.isfinite(err))):
+        raise _BadEntry("holds values that are not finite")
+    if vis.size and (vis.min() < 0.0 or vis.max() > 1.0):
+        raise _BadEntry(f"holds a visibility outside [0, 1] ({float(vis.min()):.4g} to {float(vis.max()):.4g})")
+    if err.size and err.min() < 0.0:
+        raise _BadEntry("holds a negative standard error")
+    if mask is not None and not np.array_equal(cov, mask):
+        raise _BadEntry("covers other pixels than the G-buffer")
+    samples = data["samples"]
+    if samples.shape != () or samples.dtype.kind not in "iu" or not 1 <= int(samples) <= provenance["samples"] + \
+            provenance["batch"]:
+        raise _BadEntry(f"says it took {samples!r} rays a pixel")
+    for name in ("radius", "weighting", "attenuation", "sampler", "seed"):
+        value = data[name].item() if data[name].shape == () else None
+        if value != provenance[name]:
+            raise _BadEntry(f"holds {name} = {value!r}, not {provenance[name]!r}")
+    return ReferenceResult(
+        visibility=vis.astype(np.float32, copy=False),
+        stderr=err.astype(np.float32, copy=False),
+        samples=int(samples),
+        converged=bool(data["converged"]),
+        mask=cov.astype(bool),
+        radius=float(data["radius"]),
+        weighting=str(data["weighting"]),
+        attenuation=str(data["attenuation"]),
+        elapsed_ms=float(data["elapsed_ms"]),
+        sampler=str(data["sampler"]),
+        seed=int(data["seed"]),
+        cached=True,
+    )
+
+
+def _set_aside(path: Path) -> Path:
+    """Move a failed entry out of the way (kept for inspection, never read again)."""
+    aside = path.with_name(path.name + ".rejected")
+    try:
+        os.replace(path, aside)
+    except FileNotFoundError:  # another process set it aside first
+        pass
+    return aside
 
 
 def reference_ao_cached(scene, camera: Camera, radius, cache_dir, path=None, **kw) -> ReferenceResult:
     """:func:`reference_ao`, stored in ``cache_dir`` as ``<key>.npz`` and loaded from there if present.
 
-    The key hashes the vertices, faces, camera, radius, weighting, attenuation, samples,
-    target_stderr, batch, seed and sampler (and a given G-buffer's contents), not the device.
-    ``path``, if given, is :func:`reference_cache_path` of the same arguments (not hashed again).
+    The key hashes the :func:`reference_provenance` (vertices, faces, camera, radius, weighting,
+    attenuation, samples, target_stderr, batch, seed, sampler, a given G-buffer's contents), not
+    the device. ``path``, if given, is :func:`reference_cache_path` of the same arguments (not
+    hashed again). An entry is used only if its recorded provenance equals this call's and its
+    arrays have the camera's shape, finite values, visibility in [0, 1] and the G-buffer's
+    coverage; otherwise it is set aside as ``<key>.npz.rejected``, named in a
+    :class:`ReferenceCacheWarning`, and the reference is traced again. Entries are written whole
+    or not at all.
     """
+    from .io import atomic_open, remove_stale_temps
+
+    keyed = {k: kw[k] for k in _KEYED if k in kw}
+    provenance = reference_provenance(scene, camera, radius, **keyed)
     cache_dir = Path(cache_dir)
-    path = reference_cache_path(scene, camera, radius, cache_dir, **kw) if path is None else Path(path)
+    path = cache_dir / f"{hashlib.sha256(_provenance_text(provenance).encode()).hexdigest()}.npz" if path is None \
+        else Path(path)
+    # Made before the trace, so that a file in the way is an error now, not after minutes of tracing.
+    path.parent.mkdir(parents=True, exist_ok=True)
+    gbuffer = kw.get("gbuffer")
     if path.exists():
-        with np.load(path, allow_pickle=False) as z:
-            return ReferenceResult(
-                visibility=z["visibility"],
-                stderr=z["stderr"],
-                samples=int(z["samples"]),
-                converged=bool(z["converged"]),
-                mask=z["mask"].astype(bool),
-                radius=float(z["radius"]),
-                weighting=str(z["weighting"]),
-                attenuation=str(z["attenuation"]),
-                elapsed_ms=float(z["elapsed_ms"]),
-                sampler=str(z["sampler"]),
-                seed=int(z["seed"]),
-            )
+        try:
+            return _read_entry(path, provenance, None if gbuffer is None else gbuffer.mask.numpy().astype(bool))
+        except _BadEntry as bad:
+            aside = _set_aside(path)
+            warnings.warn(f"reference cache entry {path} {bad}: set aside as {aside.name} and traced again",
+                          ReferenceCacheWarning, stacklevel=2)
     result = reference_ao(scene, camera, radius, **kw)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    # Write to a temporary file and rename, so a concurrent reader never sees half a file.
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as f:
+    remove_stale_temps(path.parent)
+    with atomic_open(path, "wb") as f:
         np.savez_compressed(
             f, visibility=result.visibility, stderr=result.stderr, samples=result.samples,
             converged=result.converged, mask=result.mask, radius=result.radius, weighting=result.weighting,
             attenuation=result.attenuation, elapsed_ms=result.elapsed_ms, sampler=result.sampler,
-            seed=result.seed,
+            seed=result.seed, provenance=_provenance_text(provenance),
         )
-    os.replace(tmp, path)
     return result
 
 
@@ -609,10 +762,12 @@ def reference_ao_embree(
     n = g["normal"][mask].astype(np.float64)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     frames = _tangent_frames_np(n)
+    view_points = camera.to_view(scene.vertices)
     eps = EPS_REL * (np.linalg.norm(p, axis=-1) + np.minimum(radius, np.linalg.norm(p, axis=-1)))
+    eps = eps + mesh_epsilon(view_points)
     origin = p + n * eps[:, None]
 
-    mesh = trimesh.Trimesh(camera.to_view(scene.vertices), scene.faces, process=False)
+    mesh = trimesh.Trimesh(view_points, scene.faces, process=False)
     tracer = RayMeshIntersector(mesh)
     rng = np.random.default_rng(seed)
     count = len(p)

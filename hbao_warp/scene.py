@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import io
 import math
+import os
 import warnings
 import zlib
 from dataclasses import dataclass, field
@@ -81,17 +82,31 @@ def check_scene(scene) -> None:
                          f"got {type(scene).__name__}")
 
 
+# The scene widths float32 renders and traces right (docs/precision.md, "Scale invariance"): AO does
+# not change with the scale, but outside this range the G-buffer's normals and the ray tracer's
+# hits lose their accuracy, so such a scene is refused rather than given a wrong or blank image.
+SCENE_WIDTH_RANGE = (1e-8, 1e9)
+
+
 def check_scene_and_camera(scene, camera) -> None:
-    """:func:`check_scene`, and ValueError unless ``camera`` is a :class:`~hbao_warp.Camera`."""
+    """:func:`check_scene`, ValueError unless ``camera`` is a :class:`~hbao_warp.Camera`, and
+    ValueError for a scene whose width lies outside ``SCENE_WIDTH_RANGE``."""
     check_scene(scene)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a hbao_warp.Camera, got {type(camera).__name__}")
+    lo, hi = SCENE_WIDTH_RANGE
+    if not lo <= scene.width <= hi:
+        raise ValueError(f"scene {scene.name!r} has width {scene.width:.3g}, outside the supported range [{lo:g}, "
+                         f"{hi:g}] (float32 loses the geometry there; AO does not depend on the scale: give the "
+                         f"scene and the camera other units, e.g. Scene.transformed(scale=...))")
 
 
 # -------------------------------------------------------------------------------------------------
 # Loading meshes from files
 
 MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".glb")
+# Most bytes a mesh file may hold, unpacked if gzipped (the full Stanford Dragon is 34 MB of text).
+MAX_MESH_BYTES = 2**30
 
 
 def load_scene(path) -> Scene:
@@ -102,8 +117,11 @@ def load_scene(path) -> Scene:
     of a multi-mesh file (GLB) are merged into one soup with each node's transform applied.
 
     Raises ``ValueError`` naming the path for a missing file, an unknown extension, a file that
-    does not parse, and a mesh with no triangles, non-finite vertices or out-of-range indices.
+    does not parse, a file (unpacked) larger than ``MAX_MESH_BYTES``, and a mesh with no
+    triangles, non-finite vertices, fractional or out-of-range indices.
     """
+    if not isinstance(path, (str, os.PathLike)) or not str(path):
+        raise ValueError(f"path must be a mesh file path (str or pathlib.Path), got {path!r}")
     path = Path(path).expanduser()
     if not path.exists():
         raise ValueError(f"mesh file {str(path)!r} does not exist")
@@ -119,12 +137,21 @@ def load_scene(path) -> Scene:
         )
     name = stripped[: len(stripped) - len(ext)]
 
-    data = path.read_bytes()
+    limit = f"{MAX_MESH_BYTES:,} bytes (hbao_warp.scene.MAX_MESH_BYTES)"
+    if path.stat().st_size > MAX_MESH_BYTES:
+        raise ValueError(f"mesh file {str(path)!r} is larger than the limit of {limit}")
     if gzipped:
+        # Unpacked in a bounded read: a small file that inflates without end is refused, not
+        # decompressed into all the memory there is.
         try:
-            data = gzip.decompress(data)
+            with gzip.open(path, "rb") as f:
+                data = f.read(MAX_MESH_BYTES + 1)
         except (OSError, EOFError, zlib.error) as exc:
             raise ValueError(f"mesh file {str(path)!r} is not valid gzip data: {exc}") from exc
+        if len(data) > MAX_MESH_BYTES:
+            raise ValueError(f"mesh file {str(path)!r} unpacks to more than the limit of {limit}")
+    else:
+        data = path.read_bytes()
     try:
         if ext == ".obj":
             vertices, faces = _read_obj(data)
@@ -206,8 +233,12 @@ def _read_ascii_ply_triangles(data: bytes) -> tuple[np.ndarray, np.ndarray] | No
         return None
     table = values[:n_vertex_values].reshape(n_vertices, len(vertex_props))
     face_rows = values[n_vertex_values:].reshape(n_faces, 4)
-    if not np.all(face_rows[:, 0] == 3) or not np.all(face_rows == np.round(face_rows)):
+    if not np.all(face_rows[:, 0] == 3):
         return None
+    fractional = np.flatnonzero(np.any(face_rows != np.round(face_rows), axis=1))
+    if fractional.size:  # trimesh would truncate them to other vertices
+        k = int(fractional[0])
+        raise ValueError(f"face {k} has indices {face_rows[k, 1:].tolist()}: vertex indices must be whole numbers")
     xyz = table[:, [names.index("x"), names.index("y"), names.index("z")]]
     return xyz, face_rows[:, 1:].astype(np.int64)
 

@@ -30,10 +30,18 @@ What the columns mean:
   removed a parameter: :func:`current_key`).
 
 Failures: a configuration that raises an ``Exception`` is recorded as a row with the message
-in the ``error`` column and empty scores, and the sweep goes on; such rows count as done, so a
-rerun skips them unless ``retry_errors=True``. ``KeyboardInterrupt`` and other
-``BaseException``\\ s are re-raised; every finished row is already on disk by then (each row is
-flushed and fsync'd as soon as it is computed), so a rerun resumes where the sweep stopped.
+in the ``error`` column and empty scores, and the sweep goes on; a rerun computes such rows again
+(the failure may have been transient) unless ``keep_errors=True``. An ``OSError`` or
+``MemoryError`` (a full disk, a read-only folder: no fault of the configuration) stops the sweep,
+as do ``KeyboardInterrupt`` and other ``BaseException``\\ s; every finished row is already on disk
+by then (each row is flushed and fsync'd as soon as it is computed), so a rerun resumes where the
+sweep stopped. Options that no configuration could run with (``converged_directions = 1000``,
+``reference_seed = -1``) are refused before anything is computed.
+
+Safety: a CSV is only ever appended to, or replaced whole by rename, and only once its header
+shows it is a sweep CSV; a sweep holds ``<csv>.lock`` (naming its process) while it runs, so a
+second sweep of the same CSV is refused; lines of a CSV that do not parse are skipped with a
+warning naming the file and the line.
 """
 
 from __future__ import annotations
@@ -43,8 +51,9 @@ import io as _stdio
 import itertools
 import math
 import os
+import socket
 import sys
-import tempfile
+import warnings
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -52,7 +61,8 @@ import numpy as np
 
 from . import ao as _ao
 from . import metrics, pipeline, reference
-from ._device import resolve_device
+from ._device import check_frame_memory, resolve_device
+from .io import atomic_open, atomic_path, remove_stale_temps
 from .camera import Camera
 from .baselines import reference_settings
 from .params import HBAOParams
@@ -320,7 +330,7 @@ def _format_line(values) -> bytes:
 
 def parse_row(raw: dict) -> dict:
     """A CSV row (strings) with its numbers, booleans and missing values typed: an empty float is
-    NaN, an empty integer None."""
+    NaN, an empty integer None. A value that is not a number raises ``ValueError`` naming its column."""
     row = {}
     for name in COLUMNS:
         text = raw.get(name, "")
@@ -329,57 +339,139 @@ def parse_row(raw: dict) -> dict:
             row[name] = text
         elif name in _BOOL_COLUMNS:
             row[name] = text == "True"
-        elif name in _INT_COLUMNS:
-            row[name] = int(text) if text else None
         else:
-            row[name] = float(text) if text else math.nan
+            try:
+                if name in _INT_COLUMNS:
+                    row[name] = int(text) if text else None
+                else:
+                    row[name] = float(text) if text else math.nan
+            except ValueError:
+                raise ValueError(f"column {name} holds {text!r}, not a number") from None
     return row
+
+
+class SweepCSVWarning(UserWarning):
+    """A line of a sweep CSV that does not parse was skipped (its configuration counts as not done)."""
+
+
+def _parse_rows(path: Path, text: str, header: list) -> list[dict]:
+    """The rows of a sweep CSV's ``text`` (its header line included) with ``header`` as columns;
+    a line with another number of fields, a value that is not a number or no key is skipped, with
+    a :class:`SweepCSVWarning` naming ``path`` and the line."""
+    reader = csv.reader(_stdio.StringIO(text))
+    next(reader, None)
+    rows = []
+    for record in reader:
+        line = reader.line_num
+        if not record:
+            continue
+        try:
+            if len(record) != len(header):
+                raise ValueError(f"{len(record)} fields, not {len(header)}")
+            row = parse_row(dict(zip(header, record)))
+            if not row["key"]:
+                raise ValueError("no key")
+        except ValueError as exc:
+            warnings.warn(f"{path}:{line}: skipped a malformed row ({exc})", SweepCSVWarning, stacklevel=3)
+            continue
+        rows.append(row)
+    return rows
+
+
+def _header_of(path: Path, data: bytes) -> list:
+    """The columns named by the first line of ``data``; ValueError naming ``path`` when it is no CSV
+    a sweep wrote (it is then left exactly as it is)."""
+    first = data.split(b"\n", 1)[0]
+    try:
+        header = next(csv.reader([first.decode("utf-8")]), [])
+    except (UnicodeDecodeError, csv.Error):
+        header = None
+    if header not in (COLUMNS, [c for c in COLUMNS if c not in ADDED_COLUMNS]):
+        shown = header if header is not None else "not text"
+        raise ValueError(f"out_csv {str(path)!r} has other columns than a sweep writes; give a new file "
+                         f"(its columns: {shown})")
+    return header
 
 
 def _prepare_csv(path: Path) -> list[dict]:
     """Rows already in ``path``, after cutting a trailing partial line; a new file gets the header.
 
-    A line without its newline is a row whose write was interrupted: it is cut away so the rerun
-    recomputes that configuration.
+    Nothing is written to a file until its header shows it is a sweep CSV. A line without its
+    newline is a row whose write was interrupted: it is cut away so the rerun recomputes that
+    configuration.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists():
-        with open(path, "r+b") as f:
-            data = f.read()
-            if data and not data.endswith(b"\n"):
-                keep = data.rfind(b"\n") + 1
-                f.truncate(keep)
-                data = data[:keep]
-                f.flush()
-                os.fsync(f.fileno())
-    else:
-        data = b""
+    data = path.read_bytes() if path.exists() else b""
     if not data:
-        with open(path, "wb", buffering=0) as f:
+        with atomic_open(path, "wb") as f:
             f.write(_format_line(COLUMNS))
-            os.fsync(f.fileno())
         return []
-    reader = csv.DictReader(_stdio.StringIO(data.decode("utf-8")))
-    if reader.fieldnames == [c for c in COLUMNS if c not in ADDED_COLUMNS]:
-        rows = [parse_row(r) for r in reader]  # the added scores read as NaN: not computed then
+    header = _header_of(path, data)
+    if not data.endswith(b"\n"):
+        keep = data.rfind(b"\n") + 1
+        with open(path, "r+b") as f:
+            f.truncate(keep)
+            os.fsync(f.fileno())
+        data = data[:keep]
+    rows = _parse_rows(path, data.decode("utf-8", "replace"), header)
+    if header != COLUMNS:  # an earlier version's columns: the added scores read as NaN (not computed then)
         _rewrite_without(path, rows)
-        return rows
-    if reader.fieldnames != COLUMNS:
-        raise ValueError(f"out_csv {str(path)!r} has other columns than a sweep writes; give a new file "
-                         f"(its columns: {reader.fieldnames})")
-    return [parse_row(r) for r in reader]
+    return rows
 
 
 def _rewrite_without(path: Path, rows: list[dict]) -> None:
     """Replace ``path`` by a file holding the header and ``rows`` (atomically, by rename)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".csv.tmp")
-    with os.fdopen(fd, "wb") as f:
+    with atomic_open(path, "wb") as f:
         f.write(_format_line(COLUMNS))
         for r in rows:
             f.write(_format_line([r[c] for c in COLUMNS]))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+
+
+class SweepLock:
+    """``<csv>.lock`` held (``flock``) while a sweep writes its CSV: a second sweep of the same CSV
+    is refused with the process that holds it. The kernel drops the lock when the holder ends,
+    however it ends, so a killed sweep never leaves it held; the file is removed on release."""
+
+    def __init__(self, csv_path: Path):
+        self.path = csv_path.with_name(csv_path.name + ".lock")
+        self._fd = None
+
+    def __enter__(self):
+        import fcntl
+
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 200).decode("utf-8", "replace").strip() or "another process"
+                os.close(fd)
+                raise ValueError(f"out_csv {str(self.path.with_suffix(''))!r} is being written by another sweep "
+                                 f"({holder}, holding {self.path.name}); wait for it to end or give another "
+                                 f"output") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:  # not a file a releasing holder removed meanwhile
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"process {os.getpid()} on {socket.gethostname()}\n".encode())
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        os.close(self._fd)
+        self._fd = None
+        return False
 
 
 def _append_row(f, row: dict) -> dict:
@@ -393,13 +485,15 @@ def _append_row(f, row: dict) -> dict:
 
 
 def read_csv(path) -> list[dict]:
-    """All complete rows of a sweep CSV, typed (see :func:`parse_row`)."""
+    """All complete rows of a sweep CSV, typed (see :func:`parse_row`); malformed lines are
+    skipped with a :class:`SweepCSVWarning` naming the file and the line."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"path {str(path)!r} is not an existing sweep CSV")
-    text = path.read_bytes()
-    text = text[: text.rfind(b"\n") + 1].decode("utf-8")
-    return [parse_row(r) for r in csv.DictReader(_stdio.StringIO(text))]
+    data = path.read_bytes()
+    header = _header_of(path, data)
+    data = data[: data.rfind(b"\n") + 1]
+    return _parse_rows(path, data.decode("utf-8", "replace"), header)
 
 
 # ------------------------------------------------------------------------------ decomposition
@@ -489,9 +583,34 @@ def decompose_error(scene, camera, params: HBAOParams, reference, device=None, *
 # ----------------------------------------------------------------------------------- sweep
 
 
-def _check_int(name, value, lo):
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+def _check_int(name, value, lo, hi=None):
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
+        rng = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be an integer {rng}, got {value!r}")
+
+
+def _check_options(configs, dev, repeats, warmup, reference_samples, reference_stderr, reference_seed, decompose,
+                   converged_directions, converged_steps, keep_errors) -> None:
+    """Refuse, before anything is computed, an option that would fail every configuration."""
+    _check_int("warmup", warmup, 0)
+    least = MIN_REPEATS_CUDA if dev.is_cuda else MIN_REPEATS_CPU
+    _check_int(f"repeats (on {'CUDA' if dev.is_cuda else 'the CPU'})", repeats, least)
+    _check_int("reference_seed", reference_seed, 0, 2**31 - 1)
+    if reference_stderr is not None and (isinstance(reference_stderr, bool)
+                                         or not isinstance(reference_stderr, (int, float))
+                                         or not (math.isfinite(reference_stderr) and reference_stderr > 0)):
+        raise ValueError(f"reference_stderr must be a finite number > 0 or absent, got {reference_stderr!r}")
+    for name, value in (("decompose", decompose), ("keep_errors", keep_errors)):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+    if decompose:
+        _check_int("converged_directions", converged_directions, 1, 256)
+        _check_int("converged_steps", converged_steps, 1, 256)
+    sizes = sorted({(c.camera.width, c.camera.height) for c in configs})
+    _check_int("reference_samples", reference_samples, 1, reference.REFERENCE_MAX_SAMPLES)
+    for w, h in sizes:
+        reference.check_reference_work(reference_samples, w, h, "reference_samples")
+        check_frame_memory(w, h, dev, "a sweep resolution")
 
 
 def _scores(prefix_suffix: str, scores: dict) -> dict:
@@ -570,7 +689,7 @@ def sweep(
     converged_directions: int = CONVERGED_DIRECTIONS,
     converged_steps: int = CONVERGED_STEPS,
     progress: bool = True,
-    retry_errors: bool = False,
+    keep_errors: bool = False,
     base_dir=".",
 ) -> list[dict]:
     """Render, time and score every configuration of ``grid`` for every scene; append rows to ``out_csv``.
@@ -585,7 +704,8 @@ def sweep(
         ``{key: list}`` (see :func:`parse_grid`); scalars are fixed parameters.
     out_csv:
         The CSV. Rows already in it (by ``key``) are not recomputed; a trailing partial line is
-        cut away first.
+        cut away first, and malformed lines are skipped (named in a warning). A file that is not
+        a sweep CSV is refused untouched; ``<out_csv>.lock`` keeps a second sweep off it.
     reference_cache:
         Folder of cached reference images (default: ``reference_cache/`` beside ``out_csv``). The
         reference is ray traced once per scene, camera, resolution, radius and attenuation.
@@ -601,8 +721,9 @@ def sweep(
         converged answer, computed once per scene, resolution and non-sampling parameters.
     progress:
         Show a tqdm progress bar (on stderr).
-    retry_errors:
-        Recompute configurations whose earlier row holds an error (those rows are removed).
+    keep_errors:
+        Keep the rows of configurations that failed in an earlier run instead of computing them
+        again (by default they are removed and recomputed: the failure may have been transient).
     base_dir:
         Folder that relative scene TOML paths are relative to.
 
@@ -610,16 +731,26 @@ def sweep(
     ones as written), typed, in grid order. See the module docstring for the columns.
     """
     dev = resolve_device(device)
-    _check_int("warmup", warmup, 0)
-    least = MIN_REPEATS_CUDA if dev.is_cuda else MIN_REPEATS_CPU
-    _check_int(f"repeats (on {'CUDA' if dev.is_cuda else 'the CPU'})", repeats, least)
-    _check_int("reference_samples", reference_samples, 1)
     configs = expand(resolve_scenes(scenes, base_dir), grid)
+    _check_options(configs, dev, repeats, warmup, reference_samples, reference_stderr, reference_seed, decompose,
+                   converged_directions, converged_steps, keep_errors)
     out_csv = Path(out_csv)
     cache_dir = Path(reference_cache) if reference_cache is not None else out_csv.parent / "reference_cache"
+    if out_csv.is_dir():
+        raise ValueError(f"out_csv {str(out_csv)!r} is a folder; give the path of a CSV file")
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    with SweepLock(out_csv):
+        return _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_samples, reference_stderr,
+                             reference_seed, decompose, converged_directions, converged_steps, progress, keep_errors)
 
+
+def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_samples, reference_stderr,
+                  reference_seed, decompose, converged_directions, converged_steps, progress, keep_errors):
+    # What killed writers left: a temporary CSV rewrite or cache entry of a process that is gone.
+    remove_stale_temps(out_csv.parent, out_csv.name)
+    remove_stale_temps(cache_dir)
     existing = _prepare_csv(out_csv)
-    if retry_errors and any(r["error"] for r in existing):
+    if not keep_errors and any(r["error"] for r in existing):
         existing = [r for r in existing if not r["error"]]
         _rewrite_without(out_csv, existing)
     done = {current_key(r["key"]): r for r in existing}
@@ -649,6 +780,8 @@ def sweep(
 
     from tqdm.auto import tqdm
 
+    if not todo:  # nothing to write: the CSV is not even opened for writing
+        return [done[c.key] for c in configs]
     new_rows = {}
     with open(out_csv, "ab", buffering=0) as f, tqdm(
         total=len(configs), initial=len(configs) - len(todo), disable=not progress, desc="sweep",
@@ -658,6 +791,8 @@ def sweep(
             bar.set_postfix_str(f"{cfg.scene.name} {cfg.camera.width}x{cfg.camera.height} {config_label(_label_fields(cfg))}")
             try:
                 row = _run_configuration(cfg, dev, repeats, warmup, ref_for, decompose, conv_for)
+            except (OSError, MemoryError):  # the machine's fault, not the configuration's: stop, rerun later
+                raise
             except Exception as exc:  # recorded, not fatal: one bad configuration must not stop a long sweep
                 row = _error_row(cfg, dev, exc)
             new_rows[cfg.key] = _append_row(f, row)
@@ -731,7 +866,7 @@ def format_table(rows, columns=None) -> str:
 
 SWEEP_OPTIONS = ("scenes", "repeats", "warmup", "reference_samples", "reference_stderr", "reference_seed",
                  "reference_cache", "output", "pareto_png", "decompose", "converged_directions",
-                 "converged_steps", "retry_errors")
+                 "converged_steps", "keep_errors")
 
 
 @dataclass
@@ -745,16 +880,33 @@ class SweepConfig:
     pareto_png: Path
 
 
-def load_sweep_config(path, out_csv=None) -> SweepConfig:
+def _confined(path: Path, value: str, name: str, roots: list, allow_outside: bool, follow_last: bool) -> Path:
+    """``value`` (a path from the sweep file) resolved, refused unless it lies inside one of
+    ``roots``: a ``../`` or an absolute path, or a symlink on the way, must not send a write
+    elsewhere. The last component is followed too where the write would follow it (the CSV is
+    appended to); a file replaced by rename (the PNG) may itself be a symlink, which is replaced."""
+    target = path.resolve() if follow_last else path.parent.resolve() / path.name
+    if allow_outside or any(target == r or r in target.parents for r in roots):
+        return path
+    shown = " or ".join(str(r) for r in roots)
+    raise ValueError(f"[sweep] {name} = {value!r} resolves to {target}, outside {shown}; give a path inside, "
+                     f"or pass --allow-outside-paths to write there")
+
+
+def load_sweep_config(path, out_csv=None, allow_outside: bool = False) -> SweepConfig:
     """Read a sweep TOML: a scene description plus a ``[sweep]`` table.
 
     ``[sweep]`` holds the grid (any key :func:`parse_grid` takes) and the options ``scenes`` (a
     list of scene TOMLs relative to this file; then this file has no [scene] or [camera] and its
     [params] apply to every scene), ``repeats``, ``warmup``, ``reference_samples``,
     ``reference_stderr``, ``reference_seed``, ``reference_cache``, ``decompose``,
-    ``converged_directions``, ``converged_steps``, ``retry_errors``, ``output`` (the CSV) and
+    ``converged_directions``, ``converged_steps``, ``keep_errors``, ``output`` (the CSV) and
     ``pareto_png``; paths are relative to this file. ``out_csv`` overrides ``output``; the PNG then
     goes beside it as ``<stem>_pareto.png``.
+
+    The paths written to (``output``, ``pareto_png``, ``reference_cache``) must resolve inside
+    this file's folder, the current folder or the folder of ``out_csv``, symlinks followed,
+    unless ``allow_outside`` is true; otherwise ``ValueError`` names the key.
     """
     from .config import load_config, scene_from_config, validate_config
 
@@ -800,24 +952,32 @@ def load_sweep_config(path, out_csv=None) -> SweepConfig:
         scene, camera, params = scene_from_config(config, base)
         scenes = [(scene.name, scene, camera, params)]
 
-    def rel(value, name):
+    roots = [base.resolve(), Path.cwd().resolve()]
+    if out_csv is not None:
+        roots.append(Path(out_csv).parent.resolve())
+
+    def rel(value, name, follow_last=True):
         if not isinstance(value, str) or not value:
             raise ValueError(f"{path}: [sweep] {name} must be a non-empty path string, got {value!r}")
         p = Path(value).expanduser()
-        return p if p.is_absolute() else base / p
+        p = p if p.is_absolute() else base / p
+        try:
+            return _confined(p, value, name, roots, allow_outside, follow_last)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     if out_csv is not None:
         output = Path(out_csv)
         png = output.with_name(output.stem + "_pareto.png")
     else:
         output = rel(options.pop("output", f"{path.stem}.csv"), "output")
-        png = rel(options["pareto_png"], "pareto_png") if "pareto_png" in options else output.with_name(
+        png = rel(options["pareto_png"], "pareto_png", False) if "pareto_png" in options else output.with_name(
             output.stem + "_pareto.png")
     options.pop("output", None)
     options.pop("pareto_png", None)
     if "reference_cache" in options:
         options["reference_cache"] = rel(options["reference_cache"], "reference_cache")
-    for name in ("decompose", "retry_errors"):
+    for name in ("decompose", "keep_errors"):
         if name in options and not isinstance(options[name], bool):
             raise ValueError(f"{path}: [sweep] {name} must be true or false, got {options[name]!r}")
     return SweepConfig(scenes=scenes, grid=grid, options=options, output=output, pareto_png=png)
@@ -828,8 +988,10 @@ def run_sweep_config(args) -> int:
     of AO + blur against the error of the delivered image), write the Pareto PNG. Returns 0."""
     from . import figures
 
-    cfg = load_sweep_config(args.config, getattr(args, "out", None))
-    earlier = _reusable_keys(cfg.output, cfg.options.get("retry_errors", False))
+    cfg = load_sweep_config(args.config, getattr(args, "out", None), getattr(args, "allow_outside_paths", False))
+    if getattr(args, "keep_errors", False):
+        cfg.options["keep_errors"] = True
+    earlier = _reusable_keys(cfg.output, cfg.options.get("keep_errors", False))
     rows = sweep(cfg.scenes, cfg.grid, cfg.output, device=getattr(args, "device", None), **cfg.options)
     reused = sum(current_key(r["key"]) in earlier for r in rows)
     failed = [r for r in rows if r["error"]]
@@ -848,17 +1010,21 @@ def run_sweep_config(args) -> int:
     print("Pareto frontier (ms_total against rmse_blurred, the error of the delivered image):")
     print(format_table(frontier))
     fig = figures.pareto_plot(rows, frontier, x="ms_total", y="rmse_blurred")
-    figures.savefig(fig, cfg.pareto_png)
+    with atomic_path(cfg.pareto_png) as tmp:  # whole or not at all; a symlink there is replaced
+        fig.savefig(tmp, dpi=150, format=cfg.pareto_png.suffix.lstrip(".").lower() or "png")
     print(f"rows in {csv_path}")
     print(f"wrote {cfg.pareto_png.resolve()}")
     return 0
 
 
-def _reusable_keys(path: Path, retry_errors: bool) -> set:
+def _reusable_keys(path: Path, keep_errors: bool) -> set:
     """The configuration keys that :func:`sweep` will read back from the CSV at ``path`` rather
-    than compute (none for a missing or unreadable file: sweep itself says what is wrong with it)."""
+    than compute (none for a missing or unreadable file: sweep itself says what is wrong with it,
+    and warns of its malformed lines)."""
     try:
-        earlier = read_csv(path) if path.is_file() else []
-    except (ValueError, KeyError, UnicodeDecodeError):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SweepCSVWarning)
+            earlier = read_csv(path) if path.is_file() else []
+    except (ValueError, KeyError, OSError):
         return set()
-    return {current_key(r["key"]) for r in earlier if not (retry_errors and r["error"])}
+    return {current_key(r["key"]) for r in earlier if keep_errors or not r["error"]}

@@ -243,3 +243,91 @@ def test_load_gbuffer_rejects_plain_exr(tmp_path):
     path = write_exr(tmp_path / "plain.exr", {"depth": np.ones((H, W), np.float32)})
     with pytest.raises(ValueError, match="normal"):
         load_gbuffer_exr(path)
+
+
+# ----------------------------------------------------------------------------- atomic writes
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    from hbao_warp.io import atomic_open
+
+    target = tmp_path / "t.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(OSError, match="No space left"):
+        with atomic_open(target, "wb") as f:
+            f.write(b"new, half")
+            raise OSError(28, "No space left on device")
+    assert target.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin"]
+    with atomic_open(target, "wb") as f:
+        f.write(b"new")
+    assert target.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin"]
+    assert oct(target.stat().st_mode & 0o777) == oct(0o666 & ~_umask())
+
+
+def _umask():
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_a_planted_symlink_is_replaced_not_followed(tmp_path):
+    victim = tmp_path / "victim.png"
+    victim.write_bytes(b"someone else's")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.png").symlink_to(victim)
+    (out / "a.exr").symlink_to(victim)
+    write_png(out / "a.png", np.zeros((H, W)))
+    write_exr(out / "a.exr", {"ao": np.zeros((H, W), np.float32)})
+    assert victim.read_bytes() == b"someone else's"
+    assert not (out / "a.png").is_symlink() and read_png(out / "a.png").shape == (H, W, 3)
+    assert not (out / "a.exr").is_symlink() and read_exr(out / "a.exr")["ao"].shape == (H, W)
+
+
+def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
+    import subprocess
+    import sys
+
+    from hbao_warp.io import remove_stale_temps
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    stale = tmp_path / f".a.png.{pid}.x1y2.tmp"
+    other = tmp_path / f".b.png.{pid}.x1y2.tmp"
+    mine = tmp_path / f".a.png.{__import__('os').getpid()}.z9.tmp"  # a live writer's: kept
+    for p in (stale, other, mine):
+        p.write_bytes(b"half")
+    write_png(tmp_path / "a.png", np.zeros((H, W)))
+    assert not stale.exists() and other.exists() and mine.exists()
+    assert remove_stale_temps(tmp_path) == [other] and mine.exists()
+
+
+def test_exr_write_on_a_full_disk_is_an_os_error_naming_the_file(tmp_path, monkeypatch):
+    import errno
+
+    import OpenEXR
+
+    from hbao_warp import io as hio
+
+    class FullDisk:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def write(self, name):
+            with open(name, "wb") as f:
+                f.write(b"v/1\x01half")
+            raise RuntimeError(f'Failed to write pixel data to image file "{name}". No space left on device.')
+
+    monkeypatch.setattr(OpenEXR, "File", FullDisk)
+    with pytest.raises(OSError) as info:
+        hio.write_exr(tmp_path / "x.exr", {"ao": np.zeros((H, W), np.float32)})
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(tmp_path / "x.exr")
+    assert list(tmp_path.iterdir()) == []

@@ -449,3 +449,113 @@ def test_warp_matches_embree(weighting, attenuation):
     diff = (a.visibility - b.visibility)[m]
     assert abs(diff.mean()) <= 4 * np.sqrt(np.sum(se**2)) / diff.size
     assert np.mean(np.abs(diff) <= 4 * se + 1e-6) >= 0.99
+
+
+# -- the disk cache checks what it reads -------------------------------------------------------
+
+
+def _entry_faults(path, other):
+    """Ways a cache entry goes bad: (name, how to damage the file at ``path``); ``other`` is a
+    valid entry of another radius."""
+    data = path.read_bytes()
+
+    def rewrite(**changes):
+        with np.load(path, allow_pickle=False) as z:
+            fields = {k: z[k] for k in z.files}
+        fields.update(changes)
+        np.savez_compressed(path, **fields)
+
+    with np.load(path, allow_pickle=False) as z:
+        vis = z["visibility"]
+    return [
+        ("truncated", lambda: path.write_bytes(data[: len(data) // 2])),
+        ("zeroed", lambda: path.write_bytes(b"\0" * len(data))),
+        ("empty", lambda: path.write_bytes(b"")),
+        ("wrongly shaped", lambda: rewrite(visibility=vis[:-1], stderr=np.zeros_like(vis[:-1]))),
+        ("visibility above 1", lambda: rewrite(visibility=np.where(vis < 1, vis + 1.5, vis).astype(np.float32))),
+        ("not finite", lambda: rewrite(visibility=np.full_like(vis, np.nan))),
+        ("another radius under this key", lambda: path.write_bytes(other.read_bytes())),
+        ("an older format", lambda: rewrite(provenance=np.array("{}"))),
+    ]
+
+
+@pytest.mark.parametrize("fault", range(8))
+def test_a_bad_cache_entry_is_set_aside_named_and_traced_again(corner, tmp_path, fault):
+    from hbao_warp.reference import ReferenceCacheWarning
+
+    g, _, _ = corner
+    kw = dict(attenuation="linear", samples=16, gbuffer=g, device=DEVICE)
+    good = reference_ao_cached(CORNER, CORNER_CAMERA, R, tmp_path / "a", **kw)
+    other = reference_ao_cached(CORNER, CORNER_CAMERA, 0.5 * R, tmp_path / "b", **kw)
+    assert not np.array_equal(good.visibility, other.visibility)
+    (path,) = (tmp_path / "a").glob("*.npz")
+    name, damage = _entry_faults(path, next((tmp_path / "b").glob("*.npz")))[fault]
+    damage()
+    with pytest.warns(ReferenceCacheWarning, match=rf"reference cache entry .*{path.name} .*set aside as "
+                                                    rf"{path.name}.rejected and traced again"):
+        again = reference_ao_cached(CORNER, CORNER_CAMERA, R, tmp_path / "a", **kw)
+    assert not again.cached
+    assert np.array_equal(again.visibility, good.visibility), name  # traced again: the same rays
+    assert (tmp_path / "a" / f"{path.name}.rejected").exists()
+    third = reference_ao_cached(CORNER, CORNER_CAMERA, R, tmp_path / "a", **kw)  # the new entry is good
+    assert third.cached and np.array_equal(third.visibility, good.visibility)
+
+
+def test_the_entry_records_its_provenance_and_a_mismatch_is_named(corner, tmp_path):
+    import json
+
+    from hbao_warp.reference import ReferenceCacheWarning, reference_cache_path
+
+    g, _, _ = corner
+    kw = dict(attenuation="quadratic", samples=8, gbuffer=g, device=DEVICE)
+    path = reference_cache_path(CORNER, CORNER_CAMERA, R, tmp_path, **kw)
+    reference_ao_cached(CORNER, CORNER_CAMERA, R, tmp_path, **kw)
+    with np.load(path, allow_pickle=False) as z:
+        record = json.loads(str(z["provenance"]))
+        fields = {k: z[k] for k in z.files}
+    assert record["radius"] == R and record["attenuation"] == "quadratic" and record["weighting"] == "uniform"
+    assert record["samples"] == 8 and record["seed"] == 0 and record["resolution"] == [48, 48]
+    assert set(record) >= {"format_version", "scene_sha256", "camera", "gbuffer_sha256", "sampler", "batch"}
+    fields["provenance"] = np.array(json.dumps({**record, "attenuation": "linear"}))
+    np.savez_compressed(path, **fields)
+    with pytest.warns(ReferenceCacheWarning, match="computed with attenuation = 'linear', not 'quadratic'"):
+        reference_ao_cached(CORNER, CORNER_CAMERA, R, tmp_path, **kw)
+
+
+def test_a_failed_cache_write_leaves_no_temporary(corner, tmp_path, monkeypatch):
+    g, _, _ = corner
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez_compressed", full)
+    with pytest.raises(OSError, match="No space left"):
+        reference_ao_cached(CORNER, CORNER_CAMERA, R, tmp_path, samples=4, gbuffer=g, device=DEVICE)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_one_bound_on_work(corner):
+    from hbao_warp.reference import REFERENCE_MAX_RAYS, REFERENCE_MAX_SAMPLES, check_reference_work
+
+    g, _, _ = corner
+    with pytest.raises(ValueError, match=r"samples .*must be an integer \[1, 65536\], got 1000000000000"):
+        reference_ao(CORNER, CORNER_CAMERA, R, samples=10**12, gbuffer=g, device=DEVICE)
+    check_reference_work(REFERENCE_MAX_SAMPLES, 1024, 1024)  # 2**36 rays: at the limit
+    assert REFERENCE_MAX_SAMPLES * 1024 * 1024 == REFERENCE_MAX_RAYS
+    with pytest.raises(ValueError, match=r"samples=65536 rays a pixel at 1025x1024 is 6.88e\+10 rays, more than the limit .*REFERENCE_MAX_RAYS"):
+        check_reference_work(REFERENCE_MAX_SAMPLES, 1025, 1024)
+    big = CORNER_CAMERA.with_resolution(4096, 4096)
+    with pytest.raises(ValueError, match="REFERENCE_MAX_RAYS"):
+        reference_ao(CORNER, big, R, samples=4097)  # refused before the G-buffer is rasterised
+
+
+@pytest.mark.parametrize("height", [1e-4, 1e-5, 1e-6])
+def test_an_eye_next_to_a_floor_still_sees_it_open(height):
+    """The floor's own rounding (its vertices are ~1 from the eye) exceeded the offset relative
+    to |P| when the eye was within 1e-4 to 1e-6 of it: the reference dropped from 1 to 0.56."""
+    plane = Scene(np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]], np.float32),
+                  np.array([[0, 2, 1], [0, 3, 2]]), "floor")
+    cam = Camera(eye=(0.0, height, 0.9), target=(0.0, 0.0, 0.0), fov_y=60, width=32, height=24,
+                 near=0.01 * height, far=10.0)
+    res = reference_ao(plane, cam, 0.1, samples=64, device=DEVICE)
+    assert res.mask.sum() > 300 and np.all(res.visibility[res.mask] == 1.0)

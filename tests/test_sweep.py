@@ -296,9 +296,12 @@ def test_failing_configuration_is_recorded_and_can_be_retried(courtyard, tmp_pat
     assert math.isnan(rows[1]["rmse"]) and rows[1]["directions"] == 3
     assert pareto(rows) == pareto([rows[0], rows[2]])  # the failed row has no scores
     render_calls.update(calls=0, fail_at=None)
-    assert sweep([courtyard], grid, out, **SMALL) == rows and render_calls["calls"] == 0
-    rows = sweep([courtyard], grid, out, retry_errors=True, **SMALL)
-    assert render_calls["calls"] == 1 and not any(r["error"] for r in rows)
+    # keep_errors: the failed row counts as done.
+    assert sweep([courtyard], grid, out, keep_errors=True, **SMALL) == rows and render_calls["calls"] == 0
+    # By default a rerun heals it (the failure may have been transient): only that one is rendered.
+    healed = sweep([courtyard], grid, out, **SMALL)
+    assert render_calls["calls"] == 1 and not any(r["error"] for r in healed)
+    assert [healed[0], healed[2]] == [rows[0], rows[2]]
     assert len(data_lines(out)) == 3 and len({r["key"] for r in read_csv(out)}) == 3
 
 
