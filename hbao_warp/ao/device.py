@@ -102,8 +102,9 @@ class Pixel:
     """One covered pixel as every estimator sees it: texel ``(i, j)``, its centre ``(px, py)``, its
     depth ``z``, view-space point ``p`` and unit normal ``n`` (facing the camera), the projected
     radius ``radius_px`` and the step ``step_px`` (``radius_px / (steps + 1)``) in pixels, its two
-    draws ``rotation`` and ``first`` in [0, 1) (see the module docstring) and the noise state
-    ``rng`` after them (0 without jitter)."""
+    draws ``rotation`` and ``first`` in [0, 1) (see the module docstring), ``angle`` (the rotation
+    of a direction set spread over 2 pi, in radians: ``rotation 2 pi / Nd``, made once a pixel) and
+    the noise state ``rng`` after the draws (0 without jitter)."""
 
     i: int
     j: int
@@ -116,6 +117,7 @@ class Pixel:
     step_px: float
     rotation: float
     first: float
+    angle: float
     rng: wp.uint32
 
 
@@ -469,6 +471,7 @@ def pixel_at(g: GBufferView, c: AOConstants, i: int, j: int, z: float) -> Pixel:
         q.rotation = wrap_unit(wp.randf(state) + c.rotation_shift)
         q.first = wrap_unit(wp.randf(state) + c.first_shift)
         q.rng = state
+    q.angle = q.rotation * TWO_PI / float(c.directions)
     return q
 
 

@@ -193,10 +193,9 @@ def horizon_start(pixel: Pixel, c: AOConstants) -> float:
 
 @wp.func
 def horizon_begin(total: float, pixel: Pixel, c: AOConstants, k: int) -> HorizonSlice:
-    """Slice k at screen angle ``(rotation + k) 2 pi / Nd``; the horizon starts at the tangent
+    """Slice k at screen angle ``angle + 2 pi k / Nd``; the horizon starts at the tangent
     elevation plus the bias."""
-    rotation = pixel.rotation * TWO_PI / float(c.directions)
-    theta = rotation + float(k) * TWO_PI / float(c.directions)
+    theta = pixel.angle + float(k) * TWO_PI / float(c.directions)
     s = HorizonSlice()
     s.dir = wp.vec2(wp.cos(theta), wp.sin(theta))
     tangent = wp.asin(tangent_sine(pixel.px, pixel.py, s.dir[0], s.dir[1], pixel.p, pixel.n, c.intr))
@@ -263,8 +262,7 @@ def split_start(pixel: Pixel, c: AOConstants) -> SplitPixel:
 
 @wp.func
 def split_slice(a: SplitPixel, pixel: Pixel, c: AOConstants, g: GBufferView, k: int) -> SplitPixel:
-    rotation = pixel.rotation * TWO_PI / float(c.directions)
-    theta = rotation + float(k) * TWO_PI / float(c.directions)
+    theta = pixel.angle + float(k) * TWO_PI / float(c.directions)
     t = wp.cos(theta) * a.t1 + wp.sin(theta) * a.t2
     p = pixel.p
     n = pixel.n
@@ -569,8 +567,7 @@ def spheres_start(pixel: Pixel, c: AOConstants) -> Spheres:
 
 @wp.func
 def spheres_begin(a: Spheres, pixel: Pixel, c: AOConstants, k: int) -> SpheresSlice:
-    rotation = pixel.rotation * TWO_PI / float(c.directions)
-    theta = rotation + float(k) * TWO_PI / float(c.directions)
+    theta = pixel.angle + float(k) * TWO_PI / float(c.directions)
     s = SpheresSlice()
     s.dir = wp.vec2(wp.cos(theta), wp.sin(theta))
     s.occlusion = a.occlusion
