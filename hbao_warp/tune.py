@@ -61,7 +61,7 @@ import numpy as np
 from . import pipeline, reference
 from ._device import resolve_device
 from .camera import Camera
-from .params import AO_RESOLUTIONS, ESTIMATORS, FORMULATIONS, HBAOParams, reference_settings
+from .params import AO_RESOLUTIONS, ESTIMATORS, FORMULATIONS, LAYERED_ESTIMATORS, HBAOParams, reference_settings
 from .sweep import SweepScene, config_label, pareto, resolve_scenes
 
 TUNE_EXTRA = "pip install 'hbao-warp[tune]'"
@@ -72,7 +72,8 @@ KNOBS = ("estimator", "formulation", "directions", "steps", "normal_rays", "angl
 _INT_KNOBS = ("directions", "steps", "normal_rays", "blur_radius")
 _FLOAT_KNOBS = ("angle_bias", "blur_sharpness")
 DEFAULT_SPACE = {
-    "estimator": list(ESTIMATORS),
+    # The estimators that read depth layers need the layers knob, which the space does not turn yet.
+    "estimator": [e for e in ESTIMATORS if e not in LAYERED_ESTIMATORS],
     "formulation": list(FORMULATIONS),
     "directions": {"low": 1, "high": 32, "log": True},
     "steps": {"low": 1, "high": 32, "log": True},

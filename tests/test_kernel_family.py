@@ -182,3 +182,21 @@ def test_importing_the_package_loads_no_plotting_or_optional_library():
     assert 20 <= int(count) <= 36
     assert set(hw.__all__) <= set(dir(hw)) | {"figures", "explore"}
     assert callable(hw.explore) and hasattr(hw.figures, "pareto_plot")
+
+
+@pytest.mark.parametrize("scale", [1e-12, 1.0, 1e12])
+def test_normals_from_depth_hold_far_from_unit_scale(scale):
+    """A tilted open plane at depth ``3 * scale`` through an external G-buffer: with normals from
+    depth, both formulations give A = 1 at every scale (the differences' cross product would
+    under- or overflow in float32 at 1e+-12)."""
+    from test_ao import planes_gbuffer
+
+    gb, points = planes_gbuffer(40, 30, [((0.3, 0.2, 1.0), (0.0, 0.0, -3.0), None)])
+    depth = gb.depth.numpy() * np.float32(scale)
+    scaled = hw.GBuffer.from_arrays(depth, gb.normal.numpy(), gb.mask.numpy(), intrinsics=gb.intrinsics)
+    covered = scaled.mask.numpy().astype(bool)
+    for formulation in ("horizon", "split"):
+        params = hw.HBAOParams(normals="depth", formulation=formulation, radius=0.5 * scale, angle_bias=0.0,
+                               directions=6, steps=6)
+        a = hw.hbao_raw(scaled, params, device="cpu").numpy()
+        assert a[covered].mean() > 0.999, (formulation, scale, a[covered].mean())

@@ -174,6 +174,15 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
     return wp.kernel(enable_backward=False, module="unique")(ao_kernel)
 
 
+@wp.func
+def unit_scaled(d: wp.vec3) -> wp.vec3:
+    """``d`` divided by its largest component where that lies outside [1e-8, 1e8], else ``d`` as it is."""
+    big = wp.max(wp.abs(d[0]), wp.max(wp.abs(d[1]), wp.abs(d[2])))
+    if big > 0.0 and (big < 1.0e-8 or big > 1.0e8):
+        return d / big
+    return d
+
+
 # Normals from depth, as the 2008 sample reconstructed them (hbao_warp.ao.depth_normals).
 @wp.kernel
 def depth_normals_kernel(
@@ -191,6 +200,10 @@ def depth_normals_kernel(
     # The shorter difference on each axis stays on this side of a depth edge.
     d_x = smaller_difference(p, eye_position(depth, mask, i - 1, j, intr), eye_position(depth, mask, i + 1, j, intr))
     d_y = smaller_difference(p, eye_position(depth, mask, i, j - 1, intr), eye_position(depth, mask, i, j + 1, intr))
+    # Far from unit scale the cross product over- or underflows in float32; the normal's direction
+    # does not depend on the differences' lengths, so each is brought near 1 first there.
+    d_x = unit_scaled(d_x)
+    d_y = unit_scaled(d_y)
     c = wp.cross(d_x, d_y)
     length = wp.length(c)
     if length > 1.0e-6 * wp.length(d_x) * wp.length(d_y) and length > 0.0:
