@@ -5,6 +5,9 @@ that keeps its values in registers at every register cap the library picks
 direction loop around it may spill (that is what a cap trades for more resident warps).
 """
 
+import json
+from pathlib import Path
+
 import pytest
 
 from benchmarks import sass_loops
@@ -54,3 +57,28 @@ def test_step_loops_do_not_spill_at_the_caps_in_use(fast, layout, cap, build_dir
         if (start, count) == direction_loop[:2]:
             continue
         assert sass_loops.local_traffic(ops) == {"LDL": 0, "STL": 0}, (f"loop at {start:#x}", count, usage)
+
+
+BEFORE = json.loads((Path(__file__).parent / "data" / "sass_before_kernel_family.json").read_text())["kernels"]
+
+
+@pytest.mark.parametrize("name", ["horizon", "split", "gtao", "bitmask", "ssao_so", "bitmask_layers"])
+def test_generated_kernels_step_loops_are_no_heavier_than_the_hand_written(name, build_dir):
+    """Every kernel make_kernel generates for a built-in estimator, against the hand-written
+    kernel it replaced (tests/data/sass_before_kernel_family.json): its innermost loop, the
+    per-sample work, has no more local-memory traffic (spills, and registers saved around the
+    division subroutines) and at most 8 % more instructions. The layered bitmask, new, is held to
+    the bitmask's."""
+    from hbao_warp.ao import make_kernel
+    from hbao_warp.ao.estimators import BUILTIN
+
+    before = BEFORE["bitmask" if name == "bitmask_layers" else name]
+    sass, usage = sass_loops.kernel_sass(make_kernel(BUILTIN[name]), 90, build_dir)
+    found = [loop for loop in sass_loops.loops(sass) if loop[1] > 8]
+    assert found, "no loop found"
+    start, count, ops = found[0]
+    local = sass_loops.local_traffic(ops)
+    assert local["LDL"] <= before["innermost_local"]["LDL"] and local["STL"] <= before["innermost_local"]["STL"], \
+        (f"loop at {start:#x}", count, local, usage)
+    if name != "bitmask_layers":
+        assert count <= 1.08 * before["innermost_loop"], (count, before)
