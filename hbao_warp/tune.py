@@ -539,14 +539,16 @@ def _counts(trial) -> bool:
 def _fail_stale(study, locked: bool) -> int:
     """Mark failed the running trials whose process died on this host (queueing their
     configuration again); returns how many. Under the ask lock a running trial without a pid is
-    also stale: the pid is written before the lock is released."""
-    host = socket.gethostname()
+    also stale: the pid is written before the lock is released. So is one of this very process,
+    which has no trial in flight when it calls this: its result was lost (a journal line cut
+    short by a killed writer can swallow the next one)."""
+    host, me = socket.gethostname(), os.getpid()
     stale = 0
     for t in study.get_trials(deepcopy=False):
         if t.state.name != "RUNNING":
             continue
         pid, owner = t.user_attrs.get("pid"), t.user_attrs.get("host")
-        dead = (pid is None and locked) or (owner == host and pid is not None and not _alive(pid))
+        dead = (pid is None and locked) or (owner == host and pid is not None and (pid == me or not _alive(pid)))
         if dead:
             study.tell(t.number, state=_optuna().trial.TrialState.FAIL)
             if t.params:

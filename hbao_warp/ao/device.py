@@ -246,6 +246,21 @@ def tangent_plane_depth(px: float, py: float, p: wp.vec3, n: wp.vec3, intr: wp.v
 
 
 @wp.func
+def step_texel(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), qx: float, qy: float, own_i: int,
+               own_j: int) -> wp.vec3:
+    """``(column, row, covered depth)`` of the texel ``floor(q)`` a step at pixel position
+    (qx, qy) lands in; depth 0 outside the image, on background or on the pixel's own texel. The
+    loads every reader of the height field makes."""
+    if not (qx >= 0.0 and qy >= 0.0 and qx < float(depth.shape[1]) and qy < float(depth.shape[0])):
+        return wp.vec3(0.0)
+    ti = int(qx)  # non-negative, so truncation is floor
+    tj = int(qy)
+    if ti == own_i and tj == own_j:
+        return wp.vec3(0.0)
+    return wp.vec3(float(ti), float(tj), covered_depth(depth, mask, ti, tj))
+
+
+@wp.func
 def surface_at(
     depth: wp.array2d(dtype=float),
     mask: wp.array2d(dtype=wp.bool),
@@ -263,17 +278,12 @@ def surface_at(
     See the module docstring for why the texel's height above the tangent plane is moved onto the
     exact view ray through (qx, qy).
     """
-    if not (qx >= 0.0 and qy >= 0.0 and qx < float(depth.shape[1]) and qy < float(depth.shape[0])):
-        return wp.vec3(0.0)
-    ti = int(qx)  # non-negative, so truncation is floor
-    tj = int(qy)
-    if ti == own_i and tj == own_j:
-        return wp.vec3(0.0)
-    zt = covered_depth(depth, mask, ti, tj)
+    texel = step_texel(depth, mask, qx, qy, own_i, own_j)
+    zt = texel[2]
     if zt == 0.0:
         return wp.vec3(0.0)
-    cx = float(ti) + 0.5
-    cy = float(tj) + 0.5
+    cx = texel[0] + 0.5
+    cy = texel[1] + 0.5
     plane_at_texel = tangent_plane_depth(cx, cy, p, n, intr)
     plane_at_q = tangent_plane_depth(qx, qy, p, n, intr)
     if plane_at_texel > 0.0 and plane_at_q > 0.0:
@@ -480,28 +490,15 @@ def texel_point(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool),
                 own_j: int, intr: wp.vec4) -> wp.vec3:
     """The view-space centre point of the texel a step at pixel position (qx, qy) lands in; the
     zero vector outside the image, on background or on the pixel's own texel."""
-    if not (qx >= 0.0 and qy >= 0.0 and qx < float(depth.shape[1]) and qy < float(depth.shape[0])):
+    texel = step_texel(depth, mask, qx, qy, own_i, own_j)
+    if texel[2] == 0.0:
         return wp.vec3(0.0)
-    ti = int(qx)  # non-negative, so truncation is floor
-    tj = int(qy)
-    if ti == own_i and tj == own_j:
-        return wp.vec3(0.0)
-    zt = covered_depth(depth, mask, ti, tj)
-    if zt == 0.0:
-        return wp.vec3(0.0)
-    return unproject(float(ti) + 0.5, float(tj) + 0.5, zt, intr)
+    return unproject(texel[0] + 0.5, texel[1] + 0.5, texel[2], intr)
 
 
 @wp.func
 def texel_load(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), qx: float, qy: float, own_i: int,
                own_j: int) -> float:
-    """The loads of :func:`surface_at` and :func:`texel_point` without their arithmetic: the
-    covered depth of the texel a step lands in (0 outside, on background or on the own texel).
-    Gather floors sum it, so they read exactly what their kernel reads."""
-    if not (qx >= 0.0 and qy >= 0.0 and qx < float(depth.shape[1]) and qy < float(depth.shape[0])):
-        return 0.0
-    ti = int(qx)
-    tj = int(qy)
-    if ti == own_i and tj == own_j:
-        return 0.0
-    return covered_depth(depth, mask, ti, tj)
+    """The loads of :func:`surface_at` and :func:`texel_point` without their arithmetic (gather
+    floors sum it, so they read exactly what their kernel reads)."""
+    return step_texel(depth, mask, qx, qy, own_i, own_j)[2]

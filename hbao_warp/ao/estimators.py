@@ -350,6 +350,29 @@ class ViewSlices:
 
 
 @wp.struct
+class ViewSlice:
+    """Slice k of the slices around the view vector: its tangent ``t``, screen direction ``dir``,
+    the normal projected into it ``n_p`` and that normal's signed angle ``gamma`` from V."""
+
+    t: wp.vec3
+    dir: wp.vec2
+    n_p: wp.vec3
+    gamma: float
+
+
+@wp.func
+def view_slice(a: ViewSlices, pixel: Pixel, c: AOConstants, k: int) -> ViewSlice:
+    """Slice k at angle ``(rotation + k) pi / Nd`` around V (GTAO's and the bitmask's)."""
+    v = ViewSlice()
+    v.t = slice_tangent(a.basis, (pixel.rotation + float(k)) * PI / float(c.directions))
+    v.dir = screen_direction(pixel.p, v.t, c.intr)
+    axis = wp.cross(a.view, v.t)
+    v.n_p = pixel.n - wp.dot(pixel.n, axis) * axis
+    v.gamma = wp.clamp(slice_angle(v.n_p, a.view, v.t), -HALF_PI, HALF_PI)
+    return v
+
+
+@wp.struct
 class GTAOSlice:
     dir: wp.vec2
     t: wp.vec3
@@ -377,14 +400,13 @@ def view_slices_start(pixel: Pixel, c: AOConstants) -> ViewSlices:
 def gtao_begin(a: ViewSlices, pixel: Pixel, c: AOConstants, k: int) -> GTAOSlice:
     """Slice k at angle ``(rotation + k) pi / Nd`` around V; the horizon cosines start at the
     tangent on each side: cos(gamma +- pi/2) = -+ sin(gamma)."""
+    plane = view_slice(a, pixel, c, k)
     s = GTAOSlice()
     s.view = a.view
-    s.t = slice_tangent(a.basis, (pixel.rotation + float(k)) * PI / float(c.directions))
-    s.dir = screen_direction(pixel.p, s.t, c.intr)
-    axis = wp.cross(a.view, s.t)
-    n_p = pixel.n - wp.dot(pixel.n, axis) * axis
-    s.n_len = wp.length(n_p)
-    s.gamma = wp.clamp(slice_angle(n_p, a.view, s.t), -HALF_PI, HALF_PI)
+    s.t = plane.t
+    s.dir = plane.dir
+    s.n_len = wp.length(plane.n_p)
+    s.gamma = plane.gamma
     s.low_pos = -wp.sin(s.gamma)
     s.low_neg = wp.sin(s.gamma)
     s.best_pos = s.low_pos
@@ -459,13 +481,13 @@ class BitmaskSlice:
 
 @wp.func
 def bitmask_begin(a: ViewSlices, pixel: Pixel, c: AOConstants, k: int) -> BitmaskSlice:
+    plane = view_slice(a, pixel, c, k)
+    n_p = plane.n_p
     s = BitmaskSlice()
     s.view = a.view
-    s.t = slice_tangent(a.basis, (pixel.rotation + float(k)) * PI / float(c.directions))
-    s.dir = screen_direction(pixel.p, s.t, c.intr)
-    axis = wp.cross(a.view, s.t)
-    n_p = pixel.n - wp.dot(pixel.n, axis) * axis
-    s.gamma = wp.clamp(slice_angle(n_p, a.view, s.t), -HALF_PI, HALF_PI)
+    s.t = plane.t
+    s.dir = plane.dir
+    s.gamma = plane.gamma
     s.lo = s.gamma - HALF_PI
     s.hi = s.gamma + HALF_PI
     s.measure_lo = slice_measure(s.lo, s.gamma, c.cosine)
