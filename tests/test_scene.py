@@ -488,8 +488,9 @@ def test_the_knot_is_closed_curved_concave_and_large():
 
 
 def test_every_shipped_description_is_valid():
-    # Scene descriptions; sweep descriptions (sweep_*.toml) add a [sweep] table and are tested with the sweeps.
-    names = sorted(p.stem for p in DATA_FILES.glob("*.toml") if not p.stem.startswith("sweep_"))
+    # Scene descriptions; sweep and tune descriptions (sweep_*.toml, tune_*.toml) add a [sweep] or
+    # [tune] table and are tested with the sweeps and the tuner.
+    names = sorted(p.stem for p in DATA_FILES.glob("*.toml") if not p.stem.startswith(("sweep_", "tune_")))
     assert names == ["bunny", "cornell", "courtyard", "dragon", "dragon_16x16", "lucy", "room", "terrain"]
     for name in names:
         cfg = load_config(DATA_FILES / f"{name}.toml")
