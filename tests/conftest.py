@@ -44,9 +44,9 @@ def pytest_collection_modifyitems(config, items):
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     count, path = config.stash.get(_LEFT_OUT, (0, None))
     if count:
-        terminalreporter.write_line(
-            f"{count} test{'s' if count > 1 else ''} of the Stanford models not collected: {path} has no stanford/ and scenes/; "
-            f"set {DATA_ENV} to the folder holding them to run every test")
+        tests = f"{count} test{'s' if count > 1 else ''}"
+        terminalreporter.write_line(f"{tests} of the Stanford models not collected: {path} has no stanford/ and "
+                                    f"scenes/; set {DATA_ENV} to the folder holding them to run every test")
 
 
 @pytest.fixture(scope="session")
