@@ -1,6 +1,6 @@
 """Retune HBAOParams' defaults: tuned against default at equal time, on held-out views.
 
-    python benchmarks/tune_defaults.py data/tune_defaults.toml --device cuda:0 [--size 800x600 --size 1920x1080]
+    python -m benchmarks.tune_defaults data/tune_defaults.toml --device cuda:0 [--size 800x600 --size 1920x1080]
         [--budgets 0.1 0.2 0.5] [--trials 200] [--workers N] [--json benchmarks/results/tune_defaults.json]
 
 The study is data/tune_defaults.toml: its training scenes (the Dragon, the courtyard, the room),
