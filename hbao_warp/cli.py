@@ -347,9 +347,10 @@ def cmd_scenes(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from .figures import pareto_plot
     from .sweep import run_sweep_config
 
-    return run_sweep_config(args)
+    return run_sweep_config(args, pareto_plot)
 
 
 def cmd_tune(args) -> int:

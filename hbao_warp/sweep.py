@@ -983,11 +983,11 @@ def load_sweep_config(path, out_csv=None, allow_outside: bool = False) -> SweepC
     return SweepConfig(scenes=scenes, grid=grid, options=options, output=output, pareto_png=png)
 
 
-def run_sweep_config(args) -> int:
+def run_sweep_config(args, pareto_plot) -> int:
     """The ``hbao-warp sweep CONFIG.toml`` command: run the sweep, print the Pareto frontier (time
-    of AO + blur against the error of the delivered image), write the Pareto PNG. Returns 0."""
-    from . import figures
-
+    of AO + blur against the error of the delivered image), write the Pareto PNG that
+    ``pareto_plot(rows, frontier, x=, y=)`` draws (the figures sit above the sweeps, so the command
+    hands their function down). Returns 0."""
     cfg = load_sweep_config(args.config, getattr(args, "out", None), getattr(args, "allow_outside_paths", False))
     if getattr(args, "keep_errors", False):
         cfg.options["keep_errors"] = True
@@ -1009,7 +1009,7 @@ def run_sweep_config(args) -> int:
         print(f"  failed: {r['key']}: {r['error']}")
     print("Pareto frontier (ms_total against rmse_blurred, the error of the delivered image):")
     print(format_table(frontier))
-    fig = figures.pareto_plot(rows, frontier, x="ms_total", y="rmse_blurred")
+    fig = pareto_plot(rows, frontier, x="ms_total", y="rmse_blurred")
     with atomic_path(cfg.pareto_png) as tmp:  # whole or not at all; a symlink there is replaced
         fig.savefig(tmp, dpi=150, format=cfg.pareto_png.suffix.lstrip(".").lower() or "png")
     print(f"rows in {csv_path}")
