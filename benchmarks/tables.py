@@ -98,7 +98,7 @@ TABLES = {
         ],
     },
     "variants": {
-        "results": TRANSCRIBED,
+        "results": "h100_variants_kernel_family.json",
         "header": ["\"horizon\" AO pass", "exact kernel", "fast_math", "fast_math + deinterleaved"],
         "rows": [
             [label] + [f"{{perf_quick.{prefix}_{variant}_ms|ms}}" for variant in ("exact", "fast", "fast_deinterleaved")]

@@ -61,7 +61,8 @@ def test_a_changed_measurement_makes_the_check_fail_until_regenerated(copy):
     run = tables("--check", "--root", str(copy))
     assert run.returncode == 1
     assert "README.md: headline" in run.stderr and "docs/performance.md: targets" in run.stderr
-    assert "docs/performance.md: variants" in run.stderr and "seed" not in run.stderr
+    # The variants table reads the kernel family's run, the seed table no such measurement.
+    assert "variants" not in run.stderr and "seed" not in run.stderr
     assert (copy / "README.md").read_text() == (ROOT / "README.md").read_text()  # --check writes nothing
 
     run = tables("--root", str(copy))
