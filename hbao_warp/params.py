@@ -153,7 +153,7 @@ class HBAOParams:
         ``True`` (``"horizon"`` only) uses the lean kernel of :mod:`hbao_warp.ao.lean`: per-sample
         arithmetic cut to one division (affine view rays along a slice, squared tests), compiled
         with fast math on CUDA. The same texels at the same steps; values equal to float32
-        rounding, not bit for bit. About 2x faster than the exact kernel on an H100. Also applies
+        rounding, not bit for bit (docs/performance.md gives its speed). Also applies
         to ``deinterleaved`` and half-resolution passes (their down/upsample included) and to the
         blur (a fast-math copy of its kernel).
     """

@@ -236,10 +236,10 @@ EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 # BIG_TILES x BIG_TILES threads share each one; up to BIG_CAPACITY of them per frame (the rest
 # stay in the per-triangle pass, which is slower for them but still correct).
 BIG_TRIANGLE_PIXELS = 2048
-BIG_TILES = 128  # measured at 4K: a frame-filling floor 0.67 ms (32 tiles: 5.7 ms), the Dragon 0.62 ms
+BIG_TILES = 128  # a frame-filling triangle's tile work spread widest without idling (docs/performance.md)
 BIG_CAPACITY = 256
-# Threads of the big-triangle pass, which stride over its (triangle, tile) items: 2^18 fills an H100
-# (132 SMs x 2048) while costing little when there is nothing to do.
+# Threads of the big-triangle pass, which stride over its (triangle, tile) items: 2^18 fills a
+# GPU of 132 SMs x 2048 threads while costing little when there is nothing to do.
 BIG_THREADS = 1 << 18
 # Smallest normal float32: external depths and normal lengths below it are invalid input.
 FLT_MIN = wp.constant(1.17549435e-38)
@@ -770,8 +770,7 @@ class Rasterizer:
     ``2 * layers - 1`` more rasters and are the same on CPU and CUDA.
 
     Its four kernels are compiled without Warp's grid-stride loop (``grid_stride=False``, a thread
-    per launch index): the same G-buffer bit for bit, on an H100 0.069 ms against 0.076 for the
-    Dragon at 800x600, 0.43 against 0.48 at 4K.
+    per launch index): the same G-buffer bit for bit, and faster (docs/performance.md).
     """
 
     def __init__(self, scene, camera: Camera, device=None, smooth_normals: bool = False, big_triangles=None,

@@ -1,6 +1,6 @@
 """Every tuning constant of the AO kernels' launches in one table: register caps, block sizes and
 the image sizes where a launch shape changes. None of them changes an image, only how fast it is
-made. They were chosen by timing on an NVIDIA H100; docs/performance.md gives the measurements.
+made. They were chosen by timing them on a GPU; docs/performance.md gives the measurements.
 
 A register cap trades resident warps (which hide the loads' latency) against spills; None leaves
 the choice to the compiler.
