@@ -1,7 +1,7 @@
 """Tuning a view to a time budget or an error target: a multi-objective Optuna study.
 
 Users come with a question: for this scene at this resolution, what is the most accurate AO
-within 0.2 ms, or the cheapest AO within 0.05 RMSE of the reference, and which knobs does it
+within a time budget, or the cheapest AO within an error target, and which knobs does it
 need? :func:`tune` answers it with a study over two objectives, the cost and the error of a
 configuration, averaged over the training views. Its Pareto set is the answer; the chosen
 configuration is the most accurate one within the budget, or the cheapest one within the target.
