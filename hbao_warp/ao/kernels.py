@@ -23,7 +23,7 @@ from ..params import ATTENUATION_CODE
 
 from ..camera import unproject
 from .device import (REL_EPS, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
-                     smaller_difference, surface_at, texel_load, texel_point)
+                     smaller_difference, step_texel, surface_at, texel_load, texel_point)
 from .estimators import Estimator
 
 _CACHE: dict[tuple, wp.Kernel] = {}
@@ -50,7 +50,7 @@ def make_kernel(estimator: Estimator, floor: bool = False) -> wp.Kernel:
 def _generate(est: Estimator, floor: bool) -> wp.Kernel:
     custom = est.march == "custom"
     two_sided = est.sides == 2
-    texel = est.reads == "texel"
+    reads_texel = est.reads == "texel"
     layered = est.reads == "layers"
     has_active = est.active is not None
     has_bent = est.bent is not None and not floor
@@ -112,10 +112,10 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
                             elif wp.static(layered):
                                 # Every layer of the texel: its front face (layer 0 read on the
                                 # exact slice, as the one-layer estimators read it) and its back.
-                                ti = int(qx)
-                                tj = int(qy)
-                                if qx >= 0.0 and qy >= 0.0 and ti < g.depth.shape[1] and tj < g.depth.shape[0] and (
-                                        ti != gi or tj != gj):
+                                landed = step_texel(g.depth, g.mask, qx, qy, gi, gj)
+                                if landed[2] > 0.0:
+                                    ti = int(landed[0])
+                                    tj = int(landed[1])
                                     for layer in range(c.layer_count):
                                         zf = g.front[layer, tj, ti]
                                         if not (zf > 0.0 and wp.isfinite(zf)):
@@ -137,7 +137,7 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
                                             break  # solid to the far plane: nothing behind it is seen
                             else:
                                 q = wp.vec3(0.0)
-                                if wp.static(texel):
+                                if wp.static(reads_texel):
                                     q = texel_point(g.depth, g.mask, qx, qy, gi, gj, c.intr)
                                 else:
                                     q = surface_at(g.depth, g.mask, qx, qy, gi, gj, pixel.p, pixel.n, c.intr)
