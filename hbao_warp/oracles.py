@@ -49,9 +49,9 @@ from .reference import (
     _validate,
     falloff,
     hemisphere_dir,
-    radical_inverse2,
+    ray_start,
     reference_ao,
-    tangent_frame,
+    stratified_pair,
 )
 from .scene import check_scene_and_camera
 
@@ -155,11 +155,11 @@ def _march_batch(
     if not mask[j, i]:
         return
     # The reference's point, frame, offsets and random numbers (reference._trace_batch), draw for draw.
-    p = unproject(float(i) + 0.5, float(j) + 0.5, depth[j, i], intr)
-    n = wp.normalize(normal[j, i])
-    frame = tangent_frame(n)
-    eps = eps_rel * (wp.length(p) + wp.min(radius, wp.length(p)))
-    origin = p + n * eps
+    # The G-buffer has no mesh, so no mesh rounding term: eps_abs 0.
+    ray = ray_start(depth, normal, intr, i, j, radius, eps_rel, 0.0)
+    frame = ray.frame
+    eps = ray.eps
+    origin = ray.origin
     state = wp.rand_init(batch_seed, j * depth.shape[1] + i)
     shift1 = wp.randf(state)
     shift2 = wp.randf(state)
@@ -171,10 +171,9 @@ def _march_batch(
         u1 = float(0.0)
         u2 = float(0.0)
         if stratified == 1:
-            u1 = (float(k) + 0.5) * inv_batch + shift1
-            u2 = radical_inverse2(k) + shift2
-            u1 = u1 - wp.floor(u1)
-            u2 = u2 - wp.floor(u2)
+            pair = stratified_pair(k, inv_batch, shift1, shift2)
+            u1 = pair[0]
+            u2 = pair[1]
         else:
             u1 = wp.randf(state)
             u2 = wp.randf(state)

@@ -174,6 +174,39 @@ def falloff(r: float, radius: float, attenuation: int) -> float:
     return 1.0
 
 
+@wp.struct
+class RayStart:
+    """Where a pixel's hemisphere rays start: the frame around its normal, the self-intersection
+    offset ``eps``, and the origin ``P + n eps``."""
+
+    frame: wp.mat33
+    eps: float
+    origin: wp.vec3
+
+
+@wp.func
+def ray_start(depth: wp.array2d(dtype=wp.float32), normal: wp.array2d(dtype=wp.vec3), intr: wp.vec4, i: int, j: int,
+              radius: float, eps_rel: float, eps_abs: float) -> RayStart:
+    """The reference's ray origin and frame at pixel (i, j); the screen-space oracles start theirs
+    the same way, so that both trace the same rays."""
+    p = unproject(float(i) + 0.5, float(j) + 0.5, depth[j, i], intr)
+    n = wp.normalize(normal[j, i])
+    r = RayStart()
+    r.frame = tangent_frame(n)
+    r.eps = eps_rel * (wp.length(p) + wp.min(radius, wp.length(p))) + eps_abs
+    r.origin = p + n * r.eps
+    return r
+
+
+@wp.func
+def stratified_pair(k: int, inv_batch: float, shift1: float, shift2: float) -> wp.vec2:
+    """Point k of the batch's stratified set (a Cranley-Patterson-shifted (k + 0.5)/N, radical
+    inverse pair), wrapped into [0, 1)."""
+    u1 = (float(k) + 0.5) * inv_batch + shift1
+    u2 = radical_inverse2(k) + shift2
+    return wp.vec2(u1 - wp.floor(u1), u2 - wp.floor(u2))
+
+
 @wp.kernel
 def _trace_batch(
     mesh: wp.uint64,
@@ -196,11 +229,10 @@ def _trace_batch(
     j, i = wp.tid()
     if not mask[j, i]:
         return
-    p = unproject(float(i) + 0.5, float(j) + 0.5, depth[j, i], intr)
-    n = wp.normalize(normal[j, i])
-    frame = tangent_frame(n)
-    eps = eps_rel * (wp.length(p) + wp.min(radius, wp.length(p))) + eps_abs
-    origin = p + n * eps
+    ray = ray_start(depth, normal, intr, i, j, radius, eps_rel, eps_abs)
+    frame = ray.frame
+    eps = ray.eps
+    origin = ray.origin
 
     state = wp.rand_init(batch_seed, j * depth.shape[1] + i)
     # Cranley-Patterson shift of the stratified point set (unused for random sampling).
@@ -214,10 +246,9 @@ def _trace_batch(
         u1 = float(0.0)
         u2 = float(0.0)
         if stratified == 1:
-            u1 = (float(k) + 0.5) * inv_batch + shift1
-            u2 = radical_inverse2(k) + shift2
-            u1 = u1 - wp.floor(u1)
-            u2 = u2 - wp.floor(u2)
+            pair = stratified_pair(k, inv_batch, shift1, shift2)
+            u1 = pair[0]
+            u2 = pair[1]
         else:
             u1 = wp.randf(state)
             u2 = wp.randf(state)
