@@ -140,19 +140,28 @@ def validate_config(raw: dict) -> dict:
     return config
 
 
-def load_config(path) -> dict:
-    """Parse and validate the TOML description at ``path`` (see :func:`validate_config`).
+def read_toml(path, kind: str = "scene description") -> dict:
+    """The TOML file at ``path`` as a dict; ValueError naming the ``kind`` of file and the path
+    where it is missing or not valid TOML (every description the toolkit reads comes this way)."""
+    path = Path(path).expanduser()
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"{kind} {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{kind} {str(path)!r} is not valid TOML: {exc}") from None
+
+
+def load_config(path, raw: dict | None = None) -> dict:
+    """Parse and validate the TOML description at ``path`` (see :func:`validate_config`); ``raw``:
+    the file already read by :func:`read_toml`.
 
     Build it with ``scene_from_config(config, Path(path).parent)``.
     """
     path = Path(path).expanduser()
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"scene description {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"scene description {str(path)!r} is not valid TOML: {exc}") from None
+    if raw is None:
+        raw = read_toml(path)
     try:
         return validate_config(raw)
     except ValueError as exc:

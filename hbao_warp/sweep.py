@@ -908,17 +908,11 @@ def load_sweep_config(path, out_csv=None, allow_outside: bool = False) -> SweepC
     this file's folder, the current folder or the folder of ``out_csv``, symlinks followed,
     unless ``allow_outside`` is true; otherwise ``ValueError`` names the key.
     """
-    from .config import load_config, scene_from_config, validate_config
-
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib
+    from .config import load_config, read_toml, scene_from_config, validate_config
 
     path = Path(path).expanduser()
-    config = load_config(path)  # raises ValueError for a missing or invalid file
-    with open(path, "rb") as f:
-        raw = tomllib.load(f)
+    raw = read_toml(path)  # raises ValueError for a missing or invalid file
+    config = load_config(path, raw)
     table = config.get("sweep")
     if not isinstance(table, dict):
         raise ValueError(f"{path}: a sweep description needs a [sweep] table")

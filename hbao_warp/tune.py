@@ -1148,21 +1148,10 @@ def load_tune_config(path) -> dict:
     Paths are relative to this file. Returns keyword arguments of :func:`tune` (``views``,
     ``out`` and the rest).
     """
-    from .config import load_config, validate_config
-
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib
+    from .config import load_config, read_toml, validate_config
 
     path = Path(path).expanduser()
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"tuning description {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"tuning description {str(path)!r} is not valid TOML: {exc}") from None
+    raw = read_toml(path, "tuning description")
     table = raw.pop("tune", None)
     if not isinstance(table, dict):
         raise ValueError(f"{path}: a tuning description needs a [tune] table")
