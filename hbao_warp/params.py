@@ -8,17 +8,17 @@ from dataclasses import asdict, dataclass, replace
 FORMULATIONS = ("horizon", "split")
 # "hbao" is this toolkit's subject; the others are baselines and successors in the same harness
 # (hbao_warp.ao.estimators), each scored against the reference with its own weighting.
-ESTIMATORS = ("hbao", "gtao", "bitmask", "ssao_so", "bitmask_layers")
+ESTIMATORS = ("hbao", "gtao", "bitmask", "ssao_so", "bitmask_layers", "horizon_layers")
 # Names that select HBAO with a given formulation.
 HBAO_ALIASES = FORMULATIONS
 SECTOR_WEIGHTINGS = ("cosine", "uniform")
 # The weighting of the reference each estimator is scored against, and whether its reference
 # uses HBAOParams.attenuation ("params") or none; register_estimator_name adds a user's.
 _WEIGHTING = {"hbao": "uniform", "horizon": "uniform", "split": "uniform", "gtao": "cosine", "bitmask": "cosine",
-              "ssao_so": "cosine", "bitmask_layers": "cosine"}
+              "ssao_so": "cosine", "bitmask_layers": "cosine", "horizon_layers": "uniform"}
 _ATTENUATION = {"bitmask": "none", "bitmask_layers": "none"}
 # Estimators that read the rasteriser's depth layers (HBAOParams.layers >= 2).
-LAYERED_ESTIMATORS = ("bitmask_layers",)
+LAYERED_ESTIMATORS = ("bitmask_layers", "horizon_layers")
 MAX_LAYERS = 8
 MAX_GUARD_PIXELS = 16384
 _USER_ESTIMATORS: list[str] = []
@@ -118,11 +118,14 @@ class HBAOParams:
         ``"hbao"`` (default; ``formulation`` picks which), or a baseline in the same harness
         (:mod:`hbao_warp.ao.estimators`): ``"gtao"`` (Jimenez et al. 2016, cosine-weighted),
         ``"bitmask"`` (visibility bitmask, Therrien et al. 2023, cosine by default) or
-        ``"ssao_so"`` (Shanmugam and Okan 2007, eye-space micro-spheres). Each is scored against
-        the reference with its own weighting (:func:`reference_settings`).
+        ``"ssao_so"`` (Shanmugam and Okan 2007, eye-space micro-spheres); over the depth layers
+        (``layers`` >= 2), ``"bitmask_layers"`` and ``"horizon_layers"`` (HBAO's horizon that
+        passes beneath thin occluders). Each is scored against the reference with its own
+        weighting (:func:`reference_settings`).
     thickness:
-        Bitmask only: assumed thickness of every surface in world units, > 0; ``None`` means
-        0.25 R.
+        Bitmask: assumed thickness of every surface in world units, > 0; ``None`` means 0.25 R.
+        The layered estimators read real thicknesses from the layers' back faces and use this as
+        the largest depth step between two samples of one surface (same default).
     sectors:
         Bitmask only: sectors per slice, in [1, 32].
     sector_weighting:
@@ -139,7 +142,7 @@ class HBAOParams:
     layers:
         Depth layers the rasteriser peels, in [1, 8], each with its back face (so its thickness).
         1 (default) is the one depth layer every screen-space estimator sees; estimators that read
-        layers (``"bitmask_layers"``) need 2 or more.
+        layers (``"bitmask_layers"``, ``"horizon_layers"``) need 2 or more.
     ao_resolution:
         ``"full"`` (default) or ``"half"``: estimate on a 2x-downsampled G-buffer and upsample with
         depth-aware weights (:mod:`hbao_warp.ao.upsample`), about 4x less AO work for a slightly

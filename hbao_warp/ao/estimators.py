@@ -61,8 +61,18 @@ The built-ins:
     The bitmask's slices and sectors, but each step reads every depth layer of its texel with the
     back face the rasteriser found behind it: a sample occludes only the angles between its real
     front and back faces, so light passes behind a thin occluder and the surface beneath it is
-    seen. ``HBAOParams.layers`` (2 or more) says how many layers the rasteriser peels; beyond the
-    last one nothing is assumed.
+    seen. Samples of one surface at consecutive steps (the same side, front depths within
+    ``thickness``) are one occluder: the sectors between both samples' front and back faces are
+    occluded, so a thin occluder leaves no gaps between its steps. ``HBAOParams.layers`` (2 or
+    more) says how many layers the rasteriser peels; beyond the last one nothing is assumed.
+``horizon_layers``, uniform (Bavoil and Sainz's multi-layer follow-up, on "horizon").
+    "horizon"'s slices and integral, but each step reads every depth layer. A layer above the
+    horizon raises it only where the slice's ray at the horizon meets the occluder (its back face,
+    if it has one, is not above the horizon); where the ray passes beneath a thin occluder, the
+    light under it is seen: the occluder adds ``W(r)`` times the sine band between its back and
+    front faces (bands of one surface at consecutive steps, or overlapping ones, joined; counted
+    above the final horizon only), and the layers below it may still raise the horizon. With one
+    layer and solid surfaces it is "horizon".
 ``ssao_so`` (Shanmugam and Okan 2007), cosine.
     Every sample of an ``Nd`` x ``Ns`` polar kernel is the eye-space point of its texel, taken as a
     sphere whose cross-section is the world area of the kernel cell it stands for; a sphere of
@@ -531,18 +541,6 @@ def bitmask_sample(s: BitmaskSlice, pixel: Pixel, c: AOConstants, q: wp.vec3, h:
 
 
 @wp.func
-def bitmask_layer_sample(s: BitmaskSlice, pixel: Pixel, c: AOConstants, front: wp.vec3, back: wp.vec3, h: wp.vec3,
-                         r: float, offset: float, side: int) -> BitmaskSlice:
-    """A depth layer occludes the sectors between its front and back faces as the rasteriser
-    found them; one with no back face is solid to the far plane, seen from P towards its own view
-    ray's direction."""
-    far = wp.normalize(front)
-    if back[2] != 0.0:
-        far = back - pixel.p
-    return occlude_sectors(s, c, slice_angle(h, s.view, s.t), slice_angle(far, s.view, s.t))
-
-
-@wp.func
 def bitmask_end(a: ViewSlices, s: BitmaskSlice, pixel: Pixel, c: AOConstants) -> ViewSlices:
     a.visible += s.weight * (1.0 - float(wp.bit_count(s.bits)) / float(c.sectors))
     a.open_total += s.weight
@@ -561,6 +559,200 @@ BITMASK = Estimator("bitmask", "cosine", start=view_slices_start, begin_slice=bi
                     end_slice=bitmask_end, finish=bitmask_finish, active=bitmask_active, sides=2, attenuation="none",
                     options=("thickness", "sectors", "sector_weighting"),
                     doc="visibility bitmask with a constant thickness (Therrien et al. 2023)")
+
+
+# ---------------------------------------------------------------------------------------------
+# Over the depth layers: the bitmask and the horizon with real back faces
+# ---------------------------------------------------------------------------------------------
+# Samples per step and side whose angles a layered bitmask keeps to join with the next step's.
+JOINED_LAYERS = wp.constant(4)
+
+
+@wp.struct
+class LayeredBitmaskSlice:
+    """A bitmask slice that remembers, per side, the layers read at the previous step and at the
+    current one (rows 2 side and 2 side + 1 of the matrices; a row's columns are its samples, front
+    to back): each one's front depth and the slice angles of its front and back faces."""
+
+    dir: wp.vec2
+    mask: BitmaskSlice
+    depth: wp.mat44
+    front: wp.mat44
+    back: wp.mat44
+    count: wp.vec4
+    offset: wp.vec4
+
+
+@wp.func
+def layered_bitmask_begin(a: ViewSlices, pixel: Pixel, c: AOConstants, k: int) -> LayeredBitmaskSlice:
+    s = LayeredBitmaskSlice()
+    s.mask = bitmask_begin(a, pixel, c, k)
+    s.dir = s.mask.dir
+    s.depth = wp.mat44(0.0)
+    s.front = wp.mat44(0.0)
+    s.back = wp.mat44(0.0)
+    s.count = wp.vec4(0.0)
+    s.offset = wp.vec4(-1.0)
+    return s
+
+
+@wp.func
+def layered_bitmask_active(s: LayeredBitmaskSlice) -> bool:
+    return s.mask.span > 0.0
+
+
+@wp.func
+def bitmask_layer_sample(s: LayeredBitmaskSlice, pixel: Pixel, c: AOConstants, front: wp.vec3, back: wp.vec3,
+                         h: wp.vec3, r: float, offset: float, side: int) -> LayeredBitmaskSlice:
+    """A depth layer occludes the sectors between its front and back faces as the rasteriser
+    found them (one with no back face is solid to the far plane, seen from P towards its own view
+    ray's direction). Where the previous step on this side read a layer whose front depth is
+    within ``thickness`` of this one's, the two are one surface: the sectors between both samples'
+    front and back faces are occluded, so that a thin occluder leaves no gaps between its steps."""
+    prev = 2 * side
+    cur = prev + 1
+    depth = s.depth
+    fronts = s.front
+    backs = s.back
+    count = s.count
+    offsets = s.offset
+    if offsets[cur] != offset:  # the first layer of a new step on this side
+        for k in range(JOINED_LAYERS):
+            depth[prev, k] = depth[cur, k]
+            fronts[prev, k] = fronts[cur, k]
+            backs[prev, k] = backs[cur, k]
+        count[prev] = count[cur]
+        offsets[prev] = offsets[cur]
+        count[cur] = 0.0
+        offsets[cur] = offset
+    far = wp.normalize(front)
+    if back[2] != 0.0:
+        far = back - pixel.p
+    a_front = slice_angle(h, s.mask.view, s.mask.t)
+    a_back = slice_angle(far, s.mask.view, s.mask.t)
+    lo = wp.min(a_front, a_back)
+    hi = wp.max(a_front, a_back)
+    z = -front[2]
+    if offsets[prev] >= 0.0 and offset - offsets[prev] < 1.5 * pixel.step_px:
+        best = int(-1)
+        best_dz = c.thickness
+        for k in range(int(count[prev])):
+            dz = wp.abs(z - depth[prev, k])
+            if dz <= best_dz:
+                best = k
+                best_dz = dz
+        if best >= 0:
+            lo = wp.min(lo, wp.min(fronts[prev, best], backs[prev, best]))
+            hi = wp.max(hi, wp.max(fronts[prev, best], backs[prev, best]))
+    n = int(count[cur])
+    if n < JOINED_LAYERS:
+        depth[cur, n] = z
+        fronts[cur, n] = a_front
+        backs[cur, n] = a_back
+        count[cur] = float(n + 1)
+    s.depth = depth
+    s.front = fronts
+    s.back = backs
+    s.count = count
+    s.offset = offsets
+    s.mask = occlude_sectors(s.mask, c, lo, hi)
+    return s
+
+
+@wp.func
+def layered_bitmask_end(a: ViewSlices, s: LayeredBitmaskSlice, pixel: Pixel, c: AOConstants) -> ViewSlices:
+    return bitmask_end(a, s.mask, pixel, c)
+
+
+@wp.struct
+class LayeredHorizonSlice:
+    """A horizon slice over the depth layers: the horizon ``sin_h`` and its occlusion as in
+    "horizon", and the band ``[band_lo, band_hi]`` (sines of elevation) of the thin occluder the
+    horizon passes beneath, with its weight and its last sample's front depth and step offset
+    (``band_offset`` < 0: none yet); ``bands`` the occlusion of the bands closed before it."""
+
+    dir: wp.vec2
+    sin_h: float
+    occlusion: float
+    band_lo: float
+    band_hi: float
+    band_weight: float
+    band_depth: float
+    band_offset: float
+    bands: float
+
+
+@wp.func
+def horizon_layers_begin(total: float, pixel: Pixel, c: AOConstants, k: int) -> LayeredHorizonSlice:
+    plain = horizon_begin(total, pixel, c, k)
+    s = LayeredHorizonSlice()
+    s.dir = plain.dir
+    s.sin_h = plain.sin_h
+    s.occlusion = float(0.0)
+    s.band_lo = float(0.0)
+    s.band_hi = float(0.0)
+    s.band_weight = float(0.0)
+    s.band_depth = float(0.0)
+    s.band_offset = float(-1.0)
+    s.bands = float(0.0)
+    return s
+
+
+@wp.func
+def band_above(s: LayeredHorizonSlice) -> float:
+    """The band's weighted measure above the horizon (the part below it the horizon counts)."""
+    if s.band_offset < 0.0:
+        return 0.0
+    return s.band_weight * wp.max(s.band_hi - wp.max(s.band_lo, s.sin_h), 0.0)
+
+
+@wp.func
+def horizon_layer_sample(s: LayeredHorizonSlice, pixel: Pixel, c: AOConstants, front: wp.vec3, back: wp.vec3,
+                         h: wp.vec3, r: float, offset: float, side: int) -> LayeredHorizonSlice:
+    """A layer above the horizon raises it where the slice's ray at the horizon meets the
+    occluder: where its back face (none: solid to the far plane) is not above the horizon. Where
+    the ray passes beneath the back face, the light under the occluder is seen: the layer only
+    occludes the elevations between its back and front faces (the band), and the layers below it
+    may still raise the horizon. Samples of one thin surface at consecutive steps (front depths
+    within ``thickness``) join into one band, as do overlapping ones."""
+    sin_f = h[2] / r
+    if sin_f <= s.sin_h:
+        return s
+    w = falloff(r, c.radius, c.attenuation)
+    sin_b = float(-1.0)
+    if back[2] != 0.0:
+        hb = back - pixel.p
+        length = wp.length(hb)
+        if length > 0.0:
+            sin_b = hb[2] / length
+    if sin_b <= s.sin_h:
+        s.occlusion += w * (sin_f - s.sin_h)
+        s.sin_h = sin_f
+        return s
+    z = -front[2]
+    joined = False
+    if s.band_offset >= 0.0:
+        step = offset - s.band_offset
+        consecutive = step > 0.0 and step < 1.5 * pixel.step_px and wp.abs(z - s.band_depth) <= c.thickness
+        overlapping = sin_b <= s.band_hi and sin_f >= s.band_lo
+        joined = consecutive or overlapping
+    if joined:
+        s.band_lo = wp.min(s.band_lo, sin_b)
+        s.band_hi = wp.max(s.band_hi, sin_f)
+        s.band_weight = wp.max(s.band_weight, w)
+    else:
+        s.bands += band_above(s)
+        s.band_lo = sin_b
+        s.band_hi = sin_f
+        s.band_weight = w
+    s.band_depth = z
+    s.band_offset = offset
+    return s
+
+
+@wp.func
+def horizon_layers_end(total: float, s: LayeredHorizonSlice, pixel: Pixel, c: AOConstants) -> float:
+    return total + s.occlusion + s.bands + band_above(s)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -626,14 +818,19 @@ SSAO_SO = Estimator("ssao_so", "cosine", start=spheres_start, begin_slice=sphere
                     doc="eye-space micro-spheres without visibility (Shanmugam and Okan 2007)")
 
 
-BITMASK_LAYERS = Estimator("bitmask_layers", "cosine", start=view_slices_start, begin_slice=bitmask_begin,
-                           layer_sample=bitmask_layer_sample, end_slice=bitmask_end, finish=bitmask_finish,
-                           active=bitmask_active, sides=2, reads="layers", attenuation="none",
-                           options=("layers", "sectors", "sector_weighting"),
+BITMASK_LAYERS = Estimator("bitmask_layers", "cosine", start=view_slices_start, begin_slice=layered_bitmask_begin,
+                           layer_sample=bitmask_layer_sample, end_slice=layered_bitmask_end, finish=bitmask_finish,
+                           active=layered_bitmask_active, sides=2, reads="layers", attenuation="none",
+                           options=("layers", "thickness", "sectors", "sector_weighting"),
                            doc="visibility bitmask over the rasteriser's depth layers and their back faces")
 
+HORIZON_LAYERS = Estimator("horizon_layers", "uniform", start=horizon_start, begin_slice=horizon_layers_begin,
+                           layer_sample=horizon_layer_sample, end_slice=horizon_layers_end, finish=horizon_finish,
+                           reads="layers", options=("layers", "thickness", "angle_bias", "contrast"),
+                           doc="HBAO's horizon over the depth layers: light under thin occluders (Bavoil and Sainz)")
 
-BUILTIN = {e.name: e for e in (HORIZON, SPLIT, GTAO, BITMASK, SSAO_SO, BITMASK_LAYERS)}
+
+BUILTIN = {e.name: e for e in (HORIZON, SPLIT, GTAO, BITMASK, SSAO_SO, BITMASK_LAYERS, HORIZON_LAYERS)}
 _REGISTRY: dict[str, Estimator] = dict(BUILTIN)
 
 
