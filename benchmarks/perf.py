@@ -60,7 +60,7 @@ from benchmarks.common import (base_parser, benchmark_camera, describe_device, l
 from hbao_warp import HBAOParams  # noqa: E402
 from hbao_warp.timing import fp32_rate, time_gpu  # noqa: E402
 from hbao_warp.ao import AOPlan, hbao_raw, make_kernel  # noqa: E402
-from hbao_warp.ao import lean  # noqa: E402
+from hbao_warp.ao import deinterleave, lean  # noqa: E402
 from hbao_warp.ao.estimators import BUILTIN  # noqa: E402
 from hbao_warp.ao.plan import horizon_noise  # noqa: E402
 from hbao_warp.blur import bilateral_blur, bilateral_pass_kernel, blur_kernel  # noqa: E402
@@ -215,10 +215,11 @@ def precompile(dev) -> dict:
                *[blur_kernel(fast_math, layout, horizontal) for fast_math in (False, True)
                  for layout, horizontal in (("pixels", True), ("words", True), ("words", False))],
                fused_kernel(False), fused_kernel(True),
-               lean.deinterleave_layers_kernel, lean.deinterleave_words_kernel, lean.lean_gather_floor_kernel,
-               lean.lean_layered_gather_floor_kernel, *lean.lean_kernels(True), *lean.lean_kernels(False),
-               *[lean.lean_kernels(fast_math, cap)[lean.LAYOUTS.index(layout)]
-                 for (fast_math, layout), bands in lean.SIZE_REGISTERS.items() for _, _, cap in bands]]
+               deinterleave.deinterleave_layers_kernel, deinterleave.deinterleave_words_kernel,
+               *[lean.lean_kernel(layout, fast_math, floor, cap)
+                 for (fast_math, layout), bands in [*((key, ((0, 0, "auto"),)) for key in lean.DEFAULTS),
+                                                    *lean.SIZE_REGISTERS.items()]
+                 for _, _, cap in bands for floor in (False, True)]]
     modules = list({id(m): m for m in [*(k.module for k in kernels), wp.get_module(reference.__name__)]}.values())
     workers = max(1, min(16, os.cpu_count() or 1))
     t0 = time.perf_counter()

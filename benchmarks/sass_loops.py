@@ -39,7 +39,7 @@ def kernels(which: str, caps=None) -> dict:
     """``{label: kernel}``: the lean kernels (``caps`` None: at their default and uncapped register
     caps; else at each cap), and for ``passes`` / ``all`` the half-resolution and deinterleave
     passes, for ``all`` the generated exact kernels and floors as well."""
-    from hbao_warp.ao import lean
+    from hbao_warp.ao import deinterleave, lean
 
     settings = [("auto", ""), (None, ", uncapped")] if caps is None else \
         [(cap, ", uncapped" if cap is None else f", cap {cap}") for cap in caps]
@@ -48,9 +48,9 @@ def kernels(which: str, caps=None) -> dict:
         for fast in (True, False):
             precision = "fast" if fast else "IEEE"
             for regs, label in settings:
-                inter, layered = lean.lean_kernels(fast, regs)
-                for layout, kernel in (("interleaved", inter), ("layered", layered)):
-                    found[f"lean {layout} ({precision}{label})"] = kernel
+                for layout in lean.LAYOUTS:
+                    if (fast, layout) in lean.DEFAULTS:
+                        found[f"lean {layout} ({precision}{label})"] = lean.lean_kernel(layout, fast, False, regs)
     if which == "all":
         from hbao_warp.ao import make_kernel
         from hbao_warp.ao.estimators import BUILTIN
@@ -65,7 +65,7 @@ def kernels(which: str, caps=None) -> dict:
         down, up, up_words, down_pairs = upsample.fast_math_kernels()
         found.update({"downsample (fast)": down, "downsample pairs (fast)": down_pairs,
                       "upsample per pixel (fast)": up, "upsample words (fast)": up_words,
-                      "deinterleave words": lean.deinterleave_words_kernel})
+                      "deinterleave words": deinterleave.deinterleave_words_kernel})
     return found
 
 

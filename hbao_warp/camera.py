@@ -179,9 +179,12 @@ class Camera:
 
         ``near`` and ``far`` bracket the bounding sphere, so depth precision is spent on the scene.
         """
-        from .scene import check_scene  # scene.py builds on this module
-
-        check_scene(scene)
+        # Checked by what is read, not by type: scene.py builds on this module, so importing its
+        # Scene here would make the two import each other.
+        bounds = getattr(scene, "bounds", None)
+        if not (isinstance(bounds, tuple) and len(bounds) == 2 and hasattr(scene, "faces")):
+            raise ValueError(f"scene must be a hbao_warp.Scene (load_scene, builtin_scene or Scene(vertices, faces)), "
+                             f"got {type(scene).__name__}")
         _check_image(width, height, fov_y)  # before they divide anything
         d = _vec3("direction", direction)
         if np.linalg.norm(d) == 0.0:

@@ -14,7 +14,8 @@ from hbao_warp.blur import bilateral_blur
 from hbao_warp.ao.deinterleave import layer_shape
 from hbao_warp.ao.plan import hbao_deinterleaved
 from hbao_warp.ao import lean
-from hbao_warp.ao.lean import SIZE_REGISTERS, Deinterleave, deinterleave_depth, lean_kernels, plan_registers
+from hbao_warp.ao.deinterleave import Deinterleave, deinterleave_depth
+from hbao_warp.ao.lean import SIZE_REGISTERS, lean_kernel, plan_registers
 from hbao_warp.timing import FMA_CHAINS, fp32_rate
 from hbao_warp.ao.estimators import HORIZON
 from hbao_warp.ao.kernels import ao_constants, gbuffer_view, launch_ao, make_kernel
@@ -327,7 +328,7 @@ def test_exit_offset_counts_the_steps_inside_the_box():
     """The lean kernels' last step of a slice: steps_before(exit_offset(...)) is the number of steps
     ``(s + first) step`` from a point inside a box that are still in it (a float64 count), for
     random directions, the four axis directions (a zero component, of either sign), and steps
-    past the box or none in it; and it agrees with steps_inside, which the interleaved floor uses."""
+    past the box or none in it."""
     rng = np.random.default_rng(5)
     n = 400
     lo = rng.uniform(-3.0, 2.0, (n, 2))
@@ -354,22 +355,17 @@ def test_exit_offset_counts_the_steps_inside_the_box():
     @wp.kernel(module="unique")
     def counts(lo: wp.array(dtype=wp.vec2), hi: wp.array(dtype=wp.vec2), start: wp.array(dtype=wp.vec2),
                d: wp.array(dtype=wp.vec2), step: wp.array(dtype=float), first: wp.array(dtype=float),
-               steps: wp.array(dtype=int), out: wp.array(dtype=wp.vec2i)):
+               steps: wp.array(dtype=int), out: wp.array(dtype=int)):
         k = wp.tid()
         o_exit = lean.exit_offset(lo[k] - start[k], hi[k] - start[k], d[k][0], d[k][1])
-        by_exit = lean.steps_before(o_exit, 1.0 / step[k], first[k], steps[k])
-        by_branches = lean.steps_inside(start[k][0], start[k][1], d[k][0], d[k][1], lo[k][0], lo[k][1], hi[k][0],
-                                        hi[k][1], step[k], first[k], steps[k])
-        out[k] = wp.vec2i(by_exit, by_branches)
+        out[k] = lean.steps_before(o_exit, 1.0 / step[k], first[k], steps[k])
 
     arrays = [wp.array(a, dtype=wp.vec2, device=DEVICE) for a in (lo, hi, start, d)]
     arrays += [wp.array(step, dtype=float, device=DEVICE), wp.array(first, dtype=float, device=DEVICE),
                wp.array(steps, dtype=int, device=DEVICE)]
-    out = wp.empty(n, dtype=wp.vec2i, device=DEVICE)
+    out = wp.empty(n, dtype=int, device=DEVICE)
     wp.launch(counts, dim=n, inputs=arrays, outputs=[out], device=DEVICE)
-    got = out.numpy()
-    np.testing.assert_array_equal(got[clear, 0], expected[clear])
-    np.testing.assert_array_equal(got[:, 0], got[:, 1])
+    np.testing.assert_array_equal(out.numpy()[clear], expected[clear])
 
 
 def test_small_divide_is_exact_division():
@@ -548,16 +544,16 @@ def test_layered_register_cap_follows_the_image_size(courtyard):
     """Small images get the layered fast kernel capped at 64 registers, from 1920x1080 up the
     default (48), from 3840x2160 up 40; IEEE keeps its default everywhere. The cap does not
     change the image."""
-    assert plan_registers(True, "layered", (600, 800)) == 64
-    assert plan_registers(True, "layered", (1079, 1920)) == 64
-    assert plan_registers(True, "layered", (1080, 1920)) == "auto" and plan_registers(True, "layered", (2159, 3840)) == "auto"
-    assert plan_registers(True, "layered", (2160, 3840)) == 40 and plan_registers(True, "layered", (4320, 7680)) == 40
-    assert plan_registers(False, "layered", (600, 800)) == "auto"
+    assert plan_registers(True, "deinterleaved", (600, 800)) == 64
+    assert plan_registers(True, "deinterleaved", (1079, 1920)) == 64
+    assert plan_registers(True, "deinterleaved", (1080, 1920)) == "auto" and plan_registers(True, "deinterleaved", (2159, 3840)) == "auto"
+    assert plan_registers(True, "deinterleaved", (2160, 3840)) == 40 and plan_registers(True, "deinterleaved", (4320, 7680)) == 40
+    assert plan_registers(False, "deinterleaved", (600, 800)) == "auto"
     p = HBAOParams(seed=2, fast_math=True, deinterleaved=True, **SMALL)
     plan = AOPlan(courtyard, p, device=DEVICE)
-    assert plan.inner.kernel is lean_kernels(True, 64)[1]
+    assert plan.inner.kernel is lean_kernel("deinterleaved", True, False, 64)
     image = plan.run().numpy().copy()
-    plan.inner.kernel = lean_kernels(True, "auto")[1]
+    plan.inner.kernel = lean_kernel("deinterleaved", True, False, "auto")
     np.testing.assert_array_equal(plan.run().numpy(), image)
 
 
@@ -565,26 +561,26 @@ def test_interleaved_register_cap_follows_the_image_size():
     """The interleaved fast kernel is capped at 56 registers from 1280x720 to 1920x1080 pixels
     (both included) and left to its default elsewhere, at full and at half resolution (by the
     half-resolution texels); IEEE keeps its default."""
-    assert plan_registers(True, "interleaved", (720, 1280)) == 56
-    assert plan_registers(True, "interleaved", (1080, 1920)) == 56 and plan_registers(True, "interleaved", (1440, 1440)) == 56
+    assert plan_registers(True, "full", (720, 1280)) == 56
+    assert plan_registers(True, "full", (1080, 1920)) == 56 and plan_registers(True, "full", (1440, 1440)) == 56
     for shape in ((719, 1280), (1081, 1920), (600, 800), (2160, 3840)):
-        assert plan_registers(True, "interleaved", shape) == "auto", shape
-    assert plan_registers(False, "interleaved", (1080, 1920)) == "auto"
+        assert plan_registers(True, "full", shape) == "auto", shape
+    assert plan_registers(False, "full", (1080, 1920)) == "auto"
     fast = HBAOParams(fast_math=True, **SMALL)
     full = AOPlan(planes_gbuffer(1280, 720, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0], fast, radius=1.0, device=DEVICE)
-    assert full.inner.kernel is lean_kernels(True, 56)[0]
+    assert full.inner.kernel is lean_kernel("full", True, False, 56)
     # Half of 2560x1440 is 1280x720 texels: capped; half of 3840x2160 is 1920x1080: capped too.
     for w, h, cap in ((2560, 1440, 56), (3840, 2160, 56), (1920, 1080, "auto")):
         gb = planes_gbuffer(w, h, [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0), None)])[0]
         half = AOPlan(gb, fast.replace(ao_resolution="half"), radius=1.0, device=DEVICE)
-        assert half.inner.inner.kernel is lean_kernels(True, cap)[0], (w, h)
+        assert half.inner.inner.kernel is lean_kernel("full", True, False, cap), (w, h)
 
 
 def test_register_bands_are_disjoint_and_named():
     """Each layout's size bands in SIZE_REGISTERS are ordered, disjoint and capped within what
     the kernels are measured at; an unknown layout is refused by name."""
     for (fast_math, layout), bands in SIZE_REGISTERS.items():
-        assert layout in ("interleaved", "layered")
+        assert layout in ("full", "deinterleaved")
         for (lo, hi, cap), nxt in zip(bands, bands[1:] + ((None, None, None),)):
             assert 0 <= lo <= hi and 32 <= cap <= 255
             assert nxt[0] is None or hi < nxt[0]

@@ -184,6 +184,56 @@ def test_importing_the_package_loads_no_plotting_or_optional_library():
     assert callable(hw.explore) and hasattr(hw.figures, "pareto_plot")
 
 
+def package_imports() -> dict[str, set[str]]:
+    """``{module: the package's modules it imports}`` for every module of hbao_warp, read from its
+    source (imports inside functions included): ``from .x import name`` is an edge to ``x`` and,
+    where ``name`` is a module, to that module instead."""
+    import ast
+
+    root = Path(hw.__file__).parent
+    modules = {}
+    for path in root.rglob("*.py"):
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph = {name: set() for name in modules}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    head = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(head + ([node.module] if node.module else []))
+                found = [f"{base}.{alias.name}" for alias in node.names if f"{base}.{alias.name}" in modules]
+                targets = found or [base]
+            elif isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            else:
+                continue
+            graph[name] |= {t for t in targets if t in modules and t != name}
+    return graph
+
+
+def test_the_package_has_no_import_loop():
+    """No module of hbao_warp imports, directly or through others, a module that imports it back
+    (the stages build on each other in one direction: scene -> camera -> raster -> ao -> blur ...)."""
+    graph = package_imports()
+    assert graph["hbao_warp.camera"] == set() and "hbao_warp.camera" in graph["hbao_warp.scene"]
+    state = {}
+
+    def visit(name, path):
+        state[name] = "open"
+        for target in sorted(graph[name]):
+            assert state.get(target) != "open", " -> ".join(path + [target])
+            if target not in state:
+                visit(target, path + [target])
+        state[name] = "done"
+
+    for name in sorted(graph):
+        if name not in state:
+            visit(name, [name])
+
+
 @pytest.mark.parametrize("scale", [1e-12, 1.0, 1e12])
 def test_normals_from_depth_hold_far_from_unit_scale(scale):
     """A tilted open plane at depth ``3 * scale`` through an external G-buffer: with normals from

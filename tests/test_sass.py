@@ -22,6 +22,8 @@ def used_plans() -> list:
     plans = set()
     for fast in (True, False):
         for layout in lean.LAYOUTS:
+            if (fast, layout) not in lean.DEFAULTS:
+                continue  # no such kernel: the exact full-layout kernel is the generated one
             for shape in SHAPES:
                 cap = lean.plan_registers(fast, layout, shape)
                 plans.add((fast, layout, lean.DEFAULTS[(fast, layout)] if cap == "auto" else cap))
@@ -39,14 +41,14 @@ def build_dir(tmp_path_factory):
 
 def test_the_plans_include_every_size_band():
     caps = {(fast, layout): {cap for f, l, cap in PLANS if (f, l) == (fast, layout)} for fast, layout, _ in PLANS}
-    assert caps[(True, "layered")] >= {64, 48, 40}
-    assert caps[(True, "interleaved")] >= {None, 56}
+    assert caps[(True, "deinterleaved")] >= {64, 48, 40}
+    assert caps[(True, "full")] >= {None, 56}
 
 
 @pytest.mark.parametrize("fast, layout, cap", PLANS,
                          ids=[f"{'fast' if f else 'ieee'}-{l}-{c}" for f, l, c in PLANS])
 def test_step_loops_do_not_spill_at_the_caps_in_use(fast, layout, cap, build_dir):
-    kernel = lean.lean_kernels(fast, cap)[lean.LAYOUTS.index(layout)]
+    kernel = lean.lean_kernel(layout, fast, False, cap)
     sass, usage = sass_loops.kernel_sass(kernel, 90, build_dir)
     if cap is not None:
         assert usage["registers"] <= cap

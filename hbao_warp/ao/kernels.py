@@ -25,18 +25,34 @@ from ..camera import unproject
 from .device import (REL_EPS, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
                      smaller_difference, step_texel, surface_at, texel_load, texel_point)
 from .estimators import Estimator
+from .lean import LAYOUTS, lean_kernel
 
 _CACHE: dict[tuple, wp.Kernel] = {}
 
 
-def make_kernel(estimator: Estimator, floor: bool = False) -> wp.Kernel:
-    """The kernel ``(g: GBufferView, c: AOConstants, out: (H, W) float, bent_out: (H, W) vec3)``
-    launched over ``(H, W)``: ambient visibility in [0, 1] (1 on background and where ``R_px < 1``;
-    the value before the clamp where ``c.clamp_output`` is 0), and the bent normal where the
-    estimator gives one and ``c.want_bent`` is 1 (otherwise ``bent_out`` is not touched and may be
-    1 x 1). ``floor``: the gather floor (see the module docstring)."""
+def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full", fast_math: bool = False,
+                max_registers: int | None | str = "auto") -> wp.Kernel:
+    """The AO kernel of ``estimator`` in ``layout`` ("full" or "deinterleaved") and precision
+    (``fast_math``), or (``floor``) its gather floor.
+
+    The exact full-layout kernel is generated from the estimator's functions:
+    ``(g: GBufferView, c: AOConstants, out: (H, W) float, bent_out: (H, W) vec3)`` launched over
+    ``(H, W)`` (:func:`launch_ao`): ambient visibility in [0, 1] (1 on background and where
+    ``R_px < 1``; the value before the clamp where ``c.clamp_output`` is 0), and the bent normal
+    where the estimator gives one and ``c.want_bent`` is 1 (otherwise ``bent_out`` is not touched
+    and may be 1 x 1). The fast-math and deinterleaved forms are the lean body of
+    :mod:`hbao_warp.ao.lean`, which "horizon" has (:func:`~hbao_warp.ao.lean.lean_kernel`: its
+    arguments and launch; ``max_registers`` its register cap). Half resolution is a step of the
+    plan (:mod:`hbao_warp.ao.plan`) around the full layout, not a kernel of its own."""
     if not isinstance(estimator, Estimator):
         raise ValueError(f"make_kernel takes an Estimator, got {type(estimator).__name__}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout != "full" or fast_math:
+        if not (estimator.builtin and estimator.name == "horizon"):
+            raise ValueError(f"estimator {estimator.name!r} has no fast-math or deinterleaved form (only 'horizon' "
+                             f"has): use layout='full', fast_math=False")
+        return lean_kernel(layout, fast_math, floor, max_registers)
     key = (id(estimator), estimator.name, bool(floor))
     kernel = _CACHE.get(key)
     if kernel is None:

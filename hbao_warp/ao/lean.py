@@ -24,22 +24,25 @@ The texels read, the step positions and the per-pixel noise are those of the exa
 the image agrees with it to float32 rounding of sample values (a sample on the edge of a test
 can fall the other way; tests/test_fast.py bounds the difference). Fast math
 (``module_options={"fast_math": True}``: approximate division, square root, sine and cosine on
-CUDA) applies to these kernels only; :func:`lean_kernels` builds them with or without it, each
+CUDA) applies to these kernels only; :func:`lean_kernel` builds them with or without it, each
 in a module of its own, so the option does not reach any other kernel.
 
-Two layouts. :data:`horizon_lean_kernel` reads the packed depth (the covered depth, 0 where there
-is no surface) with per-pixel noise. :data:`horizon_lean_layered_kernel` reads 16 deinterleaved
-quarter-resolution layers with one noise draw per layer (:mod:`hbao_warp.ao.deinterleave`), so the
-threads of a warp step together through neighbouring texels.
+Two layouts, one body (:func:`lean_kernel`): "full" reads the packed depth with per-pixel noise;
+"deinterleaved" reads 16 quarter-resolution layers with one noise draw per layer
+(:mod:`hbao_warp.ao.deinterleave`), so the threads of a warp step together through neighbouring
+texels. The same body with the AO math switched off is each layout's gather floor.
 """
 
 from __future__ import annotations
 
+import math
+
 import warp as wp
 
-from .._memory import load_word, mask_depth, mask_words_fit, store_word, word_depth, words_aligned
+from ..params import ATTENUATION_CODE
+from .deinterleave import layer_noise
 from .device import REL_EPS, TWO_PI, facing_normal, projected_radius, slice_noise
-from .tuning import DEFAULTS, LAYERED_BLOCK_DIM, SIZE_REGISTERS
+from .tuning import DEFAULTS, SIZE_REGISTERS
 
 GRAZING_SQ = wp.constant(1.0e-6)  # ao.GRAZING squared
 
@@ -154,37 +157,15 @@ def ray_bound_sq(intr: wp.vec4, inv_f: wp.vec2, width: int, height: int) -> floa
 
 
 @wp.func
-def steps_inside(x0: float, y0: float, ddx: float, ddy: float, lo_x: float, lo_y: float, hi_x: float, hi_y: float,
-                 step_px: float, first: float, steps: int) -> int:
-    """How many of the steps ``o = (s + first) step_px`` (s = 0 .. steps - 1) have ``(x0, y0) +
-    o (ddx, ddy)`` in the box ``[lo, hi)``, given that ``(x0, y0)`` is in it: the slice leaves a box
-    once, so these are the first ones. Counting them once per slice replaces four tests a sample.
-    A step within rounding of the edge may be counted either way; its texel is then the edge one
-    or the one past it, which the caller clamps into the buffer. The interleaved gather floor
-    counts this way; the AO kernels use :func:`exit_offset` (the same counts, no branches)."""
-    o_exit = float(1.0e30)
-    if ddx > 0.0:
-        o_exit = (hi_x - x0) / ddx
-    elif ddx < 0.0:
-        o_exit = (lo_x - x0) / ddx
-    if ddy > 0.0:
-        o_exit = wp.min(o_exit, (hi_y - y0) / ddy)
-    elif ddy < 0.0:
-        o_exit = wp.min(o_exit, (lo_y - y0) / ddy)
-    # s < o_exit / step_px - first; clamped before the conversion so that it cannot overflow
-    return int(wp.ceil(wp.clamp(o_exit / step_px - first, 0.0, float(steps))))
-
-
-@wp.func
 def exit_offset(e_lo: wp.vec2, e_hi: wp.vec2, ddx: float, ddy: float) -> float:
     """The offset ``o`` at which the ray ``o (ddx, ddy)`` from a point strictly inside a box leaves
     it, given the box's edges relative to the point (``e_lo < 0 < e_hi`` on each axis); +inf on
     an axis the ray does not move along (a positive distance over ``|d| = 0``, on the CPU too).
 
-    What :func:`steps_inside` works out with a branch per axis, without one: the AO kernels find a
-    slice's last step with it (:func:`steps_before`, or the layered kernel's loop bound directly).
-    Without the branches the direction loop's set-up is shorter and fewer spilled values are
-    reloaded a direction. The same images bit for bit."""
+    The slice leaves a box once, so the steps inside are the first ones: a slice's last step is
+    found once (:func:`steps_before`, or the deinterleaved loop's bound directly) instead of four
+    tests a sample, and without a branch per axis, so the direction loop's set-up is shorter and
+    fewer spilled values are reloaded a direction."""
     o_x = wp.where(ddx > 0.0, e_hi[0], -e_lo[0]) / wp.abs(ddx)
     o_y = wp.where(ddy > 0.0, e_hi[1], -e_lo[1]) / wp.abs(ddy)
     return wp.min(o_x, o_y)
@@ -193,7 +174,9 @@ def exit_offset(e_lo: wp.vec2, e_hi: wp.vec2, ddx: float, ddy: float) -> float:
 @wp.func
 def steps_before(o_exit: float, inv_step_px: float, first: float, steps: int) -> int:
     """How many of the steps ``o = (s + first) step_px`` (s = 0 .. steps - 1) lie before
-    ``o_exit`` (``inv_step_px = 1 / step_px``): the first ones, as in :func:`steps_inside`."""
+    ``o_exit`` (``inv_step_px = 1 / step_px``). A step within rounding of the edge may be counted
+    either way; its texel is then the edge one or the one past it, which the caller clamps into
+    the buffer."""
     return int(wp.ceil(wp.clamp(o_exit * inv_step_px - first, 0.0, float(steps))))
 
 
@@ -446,14 +429,15 @@ def lean_slice(q: LeanPixel, theta: float, inv_f: wp.vec2, cos_bias: float, sin_
     return d
 
 
-_KERNELS: dict[tuple, tuple] = {}
+_KERNELS: dict[tuple, wp.Kernel] = {}
 
-LAYOUTS = ("interleaved", "layered")
-
+# The two layouts of the lean body: "full" reads the packed (H, W) depth with per-pixel noise,
+# "deinterleaved" the (16, Hq, Wq) layers of hbao_warp.ao.deinterleave with one noise draw a layer.
+LAYOUTS = ("full", "deinterleaved")
 
 
 def plan_registers(fast_math: bool, layout: str, shape) -> int | str:
-    """The register cap of a lean kernel (``layout`` "interleaved" or "layered") for an (H, W)
+    """The register cap of a lean kernel (``layout`` "full" or "deinterleaved") for an (H, W)
     image or buffer: the cap of the size band of :data:`SIZE_REGISTERS` that holds its pixel
     count, else "auto" (:data:`DEFAULTS`)."""
     if layout not in LAYOUTS:
@@ -465,155 +449,76 @@ def plan_registers(fast_math: bool, layout: str, shape) -> int | str:
     return "auto"
 
 
-def lean_kernels(fast_math: bool = True, max_registers: int | None | str = "auto") -> tuple[wp.Kernel, wp.Kernel]:
-    """``(interleaved, layered)``: the lean "horizon" kernels, compiled with fast math or not, cached.
+def lean_kernel(layout: str, fast_math: bool = True, floor: bool = False,
+                max_registers: int | None | str = "auto") -> wp.Kernel:
+    """The lean "horizon" kernel of ``layout`` ("full" or "deinterleaved"), compiled with fast math
+    or not, or (``floor``) its gather floor, cached; :func:`hbao_warp.ao.make_kernel` hands these out.
 
-    Both are launched 1-D and read flat (1-D) views of their buffers, so that an address is one
-    32-bit multiply-add (2-D Warp indexing costs some twenty integer instructions a sample). The
-    depth is read through an array built in the kernel from its address (``ptr``), whose element
+    One body makes all of them (:func:`_generate`): the layout switches the thread's pixel, its
+    noise and its step loop, and ``floor`` switches the AO math off, so that a floor has its
+    kernel's threads, loop bounds and loads, summed (the depth, the normal's components and every
+    texel the kernel would sample) and written so that no load can be dropped.
+
+    Both layouts are launched 1-D (:func:`launch_dim`) over flat views of their buffers, so that an
+    address is one 32-bit multiply-add (2-D Warp indexing costs some twenty integer instructions a
+    sample). The depth is read through an array built in the kernel from its address, whose element
     stride the compiler then knows. Each warp takes an 8 x 4 tile of pixels (or of one layer's
     texels): at a silhouette fewer warps are part covered than with 32 pixels of a row, and a
-    warp's loads still touch four 32-byte sectors. They are compiled without Warp's grid-stride
-    loop (``grid_stride=False``: a thread per launch index, no 64-bit loop counter in the prologue,
-    fewer registers). Their gather floors and the deinterleave pass are launched the same way, so a
-    floor is timed as its kernel.
+    warp's loads still touch four 32-byte sectors. No grid-stride loop (``grid_stride=False``: a
+    thread per launch index, no 64-bit loop counter in the prologue, fewer registers).
 
-    interleaved, over :func:`packed_launch_dim` threads: ``(packed, packed.ptr, normal, intr,
-    inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias, attenuation,
-    contrast, seed, jitter, out)``. layered, over :func:`layered_launch_dim` threads: ``(layers,
-    layers.ptr, layer_w, layer_h, normal, intr, inv_f, width, height, radius, inv_radius,
-    max_radius_px, directions, steps, bias, attenuation, contrast, seed, jitter, out)``.
-    ``packed``, ``normal`` and ``out`` are the (H, W) buffers flattened, ``layers`` the (16, Hq,
-    Wq) one; ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 / radius``, from the host (uniform: no
-    reciprocal left in the loop). :func:`lean_args` and :func:`depth_inputs` build the arguments.
+    Arguments (:func:`lean_inputs` builds them): ``(depth, depth.ptr, layer_w, layer_h, normal,
+    intr, inv_f, width, height, radius, inv_radius, max_radius_px, directions, steps, bias,
+    attenuation, contrast, seed, jitter, out)``: ``depth`` the packed (H, W) depth or the (16, Hq,
+    Wq) layers flattened (``layer_w``, ``layer_h`` their Wq and Hq; 0 for "full"), ``normal`` and
+    ``out`` the (H, W) buffers flattened, ``inv_f = (1/fx, 1/fy)``, ``inv_radius = 1 / radius``,
+    from the host (uniform: no reciprocal left in the loop).
 
     ``max_registers`` caps the registers per thread on CUDA (more resident warps, at the risk of
-    spills); None leaves the choice to the compiler, "auto" takes each kernel's cap from
+    spills); None leaves the choice to the compiler, "auto" takes the layout's cap from
     :data:`~hbao_warp.ao.tuning.DEFAULTS`. It does not change the image.
     """
-    kernels = []
-    for index, layout in enumerate(LAYOUTS):
-        regs = DEFAULTS[(bool(fast_math), layout)] if max_registers == "auto" else max_registers
-        key = (bool(fast_math), None if regs is None else int(regs))
-        if key not in _KERNELS:
-            _KERNELS[key] = _build(*key)
-        kernels.append(_KERNELS[key][index])
-    return kernels[0], kernels[1]
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if max_registers == "auto":
+        max_registers = DEFAULTS.get((bool(fast_math), layout))
+    key = (layout, bool(fast_math), bool(floor), None if max_registers is None else int(max_registers))
+    if key not in _KERNELS:
+        _KERNELS[key] = _generate(*key)
+    return _KERNELS[key]
 
 
-def packed_launch_dim(width: int, height: int) -> int:
-    """The 1-D launch of the interleaved kernel: 8 x 4 tiles of pixels, 32 threads a tile
-    (:func:`tiled_pixel`)."""
+def launch_dim(layout: str, width: int, height: int, layer_w: int = 0, layer_h: int = 0) -> int:
+    """The 1-D launch of a lean kernel: 8 x 4 tiles of pixels, 32 threads a tile (:func:`tiled_pixel`),
+    or, deinterleaved, each layer's tiles in turn (:func:`tiled_layer_walk`)."""
+    if layout == "deinterleaved":
+        return 16 * launch_dim("full", layer_w, layer_h)
     return int(((height + 3) // 4) * ((width + 7) // 8) * 32)
 
 
-
-
-def layered_launch_dim(layers) -> int:
-    """The 1-D launch of the layered kernel: each layer's 8 x 4 tiles in turn (:func:`tiled_layer_walk`)."""
-    return int(layers.shape[0]) * packed_launch_dim(layers.shape[2], layers.shape[1])
-
-
-def lean_args(intr, radius: float) -> tuple:
-    """``(inv_f, inv_radius)`` the lean kernels take: ``(1/fx, 1/fy)`` as a vec2 and ``1 / radius``."""
-    fx, fy = float(intr[0]), float(intr[1])
-    return wp.vec2(1.0 / fx, 1.0 / fy), 1.0 / float(radius)
-
-
-def depth_inputs(depth) -> list:
-    """The first two arguments of a lean kernel for the depth buffer ``depth`` (packed (H, W) or
-    layered (16, Hq, Wq)): its flat view and its address. The caller keeps ``depth`` alive."""
+def lean_inputs(depth, normal, intr, params, radius: float, max_radius_px: float, steps: int | None = None) -> list:
+    """The inputs of a lean kernel (:func:`lean_kernel`) for ``depth`` (the packed (H, W) depth or
+    the (16, Hq, Wq) layers), the (H, W) ``normal``, intrinsics ``intr`` and ``params``; ``steps``
+    overrides ``params.steps`` (the floors of other step counts). The caller keeps the arrays alive."""
     flat = depth.flatten()
-    return [flat, wp.uint64(flat.ptr)]
+    height, width = normal.shape
+    layer_h, layer_w = (depth.shape[1], depth.shape[2]) if depth.ndim == 3 else (0, 0)
+    fx, fy = float(intr[0]), float(intr[1])
+    return [flat, wp.uint64(flat.ptr), int(layer_w), int(layer_h), normal.flatten(), wp.vec4(*[float(v) for v in intr]),
+            wp.vec2(1.0 / fx, 1.0 / fy), int(width), int(height), float(radius), 1.0 / float(radius),
+            float(max_radius_px), int(params.directions), int(params.steps if steps is None else steps),
+            math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
+            int(params.seed), int(params.jitter)]
 
 
-def _build(fast_math: bool, max_registers: int | None):
+def _generate(layout: str, fast_math: bool, floor: bool, max_registers: int | None) -> wp.Kernel:
+    layered = layout == "deinterleaved"
     options = {"fast_math": fast_math, "enable_backward": False}
     extra = {} if max_registers is None else {"cuda_max_registers": max_registers}
 
-    @wp.kernel(module_options=options, module="unique", grid_stride=False, **extra)
     def horizon_lean(
-        packed: wp.array(dtype=float),
-        packed_ptr: wp.uint64,
-        normal: wp.array(dtype=wp.vec3),
-        intr: wp.vec4,
-        inv_f: wp.vec2,
-        width: int,
-        height: int,
-        radius: float,
-        inv_radius: float,
-        max_radius_px: float,
-        directions: int,
-        steps: int,
-        bias: float,
-        attenuation: int,
-        contrast: float,
-        seed: int,
-        jitter: int,
-        out: wp.array(dtype=float),
-    ):
-        pix = tiled_pixel(wp.tid(), width, height)
-        if pix[0] < 0:
-            return
-        i = pix[0]
-        j = pix[1]
-        t = j * width + i
-        z = packed[t]
-        if not (z > 0.0 and wp.isfinite(z)):  # a G-buffer written after it was made may hold anything
-            out[t] = 1.0
-            return
-        radius_px = projected_radius(radius, z, intr, max_radius_px)
-        if radius_px < 1.0:
-            out[t] = 1.0
-            return
-        q = lean_pixel(i, j, z, normal[t], intr, inv_f)
-        step_px = radius_px / float(steps + 1)
-        inv_step_px = float(steps + 1) / radius_px
-        noise = slice_noise(seed, i, j, width, directions, jitter)
-        first = noise[1]
-        # The image's edges relative to the pixel, for exit_offset.
-        e_lo = wp.vec2(-q.px, -q.py)
-        e_hi = wp.vec2(float(width) - q.px, float(height) - q.py)
-        # Texel (ti, tj)'s centre ray: ((ti + 0.5 - cx) / fx, (cy - tj - 0.5) / fy, -1).
-        texel_ray = wp.vec4(inv_f[0], (0.5 - intr[2]) * inv_f[0], -inv_f[1], (intr[3] - 0.5) * inv_f[1])
-        texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
-        radius_sq = radius * radius
-        cos_bias = wp.cos(bias)
-        sin_bias = wp.sin(bias)
-        ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
-        depth = wp.array(ptr=packed_ptr, shape=(width * height,), dtype=float)
-        last = width * height - 1
-
-        total = float(0.0)
-        for k in range(directions):
-            d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
-            state = d.state
-            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
-            count = steps_before(exit_offset(e_lo, e_hi, d.dx, d.dy), inv_step_px, first, steps)
-            s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
-            for _ in range(count):
-                o = (s_f + first) * step_px
-                s_f += 1.0
-                si = shifted_floor(q.px + o * d.dx)  # the texel's column and row, shifted (no F2I)
-                sj = shifted_floor(q.py + o * d.dy)
-                # Clamped into the buffer: a step within rounding of the image's edge can land
-                # one texel past it. Never negative, which the compiler then knows (no
-                # wrap-around of negative indices, a 32-bit offset).
-                texel = wp.max(wp.min(shifted_floor_int(sj) * width + shifted_floor_int(si), last), 0)
-                zt = depth[texel]  # unconditional: the loads do not wait on the tests
-                if texel == t:
-                    zt = 0.0
-                state = lean_step(zt, si - FLOOR_SHIFT, sj - FLOOR_SHIFT, o, q.ray_p, d.d_ray, q.l_p, d.l_d, texel_ray,
-                                  texel_l, q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq, attenuation, state)
-            total += state[0]
-
-        occlusion = total / (float(directions) * (1.0 - sin_bias))
-        out[t] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
-
-    @wp.kernel(module_options=options, module="unique", grid_stride=False, **extra)
-    def horizon_lean_layered(
-        layers: wp.array(dtype=float),
-        layers_ptr: wp.uint64,
+        depth_flat: wp.array(dtype=float),
+        depth_ptr: wp.uint64,
         layer_w: int,
         layer_h: int,
         normal: wp.array(dtype=wp.vec3),
@@ -633,357 +538,173 @@ def _build(fast_math: bool, max_registers: int | None):
         jitter: int,
         out: wp.array(dtype=float),
     ):
-        walk = tiled_layer_walk(wp.tid(), layer_w, layer_h)
-        if walk.t < 0:
-            return
-        t = walk.t
-        i = walk.i
-        j = walk.j
-        if i >= width or j >= height:
-            return
-        pixel = j * width + i
-        z = layers[t]
-        if not (z > 0.0 and wp.isfinite(z)):
-            out[pixel] = 1.0
+        # t: the thread's texel in depth_flat; pixel: its (H, W) pixel, flat.
+        t = int(0)
+        i = int(0)
+        j = int(0)
+        pixel = int(0)
+        walk = LayerWalk()
+        if wp.static(layered):
+            walk = tiled_layer_walk(wp.tid(), layer_w, layer_h)
+            if walk.t < 0:
+                return
+            t = walk.t
+            i = walk.i
+            j = walk.j
+            if i >= width or j >= height:
+                return
+            pixel = j * width + i
+        else:
+            pix = tiled_pixel(wp.tid(), width, height)
+            if pix[0] < 0:
+                return
+            i = pix[0]
+            j = pix[1]
+            t = j * width + i
+            pixel = t
+        z = depth_flat[t]
+        if not (z > 0.0 and wp.isfinite(z)):  # a G-buffer written after it was made may hold anything
+            if wp.static(floor):
+                out[pixel] = 0.0
+            else:
+                out[pixel] = 1.0
             return
         radius_px = projected_radius(radius, z, intr, max_radius_px)
+        loads = float(0.0)  # the floor's sum
+        if wp.static(floor):
+            nrm = normal[pixel]
+            loads = z + nrm[0] + nrm[1] + nrm[2]
         if radius_px < 1.0:
-            out[pixel] = 1.0
+            if wp.static(floor):
+                out[pixel] = loads
+            else:
+                out[pixel] = 1.0
             return
-        walk = layer_box(walk, layer_w, layer_h, width, height)
+        if wp.static(layered):
+            walk = layer_box(walk, layer_w, layer_h, width, height)
         q = lean_pixel(i, j, z, normal[pixel], intr, inv_f)
         step_px = radius_px / float(steps + 1)
-        noise = layer_noise(seed, walk.layer, directions, jitter)
+        inv_step_px = float(steps + 1) / radius_px
+        noise = wp.vec2(0.0)
+        if wp.static(layered):
+            noise = layer_noise(seed, walk.layer, directions, jitter)
+        else:
+            noise = slice_noise(seed, i, j, width, directions, jitter)
         first = noise[1]
-        # Layer texel (tx, ty) is pixel (4 tx + a, 4 ty + b): its centre ray is
-        # ((4 tx + a + 0.5 - cx) / fx, (cy - 4 ty - b - 0.5) / fy, -1).
-        texel_ray = wp.vec4(4.0 * inv_f[0], (float(walk.a) + 0.5 - intr[2]) * inv_f[0], -4.0 * inv_f[1],
-                            (intr[3] - float(walk.b) - 0.5) * inv_f[1])
+        e_lo = wp.vec2(0.0)  # the box the steps stay in, relative to the pixel, for exit_offset
+        e_hi = wp.vec2(0.0)
+        texel_ray = wp.vec4(0.0)
+        if wp.static(layered):
+            # Layer texel (tx, ty) is pixel (4 tx + a, 4 ty + b): its centre ray is
+            # ((4 tx + a + 0.5 - cx) / fx, (cy - 4 ty - b - 0.5) / fy, -1).
+            texel_ray = wp.vec4(4.0 * inv_f[0], (float(walk.a) + 0.5 - intr[2]) * inv_f[0], -4.0 * inv_f[1],
+                                (intr[3] - float(walk.b) - 0.5) * inv_f[1])
+        else:
+            e_lo = wp.vec2(-q.px, -q.py)
+            e_hi = wp.vec2(float(width) - q.px, float(height) - q.py)
+            # Texel (ti, tj)'s centre ray: ((ti + 0.5 - cx) / fx, (cy - tj - 0.5) / fy, -1).
+            texel_ray = wp.vec4(inv_f[0], (0.5 - intr[2]) * inv_f[0], -inv_f[1], (intr[3] - 0.5) * inv_f[1])
         texel_l = texel_planes(q.n, texel_ray[0], texel_ray[1], texel_ray[2], texel_ray[3])
         radius_sq = radius * radius
         cos_bias = wp.cos(bias)
         sin_bias = wp.sin(bias)
         ray_max_sq = ray_bound_sq(intr, inv_f, width, height)
-        lx0 = walk.start[0]
-        ly0 = walk.start[1]
-        e_lo = walk.lo - walk.start  # the box's edges relative to the texel, for exit_offset
-        e_hi = walk.hi - walk.start
-        o_first = first * step_px
-        # Past the last step by half a step: far more margin than the running sum's rounding.
-        o_max = (first + float(steps) - 0.5) * step_px
-        # The view ray at layer position (lx, ly) is (sx lx + ray_cx, sy ly + ray_cy, -1) (texel
-        # centres lie at (tx + 0.5, ty + 0.5)), so a step's ray follows from the position its
-        # texel is found from, and the offset is a running sum: the step reuses the position's
-        # arithmetic rather than building its ray from the offset; the image moves by float32
-        # rounding (over 1e-3 at 3-8 of 8.3M pixels, where a step's texel changes).
-        ray_cx = q.ray_p[0] - texel_ray[0] * lx0
-        ray_cy = q.ray_p[1] - texel_ray[2] * ly0
-        # The same ray serves the texel centres, at layer positions (tx + 0.5, ty + 0.5), in the
-        # rare steps that need them (lean_offset), so that the loop keeps two values fewer: fewer
-        # reloads of spilled values a direction, a smaller stack, and at 4K a lower register cap
-        # pays (SIZE_REGISTERS). The image moves by float32 rounding (3.6e-7).
-        step_ray = wp.vec4(texel_ray[0], ray_cx, texel_ray[2], ray_cy)
-        falloff = inv_radius  # lean_step_ray's inv_radius in the layered form: 1 / R^2 for the quadratic falloff
-        if attenuation == 2:
-            falloff = inv_radius * inv_radius
-        depth = wp.array(ptr=layers_ptr, shape=(layer_w * layer_h * 16,), dtype=float)
-        last = layer_w * layer_h * 16 - 1
+        lx0 = float(0.0)
+        ly0 = float(0.0)
+        o_first = float(0.0)
+        o_max = float(0.0)
+        step_ray = wp.vec4(0.0)
+        falloff = float(0.0)
+        last = int(0)
+        if wp.static(layered):
+            lx0 = walk.start[0]
+            ly0 = walk.start[1]
+            e_lo = walk.lo - walk.start  # the box's edges relative to the texel, for exit_offset
+            e_hi = walk.hi - walk.start
+            o_first = first * step_px
+            # Past the last step by half a step: far more margin than the running sum's rounding.
+            o_max = (first + float(steps) - 0.5) * step_px
+            # The view ray at layer position (lx, ly) is (sx lx + ray_cx, sy ly + ray_cy, -1) (texel
+            # centres lie at (tx + 0.5, ty + 0.5)), so a step's ray follows from the position its
+            # texel is found from, and the offset is a running sum: the step reuses the position's
+            # arithmetic rather than building its ray from the offset (the image moves by float32
+            # rounding where a step's texel changes).
+            ray_cx = q.ray_p[0] - texel_ray[0] * lx0
+            ray_cy = q.ray_p[1] - texel_ray[2] * ly0
+            # The same ray serves the texel centres, at layer positions (tx + 0.5, ty + 0.5), in the
+            # rare steps that need them (lean_offset), so that the loop keeps two values fewer: fewer
+            # reloads of spilled values a direction, a smaller stack, and at 4K a lower register cap
+            # pays (SIZE_REGISTERS). The image moves by float32 rounding.
+            step_ray = wp.vec4(texel_ray[0], ray_cx, texel_ray[2], ray_cy)
+            falloff = inv_radius  # lean_step_ray's inv_radius in this form: 1 / R^2 for the quadratic falloff
+            if attenuation == 2:
+                falloff = inv_radius * inv_radius
+            last = layer_w * layer_h * 16 - 1
+        else:
+            last = width * height - 1
+        depth = wp.array(ptr=depth_ptr, shape=(last + 1,), dtype=float)
 
         total = float(0.0)
         for k in range(directions):
             d = lean_slice(q, noise[0] + float(k) * TWO_PI / float(directions), inv_f, cos_bias, sin_bias)
             state = d.state
-            # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
-            planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
-            ldx = 0.25 * d.dx
-            ldy = 0.25 * d.dy
-            # The loop runs on the offset (one float test a step, no counter), to the last step
-            # or where the slice leaves the box, whichever comes first.
-            o = o_first
-            o_end = wp.min(o_max, exit_offset(e_lo, e_hi, ldx, ldy))
-            while o < o_end:
-                lx = lx0 + o * ldx
-                ly = ly0 + o * ldy
-                sx = shifted_floor(lx)
-                sy = shifted_floor(ly)
-                # Clamped as in the interleaved kernel.
-                texel = wp.max(wp.min(walk.base + shifted_floor_int(sy) * layer_w + shifted_floor_int(sx), last), 0)
-                zt = depth[texel]
-                if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
-                    ray_q = wp.vec3(step_ray[0] * lx + step_ray[1], step_ray[2] * ly + step_ray[3], -1.0)
-                    state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d, step_ray,
-                                          texel_l, q.n_p, planar, q.p, radius_sq, falloff, q.near_sq, attenuation,
-                                          state, True)
-                o += step_px
+            if wp.static(layered):
+                # Texel centres lie up to 2 pixels from their steps on each axis (a little more at the edge).
+                planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 2.5, q.grad, ray_max_sq)
+                ldx = 0.25 * d.dx
+                ldy = 0.25 * d.dy
+                # The loop runs on the offset (one float test a step, no counter), to the last step
+                # or where the slice leaves the box, whichever comes first.
+                o = o_first
+                o_end = wp.min(o_max, exit_offset(e_lo, e_hi, ldx, ldy))
+                while o < o_end:
+                    lx = lx0 + o * ldx
+                    ly = ly0 + o * ldy
+                    sx = shifted_floor(lx)
+                    sy = shifted_floor(ly)
+                    # Clamped as in the full layout.
+                    texel = wp.max(wp.min(walk.base + shifted_floor_int(sy) * layer_w + shifted_floor_int(sx), last), 0)
+                    zt = depth[texel]
+                    if zt > 0.0 and texel != t:  # one predicate: a sample, not the own texel (one instruction less)
+                        if wp.static(floor):
+                            loads += zt
+                        else:
+                            ray_q = wp.vec3(step_ray[0] * lx + step_ray[1], step_ray[2] * ly + step_ray[3], -1.0)
+                            state = lean_step_ray(zt, sx - FLOOR_SHIFT, sy - FLOOR_SHIFT, ray_q, q.l_p + o * d.l_d,
+                                                  step_ray, texel_l, q.n_p, planar, q.p, radius_sq, falloff, q.near_sq,
+                                                  attenuation, state, True)
+                    o += step_px
+            else:
+                planar = slice_is_planar(q.n_p, q.l_p, d.l_d, radius_px, 1.0, q.grad, ray_max_sq)
+                count = steps_before(exit_offset(e_lo, e_hi, d.dx, d.dy), inv_step_px, first, steps)
+                s_f = float(0.0)  # the step index as a float: the same value as float(s), one add
+                for _ in range(count):
+                    o = (s_f + first) * step_px
+                    s_f += 1.0
+                    si = shifted_floor(q.px + o * d.dx)  # the texel's column and row, shifted (no F2I)
+                    sj = shifted_floor(q.py + o * d.dy)
+                    # Clamped into the buffer: a step within rounding of the image's edge can land
+                    # one texel past it. Never negative, which the compiler then knows (no
+                    # wrap-around of negative indices, a 32-bit offset).
+                    texel = wp.max(wp.min(shifted_floor_int(sj) * width + shifted_floor_int(si), last), 0)
+                    zt = depth[texel]  # unconditional: the loads do not wait on the tests
+                    if texel == t:
+                        zt = 0.0
+                    if wp.static(floor):
+                        loads += zt
+                    else:
+                        state = lean_step(zt, si - FLOOR_SHIFT, sj - FLOOR_SHIFT, o, q.ray_p, d.d_ray, q.l_p, d.l_d,
+                                          texel_ray, texel_l, q.n_p, planar, q.p, radius_sq, inv_radius, q.near_sq,
+                                          attenuation, state)
             total += state[0]
 
-        occlusion = total / (float(directions) * (1.0 - sin_bias))
-        out[pixel] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
-
-    return horizon_lean, horizon_lean_layered
-
-
-# ---------------------------------------------------------------------------------------------
-# Gather floors: the lean kernels' loads and loop, no AO math
-# ---------------------------------------------------------------------------------------------
-@wp.kernel(enable_backward=False, grid_stride=False)
-def lean_gather_floor_kernel(
-    packed: wp.array(dtype=float),
-    packed_ptr: wp.uint64,
-    normal: wp.array(dtype=wp.vec3),
-    intr: wp.vec4,
-    width: int,
-    height: int,
-    radius: float,
-    max_radius_px: float,
-    directions: int,
-    steps: int,
-    seed: int,
-    jitter: int,
-    out: wp.array(dtype=float),
-):
-    """The floor of the interleaved lean kernel: its noise, its step count per slice and its
-    loads (the packed depth, :func:`load_global`, the own texel skipped), summed; no AO math.
-    Written per pixel: the depth, the normal's components and every texel read."""
-    pix = tiled_pixel(wp.tid(), width, height)
-    if pix[0] < 0:
-        return
-    i = pix[0]
-    j = pix[1]
-    t = j * width + i
-    z = packed[t]
-    if not (z > 0.0 and wp.isfinite(z)):
-        out[t] = 0.0
-        return
-    nrm = normal[t]
-    total = z + nrm[0] + nrm[1] + nrm[2]
-    radius_px = projected_radius(radius, z, intr, max_radius_px)
-    if radius_px >= 1.0:
-        px = float(i) + 0.5
-        py = float(j) + 0.5
-        step_px = radius_px / float(steps + 1)
-        noise = slice_noise(seed, i, j, width, directions, jitter)
-        last = width * height - 1
-        for k in range(directions):
-            theta = noise[0] + float(k) * TWO_PI / float(directions)
-            dx = wp.cos(theta)
-            dy = wp.sin(theta)
-            # The kernel's step counts, found with the branches of steps_inside, not with
-            # exit_offset as in the kernel: at 4K the branches give this floor its fastest gather,
-            # and a floor is the fastest gather where its target is judged, at 4K.
-            count = steps_inside(px, py, dx, dy, 0.0, 0.0, float(width), float(height), step_px, noise[1], steps)
-            s_f = float(0.0)
-            for _ in range(count):
-                o = (s_f + noise[1]) * step_px
-                s_f += 1.0
-                texel = wp.max(wp.min(shifted_floor_int(shifted_floor(py + o * dy)) * width
-                                      + shifted_floor_int(shifted_floor(px + o * dx)), last), 0)
-                zt = load_global(packed_ptr, texel)
-                if texel != t:
-                    total += zt
-    out[t] = total
-
-
-@wp.kernel(enable_backward=False, grid_stride=False)
-def lean_layered_gather_floor_kernel(
-    layers: wp.array(dtype=float),
-    layers_ptr: wp.uint64,
-    layer_w: int,
-    layer_h: int,
-    normal: wp.array(dtype=wp.vec3),
-    intr: wp.vec4,
-    width: int,
-    height: int,
-    radius: float,
-    max_radius_px: float,
-    directions: int,
-    steps: int,
-    seed: int,
-    jitter: int,
-    out: wp.array(dtype=float),
-):
-    """The floor of the layered lean kernel (its thread order, layer noise, step counts and
-    loads), as :data:`lean_gather_floor_kernel` is of the interleaved one."""
-    walk = tiled_layer_walk(wp.tid(), layer_w, layer_h)
-    if walk.t < 0:
-        return
-    t = walk.t
-    if walk.i >= width or walk.j >= height:
-        return
-    pixel = walk.j * width + walk.i
-    z = layers[t]
-    if not (z > 0.0 and wp.isfinite(z)):
-        out[pixel] = 0.0
-        return
-    nrm = normal[pixel]
-    total = z + nrm[0] + nrm[1] + nrm[2]
-    radius_px = projected_radius(radius, z, intr, max_radius_px)
-    if radius_px >= 1.0:
-        walk = layer_box(walk, layer_w, layer_h, width, height)
-        step_px = radius_px / float(steps + 1)
-        inv_step_px = float(steps + 1) / radius_px
-        e_lo = walk.lo - walk.start
-        e_hi = walk.hi - walk.start
-        noise = layer_noise(seed, walk.layer, directions, jitter)
-        # The layer's own address and last texel (a step's texel is clamped into its layer): one
-        # integer add a step less than indexing all 16 layers from their start.
-        layer_ptr = layers_ptr + wp.uint64(4 * walk.base)
-        last = layer_w * layer_h - 1
-        own = t - walk.base
-        for k in range(directions):
-            theta = noise[0] + float(k) * TWO_PI / float(directions)
-            ldx = 0.25 * wp.cos(theta)
-            ldy = 0.25 * wp.sin(theta)
-            count = steps_before(exit_offset(e_lo, e_hi, ldx, ldy), inv_step_px, noise[1], steps)
-            s_f = float(0.0)
-            for _ in range(count):
-                o = (s_f + noise[1]) * step_px
-                s_f += 1.0
-                texel = wp.max(wp.min(shifted_floor_int(shifted_floor(walk.start[1] + o * ldy)) * layer_w
-                                      + shifted_floor_int(shifted_floor(walk.start[0] + o * ldx)), last), 0)
-                zt = load_global(layer_ptr, texel)
-                if texel != own:
-                    total += zt
-    out[pixel] = total
-
-
-# ---------------------------------------------------------------------------------------------
-# Deinterleaving: 16 layers
-# ---------------------------------------------------------------------------------------------
-@wp.func
-def layer_noise(seed: int, layer: int, directions: int, jitter: int) -> wp.vec2:
-    """(rotation in radians, first-step fraction) of one of the 16 layers, stratified over them:
-    rotation ``(l + u) / 16`` of ``2 pi / Nd``, fraction ``((5 l + 3) mod 16 + u') / 16`` (so
-    rotation and fraction are not paired alike), ``u, u'`` from ``wp.rand_init(seed, l)``."""
-    if jitter == 0:
-        return wp.vec2(0.0, 1.0)
-    state = wp.rand_init(seed, layer)
-    rotation = (float(layer) + wp.randf(state)) / 16.0 * TWO_PI / float(directions)
-    first = (float((5 * layer + 3) % 16) + wp.randf(state)) / 16.0
-    return wp.vec2(rotation, first)
-
-
-@wp.kernel(enable_backward=False)
-def deinterleave_layers_kernel(depth: wp.array2d(dtype=float), mask: wp.array2d(dtype=wp.bool), use_mask: int,
-                               layer_w: int, layer_h: int, layers: wp.array(dtype=float)):
-    """Layer ``l = 4 b + a`` texel (x, y) = pixel (4x + a, 4y + b): its covered depth, 0 where
-    there is none (past the image included). ``use_mask`` 0 reads ``depth`` alone (already packed).
-
-    One thread per full-resolution row ``j`` and layer column ``x``, launched 1-D over the
-    4 Hq Wq of them: it reads the 4 neighbouring pixels 4x .. 4x + 3 of the row (one cache line
-    for 8 threads) and writes one texel in each of its 4 layers, neighbouring threads neighbouring
-    texels, so reads and writes both coalesce. ``layers`` is the (16, Hq, Wq) array flattened.
-    Any width; :data:`deinterleave_words_kernel` is the faster one where the width allows."""
-    t = wp.tid()
-    j = t / layer_w
-    x = t - j * layer_w
-    b = j % 4
-    y = j / 4
-    layer_size = layer_w * layer_h
-    texel = (4 * b) * layer_size + y * layer_w + x
-    for a in range(4):
-        i = 4 * x + a
-        z = float(0.0)
-        if i < depth.shape[1] and j < depth.shape[0]:
-            if use_mask == 0 or mask[j, i]:
-                z = depth[j, i]
-                if not (wp.isfinite(z) and z > 0.0):
-                    z = 0.0
-        layers[texel + a * layer_size] = z
-
-
-
-
-
-
-# A float at ``ptr`` + 4 ``index`` bytes of global memory: one ``ld.global``, opaque to the
-# compiler, whose code around it comes out shorter; the gather floors load this way, the fastest
-# gather of their texels found (docs/performance.md).
-@wp.func_native("""
-const float* p = reinterpret_cast<const float*>(ptr) + index;
-#if defined(__CUDA_ARCH__)
-float v;
-asm("ld.global.f32 %0, [%1];" : "=f"(v) : "l"(p));
-return v;
-#else
-return *p;
-#endif
-""")
-def load_global(ptr: wp.uint64, index: int) -> float:
-    ...
-
-
-
-
-
-
-@wp.kernel(enable_backward=False, grid_stride=False)
-def deinterleave_words_kernel(depth_ptr: wp.uint64, mask_ptr: wp.uint64, height: int, layer_w: int, layer_h: int,
-                              layers: wp.array(dtype=float)):
-    """:data:`deinterleave_layers_kernel` for a width ``W = 4 Wq`` and a mask whose address is a
-    multiple of 4, launched the same way (one thread per row ``j`` and layer column ``x``). The
-    row's 4 pixels ``4x .. 4x + 3`` are then one 32-bit word of the mask (a ``wp.bool`` is one
-    byte, 0 or 1), so a thread reads one word and, where it is 0 (all four pixels background),
-    writes its four zeros without reading the depth. Where the Dragon covers 11% of a 4K frame
-    nearly 9 in 10 words are 0, so most threads load no depth; a thread per 4x4 block (four
-    words, 16 layers written) did not pay."""
-    t = wp.tid()
-    j = t / layer_w
-    x = t - j * layer_w
-    layer_size = layer_w * layer_h
-    texel = (4 * (j % 4)) * layer_size + (j / 4) * layer_w + x
-    z0 = float(0.0)
-    z1 = float(0.0)
-    z2 = float(0.0)
-    z3 = float(0.0)
-    if j < height:  # rows past the image (the last layer row's padding) stay 0
-        n_words = height * layer_w
-        words = wp.array(ptr=mask_ptr, shape=(n_words,), dtype=wp.int32)
-        m = words[t]  # thread t's word is word t of the mask: t = j Wq + x
-        if m != 0:
-            depth = wp.array(ptr=depth_ptr, shape=(4 * n_words,), dtype=float)
-            k = 4 * t
-            z0 = word_depth(m, 0, depth[k])
-            z1 = word_depth(m, 1, depth[k + 1])
-            z2 = word_depth(m, 2, depth[k + 2])
-            z3 = word_depth(m, 3, depth[k + 3])
-    layers[texel] = z0
-    layers[texel + layer_size] = z1
-    layers[texel + 2 * layer_size] = z2
-    layers[texel + 3 * layer_size] = z3
-
-
-
-
-
-
-class Deinterleave:
-    """The deinterleave pass from the (H, W) ``depth`` and ``mask`` into the (16, Hq, Wq)
-    ``layers``, its arguments made once. It takes :data:`deinterleave_words_kernel` where the
-    width is a multiple of 4 and both buffers are contiguous with the mask 4-byte aligned (the
-    mask is then always read, which is right for any G-buffer: the mask is the coverage), and
-    :data:`deinterleave_layers_kernel` otherwise (``use_mask`` False: ``depth`` alone, packed).
-    The depth and mask must outlive it (the fast kernel holds their addresses)."""
-
-    def __init__(self, depth, mask, layers, use_mask: bool = True):
-        _, layer_h, layer_w = layers.shape
-        height, width = depth.shape
-        self.device = layers.device
-        self.dim = 4 * layer_h * layer_w
-        self.words = depth.is_contiguous and mask_words_fit(width, mask)
-        if self.words:
-            self.kernel = deinterleave_words_kernel
-            self.inputs = [wp.uint64(depth.ptr), wp.uint64(mask.ptr), int(height), int(layer_w), int(layer_h),
-                           layers.flatten()]
+        if wp.static(floor):
+            out[pixel] = loads
         else:
-            self.kernel = deinterleave_layers_kernel
-            self.inputs = [depth, mask, int(bool(use_mask)), int(layer_w), int(layer_h), layers.flatten()]
+            occlusion = total / (float(directions) * (1.0 - sin_bias))
+            out[pixel] = wp.clamp(1.0 - contrast * occlusion, 0.0, 1.0)
 
-    def run(self) -> None:
-        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, device=self.device)
-
-
-def deinterleave_depth(depth, mask, layers, use_mask: bool = True) -> None:
-    """Fill ``layers`` (16, Hq, Wq) from the (H, W) ``depth`` (and ``mask`` where ``use_mask``,
-    always with the fast kernel: see :class:`Deinterleave`)."""
-    Deinterleave(depth, mask, layers, use_mask).run()
+    # A distinct name per variant, so that each has a module of its own and its SASS can be found.
+    name = f"horizon_lean_{layout}{'_fast' if fast_math else ''}{'_floor' if floor else ''}_{max_registers or 'free'}"
+    horizon_lean.__name__ = horizon_lean.__qualname__ = name
+    return wp.kernel(module_options=options, module="unique", grid_stride=False, **extra)(horizon_lean)

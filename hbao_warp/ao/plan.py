@@ -26,9 +26,9 @@ from .device import covered_depth, slice_noise
 from .estimators import BUILTIN, estimator_of
 from .gbuffer import resolve_ao_radius
 from .kernels import ao_constants, depth_normals_kernel, gbuffer_view, launch_ao, make_kernel
-from .lean import (LAYERED_BLOCK_DIM, Deinterleave, depth_inputs, layered_launch_dim, lean_args,
-                   lean_gather_floor_kernel, lean_kernels, lean_layered_gather_floor_kernel, packed_launch_dim,
-                   plan_registers)
+from .deinterleave import Deinterleave
+from .lean import launch_dim, lean_inputs, plan_registers
+from .tuning import LAYERED_BLOCK_DIM
 from .upsample import UPSAMPLE_SHARPNESS, Downsample, Upsample, _check_sharpness, half_intrinsics, half_shape
 
 wp.set_module_options({"enable_backward": False})
@@ -77,7 +77,7 @@ class FullResAO:
     half-resolution buffers are made that way), so the lean kernel needs no pack pass.
     ``max_radius_px`` is the cap in this buffer's pixels (``inf`` for none); the buffer's diagonal
     caps it too, as in :func:`~hbao_warp.ao.hbao_raw`. ``out`` (H, W) float32 is written by
-    :meth:`run`. ``max_registers`` caps the lean kernel's registers (:func:`~hbao_warp.ao.lean.lean_kernels`;
+    :meth:`run`. ``max_registers`` caps the lean kernel's registers (:func:`~hbao_warp.ao.lean.lean_kernel`;
     "auto": :func:`~hbao_warp.ao.lean.plan_registers` for this buffer's size).
     """
 
@@ -99,14 +99,11 @@ class FullResAO:
             # The lean fast-math kernel reads the packed depth; the exact one reads depth and mask.
             self.packed = depth if depth_is_packed else wp.empty(self.shape, dtype=float, device=self.device)
             if max_registers == "auto":
-                max_registers = plan_registers(True, "interleaved", self.shape)
-            self.kernel = lean_kernels(fast_math=True, max_registers=max_registers)[0]
-            inv_f, inv_radius = lean_args(intrinsics, self.radius)
-            h, w = self.shape
+                max_registers = plan_registers(True, "full", self.shape)
+            self.max_registers = max_registers
+            self.kernel = make_kernel(BUILTIN["horizon"], layout="full", fast_math=True, max_registers=max_registers)
             # Flat views: the lean kernel is launched 1-D over the pixels.
-            self.inputs = [*depth_inputs(self.packed), normal.flatten(), self.intr, inv_f, w, h, self.radius, inv_radius,
-                           self.max_radius_px, params.directions, params.steps, math.radians(params.angle_bias),
-                           ATTENUATION_CODE[params.attenuation], float(params.contrast), params.seed, int(params.jitter)]
+            self.inputs = lean_inputs(self.packed, normal, intrinsics, params, self.radius, self.max_radius_px)
         else:
             self.estimator = estimator_of(params)
             self.kernel = make_kernel(self.estimator)
@@ -123,7 +120,7 @@ class FullResAO:
         if self._needs_pack:
             self.pack()
         if self.lean:
-            wp.launch(self.kernel, dim=packed_launch_dim(self.shape[1], self.shape[0]), inputs=self.inputs,
+            wp.launch(self.kernel, dim=launch_dim("full", self.shape[1], self.shape[0]), inputs=self.inputs,
                       outputs=[self.out_flat], device=self.device)
         else:
             launch_ao(self.kernel, self.gbuffer_view, self.constants, self.out, self.device)
@@ -131,12 +128,11 @@ class FullResAO:
 
     def floor(self, out=None, steps: int | None = None) -> wp.array:
         """Launch the gather floor of this pass into ``out`` (allocated if None) and return it:
-        the generic pass reads mask + depth, the lean (fast-math) one packs first (as :meth:`run`
-        does) and has the lean kernel's own loop and loads
-        (:data:`~hbao_warp.ao.lean.lean_gather_floor_kernel`). ``steps`` overrides the samples per
-        direction (for "split", whose addresses depend on the horizon found, the benchmark reads
-        ``steps * (1 + normal_rays)`` texels per direction along the screen-space directions
-        instead)."""
+        the kernel's body with the AO math switched off (:func:`~hbao_warp.ao.make_kernel` with
+        ``floor=True``), so it reads what the kernel reads; the lean (fast-math) one packs first,
+        as :meth:`run` does. ``steps`` overrides the samples per direction (for "split", whose
+        addresses depend on the horizon found, the benchmark reads ``steps * (1 + normal_rays)``
+        texels per direction along the screen-space directions instead)."""
         p = self.params
         out = wp.empty(self.shape, dtype=float, device=self.device) if out is None else out
         steps = p.steps if steps is None else int(steps)
@@ -144,9 +140,11 @@ class FullResAO:
             self.pack()
         if self.lean:
             h, w = self.shape
-            wp.launch(lean_gather_floor_kernel, dim=packed_launch_dim(w, h),
-                      inputs=[*depth_inputs(self.packed), self.normal.flatten(), self.intr, w, h, self.radius,
-                              self.max_radius_px, p.directions, steps, p.seed, int(p.jitter)],
+            floor = make_kernel(BUILTIN["horizon"], floor=True, layout="full", fast_math=True,
+                                max_registers=self.max_registers)
+            wp.launch(floor, dim=launch_dim("full", w, h),
+                      inputs=lean_inputs(self.packed, self.normal, self.intrinsics, p, self.radius, self.max_radius_px,
+                                         steps),
                       outputs=[out.flatten()], device=self.device)
         else:
             constants = ao_constants(p, self.shape, self.intrinsics, self.radius, self.max_radius_px)
@@ -230,17 +228,15 @@ class DeinterleavedAO:
         self.layer_h, self.layer_w = layer_shape(self.shape)
         self.layers = wp.zeros((LAYERS * LAYERS, self.layer_h, self.layer_w), dtype=float, device=dev)
         self.out = wp.empty(self.shape, dtype=float, device=dev) if out is None else out
-        self.kernel = lean_kernels(params.fast_math, max_registers=plan_registers(params.fast_math, "layered", self.shape))[1]
-        self.intr = wp.vec4(*[float(v) for v in intrinsics])
+        self.max_registers = plan_registers(params.fast_math, "deinterleaved", self.shape)
+        self.kernel = make_kernel(BUILTIN["horizon"], layout="deinterleaved", fast_math=params.fast_math,
+                                  max_registers=self.max_registers)
+        self.intrinsics = tuple(float(v) for v in intrinsics)
         self.radius = float(radius)
         self.max_radius_px = min(float(max_radius_px), math.hypot(*self.shape))
-        h, w = self.shape
-        inv_f, inv_radius = lean_args(intrinsics, self.radius)
         # Flat views: the kernel is launched 1-D over the layer texels.
-        self.inputs = [*depth_inputs(self.layers), self.layer_w, self.layer_h, normal.flatten(), self.intr, inv_f, w, h,
-                       self.radius, inv_radius, self.max_radius_px, params.directions, params.steps,
-                       math.radians(params.angle_bias), ATTENUATION_CODE[params.attenuation], float(params.contrast),
-                       params.seed, int(params.jitter)]
+        self.inputs = lean_inputs(self.layers, normal, intrinsics, params, self.radius, self.max_radius_px)
+        self.dim = launch_dim("deinterleaved", self.shape[1], self.shape[0], self.layer_w, self.layer_h)
         self.out_flat = self.out.flatten()
         self._deinterleave = Deinterleave(depth, mask, self.layers, use_mask=bool(self.use_mask))
 
@@ -249,22 +245,22 @@ class DeinterleavedAO:
 
     def run(self) -> wp.array:
         self.deinterleave()
-        wp.launch(self.kernel, dim=layered_launch_dim(self.layers), inputs=self.inputs, outputs=[self.out_flat],
-                  device=self.device, block_dim=LAYERED_BLOCK_DIM)
+        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, outputs=[self.out_flat], device=self.device,
+                  block_dim=LAYERED_BLOCK_DIM)
         return self.out
 
     def floor(self, out=None, steps: int | None = None) -> wp.array:
-        """The layered gather floor (:data:`~hbao_warp.ao.lean.lean_layered_gather_floor_kernel`: the
-        kernel's loop and loads, no AO math) into ``out`` (allocated if None), after the
-        deinterleave pass that :meth:`run` also does."""
+        """The deinterleaved gather floor (the kernel's body with the AO math switched off: its
+        threads, loop and loads) into ``out`` (allocated if None), after the deinterleave pass that
+        :meth:`run` also does."""
         p = self.params
         out = wp.empty(self.shape, dtype=float, device=self.device) if out is None else out
         self.deinterleave()
-        h, w = self.shape
-        wp.launch(lean_layered_gather_floor_kernel, dim=layered_launch_dim(self.layers),
-                  inputs=[*depth_inputs(self.layers), self.layer_w, self.layer_h, self.normal.flatten(), self.intr, w, h,
-                          self.radius, self.max_radius_px, p.directions, p.steps if steps is None else int(steps),
-                          p.seed, int(p.jitter)],
+        floor = make_kernel(BUILTIN["horizon"], floor=True, layout="deinterleaved", fast_math=p.fast_math,
+                            max_registers=self.max_registers)
+        wp.launch(floor, dim=self.dim,
+                  inputs=lean_inputs(self.layers, self.normal, self.intrinsics, p, self.radius, self.max_radius_px,
+                                     steps),
                   outputs=[out.flatten()], device=self.device, block_dim=LAYERED_BLOCK_DIM)
         return out
 

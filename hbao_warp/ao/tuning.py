@@ -8,21 +8,20 @@ the choice to the compiler.
 
 # Register caps of the lean "horizon" kernels by (fast math, layout), where no size band applies.
 DEFAULTS = {
-    (True, "interleaved"): None,
-    (True, "layered"): 48,
-    (False, "interleaved"): 64,
-    (False, "layered"): 64,
+    (True, "full"): None,
+    (True, "deinterleaved"): 48,
+    (False, "deinterleaved"): 64,
 }
 
 # Where the fastest cap depends on the image: (fast math, layout) -> ((fewest pixels, most
-# pixels, cap), ...), both ends included. The half-resolution pass takes the interleaved rule by
+# pixels, cap), ...), both ends included. The half-resolution pass takes the full layout's rule by
 # its own texel count.
 SIZE_REGISTERS = {
-    (True, "interleaved"): ((1280 * 720, 1920 * 1080, 56),),
-    (True, "layered"): ((0, 1920 * 1080 - 1, 64), (3840 * 2160, 1 << 40, 40)),
+    (True, "full"): ((1280 * 720, 1920 * 1080, 56),),
+    (True, "deinterleaved"): ((0, 1920 * 1080 - 1, 64), (3840 * 2160, 1 << 40, 40)),
 }
 
-# Threads a block of the layered kernel's launch (its register caps were chosen with it).
+# Threads a block of the deinterleaved kernel's launch (its register caps were chosen with it).
 LAYERED_BLOCK_DIM = 128
 
 # Register caps of the fast upsamples: per pixel, and per word (eight texels held in registers).
