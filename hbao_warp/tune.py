@@ -19,11 +19,14 @@ What is measured:
   where wall clock is too noisy to rank configurations (tests, a shared CPU). The proxy cannot
   see what changes the cost of a sample rather than their number (deinterleaving, fast math).
 
-The space covers only the knobs a configuration uses (:data:`KNOBS`): the estimator, and for HBAO
-its formulation; directions and steps; normal rays ("split" only); the angle bias (HBAO only); the
-blur radius and, with the blur on, its sharpness; half resolution, deinterleaving (full resolution
-only) and fast math ("horizon" only). A knob a sampled configuration does not use is not sampled
-and keeps its neutral value.
+The space covers only the knobs a configuration uses (:data:`KNOBS`, :func:`suggest`): the
+estimator, and for HBAO its formulation; directions and steps; the options the estimator lists
+(normal rays for "split", the angle bias for HBAO, the thickness for the bitmask); the scene
+knowledge: depth layers (2 or more, for the estimators that read them), the guard band (with the
+exact kernels only) and fallback rays where HBAOParams has them; the blur radius and, with the
+blur on, its sharpness; half resolution, deinterleaving (full resolution only) and fast math
+("horizon" only). A knob a sampled configuration does not use is not sampled and keeps its neutral
+value. With ``cost="time"`` the cost of scene knowledge includes what it adds to the rasteriser.
 
 Generalisation: the chosen configuration, the default one (each view's own parameters) and the
 other Pareto configurations that meet the goal are scored on held-out views (other cameras from
@@ -53,7 +56,7 @@ import socket
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,30 +64,46 @@ import numpy as np
 from . import pipeline, reference
 from ._device import resolve_device
 from .camera import Camera
-from .params import AO_RESOLUTIONS, ESTIMATORS, FORMULATIONS, LAYERED_ESTIMATORS, HBAOParams, reference_settings
+from .params import (AO_RESOLUTIONS, ESTIMATORS, FORMULATIONS, LAYERED_ESTIMATORS, MAX_LAYERS, HBAOParams,
+                     reference_settings)
 from .sweep import SweepScene, config_label, pareto, resolve_scenes
 
 TUNE_EXTRA = "pip install 'hbao-warp[tune]'"
 
-# Every knob the search can turn, and the space it searches when none is given.
-KNOBS = ("estimator", "formulation", "directions", "steps", "normal_rays", "angle_bias", "blur_radius",
-         "blur_sharpness", "ao_resolution", "deinterleaved", "fast_math")
-_INT_KNOBS = ("directions", "steps", "normal_rays", "blur_radius")
-_FLOAT_KNOBS = ("angle_bias", "blur_sharpness")
+_PARAM_FIELDS = {f.name for f in fields(HBAOParams)}
+# Every knob the search can turn, and the space it searches when none is given. The scene-knowledge
+# knobs (the guard band, depth layers, thickness and fallback rays) count where HBAOParams has them.
+KNOBS = tuple(k for k in ("estimator", "formulation", "directions", "steps", "normal_rays", "angle_bias",
+                          "thickness", "layers", "guard_band", "fallback_rays", "fallback_slices", "blur_radius",
+                          "blur_sharpness",
+                          "ao_resolution", "deinterleaved", "fast_math") if k in _PARAM_FIELDS)
+_INT_KNOBS = ("directions", "steps", "normal_rays", "layers", "fallback_rays", "blur_radius")
+_FLOAT_KNOBS = ("angle_bias", "thickness", "blur_sharpness")
+# A range of guard bands is of pixels (integer bounds) or of fractions of the image's larger side.
+_MIXED_KNOBS = ("guard_band",)
+# Knobs an estimator uses where it lists them in its options (Estimator.options).
+_OPTION_KNOBS = ("normal_rays", "angle_bias")
 DEFAULT_SPACE = {
-    # The estimators that read depth layers need the layers knob, which the space does not turn yet.
-    "estimator": [e for e in ESTIMATORS if e not in LAYERED_ESTIMATORS],
+    "estimator": list(ESTIMATORS),
     "formulation": list(FORMULATIONS),
     "directions": {"low": 1, "high": 32, "log": True},
     "steps": {"low": 1, "high": 32, "log": True},
     "normal_rays": {"low": 0, "high": 4},
     "angle_bias": {"low": 0.0, "high": 30.0},
+    # Layered estimators only; one layer is what every other estimator reads.
+    "layers": {"low": 2, "high": 4},
+    # A margin in pixels; only the exact kernels read one.
+    "guard_band": [0, 16, 64],
+    # Rays a flagged slice traces (the hybrid estimator); thickness is left to each view, since it
+    # is in world units.
+    "fallback_rays": [0, 2, 8],
     "blur_radius": {"low": 0, "high": 8},
     "blur_sharpness": {"low": 0.0, "high": 100.0},
     "ao_resolution": list(AO_RESOLUTIONS),
     "deinterleaved": [False, True],
     "fast_math": [False, True],
 }
+DEFAULT_SPACE = {k: v for k, v in DEFAULT_SPACE.items() if k in KNOBS}
 COSTS = ("time", "samples")
 CLOCK_PROXY = "samples-proxy"
 # Minimum timed frames, as in the sweeps: CUDA events need enough for a stable median.
@@ -125,7 +144,9 @@ class Knob:
 
 def _check_knob_value(name, value):
     """``value`` as HBAOParams takes it for knob ``name``; ValueError naming the knob otherwise."""
-    HBAOParams(**{name: value})
+    # A layered estimator is checked with the layers it needs (suggest gives it 2 or more).
+    other = {"layers": 2} if name == "estimator" and value in LAYERED_ESTIMATORS else {}
+    HBAOParams(**{name: value}, **other)
     return value
 
 
@@ -156,7 +177,31 @@ def parse_space(space=None) -> dict[str, Knob]:
     if all(k.is_fixed or (k.choices is not None and len(k.choices) == 1) for k in knobs.values()):
         raise ValueError(f"space leaves no knob free: give one a list of values or a {{low, high}} range "
                          f"(knobs: {', '.join(knobs)})")
+    layered = [e for e in _values_of(knobs.get("estimator")) if e in LAYERED_ESTIMATORS]
+    if layered and "layers" in knobs and _layer_values(knobs["layers"]) is None:
+        raise ValueError(f"space: estimator {layered[0]!r} reads depth layers, so layers must offer a value in "
+                         f"[2, {MAX_LAYERS}], got {knobs['layers'].describe()!r}")
     return knobs
+
+
+def _values_of(knob) -> tuple:
+    """The categorical values a knob can take (none for a range or an absent knob)."""
+    if knob is None:
+        return ()
+    if knob.choices is not None:
+        return knob.choices
+    return () if knob.low is not None else (knob.fixed,)
+
+
+def _layer_values(knob: Knob):
+    """``knob`` (of layers) restricted to the 2 or more layers a layered estimator needs, or None
+    where it offers none."""
+    if knob.choices is not None:
+        kept = tuple(v for v in knob.choices if v >= 2)
+        return Knob("layers", choices=kept) if kept else None
+    if knob.low is not None:
+        return Knob("layers", low=max(2, knob.low), high=knob.high, log=knob.log) if knob.high >= 2 else None
+    return knob if knob.fixed >= 2 else None
 
 
 def _parse_knob(name, spec) -> Knob:
@@ -168,8 +213,9 @@ def _parse_knob(name, spec) -> Knob:
             raise ValueError(f"the values repeat: {list(values)}")
         return Knob(name, choices=values)
     if isinstance(spec, dict):
-        if name not in _INT_KNOBS + _FLOAT_KNOBS:
-            raise ValueError(f"takes a list of values, not a range (numeric ranges: {', '.join(_INT_KNOBS + _FLOAT_KNOBS)})")
+        ranged = [k for k in KNOBS if k in _INT_KNOBS + _FLOAT_KNOBS + _MIXED_KNOBS]
+        if name not in ranged:
+            raise ValueError(f"takes a list of values, not a range (numeric ranges: {', '.join(ranged)})")
         extra = sorted(set(spec) - {"low", "high", "log"})
         if extra or "low" not in spec or "high" not in spec:
             raise ValueError(f"a range is {{low = ..., high = ...[, log = true]}}, got {spec!r}")
@@ -180,6 +226,9 @@ def _parse_knob(name, spec) -> Knob:
             if name in _INT_KNOBS and (isinstance(v, bool) or not isinstance(v, int)):
                 raise ValueError(f"range bounds must be integers, got {v!r}")
             _check_knob_value(name, v)
+        if name in _MIXED_KNOBS and type(low) is not type(high):
+            raise ValueError(f"range bounds must both be pixel counts (integers) or both fractions (floats), "
+                             f"got low={low!r}, high={high!r}")
         if low > high:
             raise ValueError(f"low must be <= high, got low={low!r}, high={high!r}")
         if log and low <= 0:
@@ -200,21 +249,47 @@ def _pick(trial, knobs: dict, name, default):
         if len(knob.choices) == 1:
             return knob.choices[0], False
         return trial.suggest_categorical(name, list(knob.choices)), True
-    if name in _INT_KNOBS:
+    if name in _INT_KNOBS or (name in _MIXED_KNOBS and isinstance(knob.low, int)):
         return trial.suggest_int(name, int(knob.low), int(knob.high), log=knob.log), True
-    return trial.suggest_float(name, knob.low, knob.high, log=knob.log), True
+    return trial.suggest_float(name, float(knob.low), float(knob.high), log=knob.log), True
+
+
+def _estimator_object(estimator: str, formulation: str):
+    from .ao.estimators import BUILTIN, estimator_named
+
+    return BUILTIN[formulation] if estimator == "hbao" else estimator_named(estimator)
+
+
+def _traces_fallback(est) -> bool:
+    """Whether the hybrid can trace fallback rays for ``est``: it marches screen slices whose
+    finish averages them (:mod:`hbao_warp.ao.hybrid`)."""
+    from .ao import hybrid
+
+    return est.march == "screen" and est.name not in hybrid.NOT_SLICE_AVERAGING
 
 
 def suggest(trial, knobs: dict, base: HBAOParams) -> dict:
     """The knob values of one trial, define-by-run: only the knobs the sampled configuration uses
     are asked of ``trial``; the others take their neutral values (HBAOParams' defaults) where a
-    base value would not apply (fast math with "split", a half-resolution baseline), else the base's.
-    Returns ``{knob: value}`` for every knob of :data:`KNOBS`."""
+    base value would not apply (fast math with "split", a guard band with a speed variant, depth
+    layers that no estimator reads), else the base's. Returns ``{knob: value}`` for every knob of
+    :data:`KNOBS`.
+
+    What a configuration uses: the formulation with HBAO; the options its estimator lists
+    (:attr:`hbao_warp.ao.Estimator.options`: normal rays for "split", the angle bias for HBAO and
+    the layered horizon); depth layers, 2 or more, with an estimator that reads them
+    (:data:`hbao_warp.params.LAYERED_ESTIMATORS`); half resolution with HBAO; deinterleaving (at
+    full resolution) and fast math with "horizon"; with the exact kernels only (no speed variant)
+    the guard band and the hybrid's fallback rays (for an estimator that marches screen slices),
+    and with fallback rays which slices they trace; the thickness where the estimator lists it or
+    the hybrid flags slices by it ("auto"); the blur's sharpness with the blur on.
+    """
     neutral = HBAOParams()
     values = {}
 
-    def pick(name, default=None):
-        values[name] = _pick(trial, knobs, name, getattr(base, name) if default is None else default)[0]
+    def pick(name, default=None, knob_of=None):
+        table = knobs if knob_of is None else {**knobs, name: knob_of}
+        values[name] = _pick(trial, table, name, getattr(base, name) if default is None else default)[0]
         return values[name]
 
     estimator = pick("estimator")
@@ -222,23 +297,38 @@ def suggest(trial, knobs: dict, base: HBAOParams) -> dict:
     pick("steps")
     if estimator == "hbao":
         formulation = pick("formulation")
-        values["normal_rays"] = pick("normal_rays") if formulation == "split" else base.normal_rays
-        pick("angle_bias")
-        if formulation == "horizon":
-            resolution = pick("ao_resolution")
-            values["deinterleaved"] = pick("deinterleaved") if resolution == "full" else False
-            pick("fast_math")
-        else:
-            pick("ao_resolution")
-            values["deinterleaved"] = values["fast_math"] = False
     else:
-        # The baselines have no formulation, angle bias or speed variants.
-        values.update(formulation=base.formulation if base.formulation == "horizon" else neutral.formulation,
-                      normal_rays=base.normal_rays, angle_bias=base.angle_bias,
-                      ao_resolution=neutral.ao_resolution, deinterleaved=False, fast_math=False)
+        # The baselines have no formulation; keep one that HBAOParams takes with any variant value.
+        formulation = values["formulation"] = base.formulation if base.formulation == "horizon" else neutral.formulation
+    est = _estimator_object(estimator, formulation)
+    for name in _OPTION_KNOBS:
+        values[name] = pick(name) if name in est.options else getattr(base, name)
+    if est.reads == "layers":
+        knob = knobs.get("layers")
+        values["layers"] = pick("layers", max(2, base.layers), None if knob is None else _layer_values(knob))
+    else:
+        values["layers"] = neutral.layers
+    if estimator == "hbao":
+        resolution = pick("ao_resolution")
+        horizon = formulation == "horizon"
+        values["deinterleaved"] = pick("deinterleaved") if horizon and resolution == "full" else False
+        values["fast_math"] = pick("fast_math") if horizon else False
+    else:
+        # The speed variants are HBAO's.
+        values.update(ao_resolution=neutral.ao_resolution, deinterleaved=False, fast_math=False)
+    exact = not (values["fast_math"] or values["deinterleaved"] or values["ao_resolution"] != "full")
+    values["guard_band"] = pick("guard_band") if exact else neutral.guard_band
+    flags_depth_steps = False
+    if "fallback_rays" in KNOBS:
+        rays = pick("fallback_rays") if exact and _traces_fallback(est) else neutral.fallback_rays
+        values["fallback_rays"] = rays
+        values["fallback_slices"] = pick("fallback_slices") if rays > 0 else base.fallback_slices
+        # "auto" flags a slice where its depth steps by more than the thickness.
+        flags_depth_steps = rays > 0 and values["fallback_slices"] == "auto"
+    values["thickness"] = pick("thickness") if "thickness" in est.options or flags_depth_steps else base.thickness
     blur = pick("blur_radius")
     values["blur_sharpness"] = pick("blur_sharpness") if blur > 0 else base.blur_sharpness
-    return values
+    return {k: values[k] for k in KNOBS}
 
 
 def samples_per_pixel(params: HBAOParams) -> float:
@@ -246,18 +336,25 @@ def samples_per_pixel(params: HBAOParams) -> float:
 
     HBAO "horizon" reads ``directions * steps``; "split" also marches ``normal_rays`` rays of up to
     ``steps`` samples a direction; GTAO and the bitmask read both sides of each slice; S-O reads
-    ``directions * steps`` spheres. Half resolution does a quarter of that, plus the upsampling's
-    reads; the blur reads ``2 * (2 * blur_radius + 1)`` texels (two separable passes).
+    ``directions * steps`` spheres; the layered estimators read every layer of each texel. Half
+    resolution does a quarter of that, plus the upsampling's reads; the blur reads
+    ``2 * (2 * blur_radius + 1)`` texels (two separable passes). The guard band adds no read a
+    pixel (it costs the rasteriser), and the proxy counts no rasterisation. The hybrid's fallback
+    rays count as though every slice were flagged, each ray as the march of ``steps`` reads it
+    replaces: a bound for ranking, not a measure of a ray's cost.
     """
     d, s = params.directions, params.steps
-    if params.estimator == "hbao":
-        ao = d * s * (1 + (params.normal_rays if params.formulation == "split" else 0))
-        if params.ao_resolution == "half":
-            ao = ao / 4.0 + UPSAMPLE_READS
-    elif params.estimator in ("gtao", "bitmask"):
-        ao = 2 * d * s
+    est = _estimator_object(params.estimator, params.formulation)
+    if params.estimator == "hbao" and params.formulation == "split":
+        ao = d * s * (1 + params.normal_rays)
     else:
-        ao = d * s
+        ao = est.sides * d * s * (params.layers if est.reads == "layers" else 1)
+    rays = getattr(params, "fallback_rays", 0)
+    if rays:
+        # At most every slice flagged; a traced ray counts as the march it replaces (steps reads).
+        ao += d * est.sides * rays * s
+    if params.ao_resolution == "half":
+        ao = ao / 4.0 + UPSAMPLE_READS
     blur = 2 * (2 * params.blur_radius + 1) if params.blur_radius > 0 else 0
     return float(ao + blur)
 
@@ -366,6 +463,8 @@ class Evaluator:
     reference_seed: int = 0
     reference_cache: Path | None = None
     _references: dict = field(default_factory=dict)
+    _evaluations: dict = field(default_factory=dict)
+    _plain_raster_ms: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.device = resolve_device(self.device)
@@ -401,9 +500,36 @@ class Evaluator:
                 self._references[key] = reference.reference_ao(s.scene, s.camera, radius, **kw)
         return self._references[key]
 
+    @property
+    def settings(self) -> dict:
+        """What scores a configuration, as keywords of this class (and of :func:`tune`)."""
+        return dict(cost=self.cost, repeats=self.repeats, warmup=self.warmup, reference_samples=self.reference_samples,
+                    reference_stderr=self.reference_stderr, reference_seed=self.reference_seed,
+                    reference_cache=self.reference_cache)
+
     def evaluate(self, view: TuneView, params: HBAOParams) -> dict:
         """``{"view", "error", "cost", "clock", "device"}`` of ``params`` on ``view``: the corrected
-        RMSE of the blurred image, and the AO + blur time (ms) or the samples-a-pixel proxy."""
+        RMSE of the blurred image, and the cost: the samples-a-pixel proxy, or the AO + blur time
+        (ms) plus what the scene knowledge adds to the rasteriser (its time beyond that of the one
+        depth layer without guard band). A configuration scored before on the view is not measured
+        again: its error is deterministic and its time was measured."""
+        key = (view.name, view.scene.camera, params)
+        if key not in self._evaluations:
+            self._evaluations[key] = self._measure(view, params)
+        return dict(self._evaluations[key])
+
+    def _plain_raster(self, view: TuneView) -> float:
+        from ._device import time_gpu
+        from .raster import Rasterizer
+
+        key = (view.name, view.scene.camera)
+        if key not in self._plain_raster_ms:
+            r = Rasterizer(view.scene.scene, view.scene.camera, device=self.device)
+            self._plain_raster_ms[key] = time_gpu(r.run, self.device, warmup=self.warmup,
+                                                  repeats=self.repeats)["median_ms"]
+        return self._plain_raster_ms[key]
+
+    def _measure(self, view: TuneView, params: HBAOParams) -> dict:
         s = view.scene
         result = pipeline.render(s.scene, s.camera, params, device=self.device)
         ref = self.reference_for(view, params, result.radius, result.gbuffer)
@@ -418,6 +544,8 @@ class Evaluator:
                                          warmup=self.warmup)
             stages = timing["stages"]
             cost = float(stages["ao"]) + (float(stages["blur"]) if params.blur_radius > 0 else 0.0)
+            if params.raster_options() != HBAOParams().raster_options():
+                cost += max(0.0, float(stages["raster"]) - self._plain_raster(view))
         return {"view": view.name, "error": error, "cost": cost, "clock": self.clock, "device": str(self.device)}
 
     def evaluate_all(self, views: list[TuneView], values: dict) -> list[dict]:
@@ -583,6 +711,7 @@ class _WorkerSpec:
     trials: int
     seed: int
     evaluator: dict
+    deadline: float | None = None  # time.time() after which no worker starts a trial
 
 
 def _run_worker(spec: _WorkerSpec, index: int, device, progress: bool = False) -> int:
@@ -616,6 +745,9 @@ def _work(study, spec: _WorkerSpec, index: int, evaluator: Evaluator, progress: 
             with _AskLock(spec.storage if locked else None):
                 _fail_stale(study, locked)
                 if sum(1 for t in study.get_trials(deepcopy=False) if _counts(t)) >= spec.trials:
+                    break
+                if spec.deadline is not None and time.time() >= spec.deadline and \
+                        any(t.state == complete for t in study.get_trials(deepcopy=False)):
                     break
                 trial = study.ask()
                 trial.set_user_attr("pid", pid)
@@ -743,11 +875,19 @@ def _choose(rows, goal) -> tuple[dict | None, str | None]:
 def _label(values: dict) -> str:
     row = {k: values.get(k) for k in ("estimator", "formulation", "directions", "steps")}
     row["blur"] = values.get("blur_radius", 0) > 0
+    neutral = HBAOParams()
     variants = [f"{k}={values[k]!r}" for k in ("ao_resolution", "deinterleaved", "fast_math")
-                if k in values and values[k] != getattr(HBAOParams(), k)]
+                if k in values and values[k] != getattr(neutral, k)]
     extra = "" if values.get("estimator") != "hbao" else f" bias {values.get('angle_bias', 0):.3g}"
+    if values.get("estimator") == "hbao" and values.get("formulation") == "split":
+        extra += f" nr{values.get('normal_rays')}"
+    if values.get("estimator") == "bitmask" and values.get("thickness") is not None:
+        extra += f" thick {values['thickness']:.3g}"
+    # The scene knowledge a configuration asks of the rasteriser (and the hybrid's rays).
+    knowledge = [f"{k}={values[k]!r}" for k in ("layers", "guard_band", "fallback_rays")
+                 if values.get(k) not in (None, getattr(neutral, k, None))]
     return config_label(row) + extra + (f" r{values['blur_radius']}" if row["blur"] else "") + \
-        (" " + " ".join(variants) if variants else "")
+        (" " + " ".join(variants + knowledge) if variants or knowledge else "")
 
 
 def _trial_rows(study) -> list[dict]:
@@ -793,6 +933,9 @@ def tune(
     out=None,
     progress: bool = True,
     base_dir=".",
+    time_limit_s: float | None = None,
+    holdout_rivals: int | None = None,
+    evaluator: Evaluator | None = None,
 ) -> TuneResult:
     """Search the knobs of ``space`` for the configuration that meets one goal on ``views``.
 
@@ -836,8 +979,25 @@ def tune(
         --config`` and ``hbao-warp sweep`` accept); None writes nothing.
     progress:
         A tqdm bar of finished trials on stderr.
+    time_limit_s:
+        Start no trial after this many seconds of this call (once one trial is finished): a study
+        sized to a time rather than a count. A rerun on the same storage goes on from there.
+    holdout_rivals:
+        How many other Pareto configurations that meet the goal (the most accurate ones) are scored
+        on the held-out views beside the chosen one and the default; None scores all of them.
+    evaluator:
+        An :class:`Evaluator` to score with, so that several calls (several goals of one study)
+        share its references and evaluations; its settings then replace ``cost``, ``repeats``,
+        ``warmup`` and the ``reference_*`` arguments, and its device ``device``.
     """
     optuna = _optuna()
+    if evaluator is not None:
+        if not isinstance(evaluator, Evaluator):
+            raise ValueError(f"evaluator must be an Evaluator or None, got {type(evaluator).__name__}")
+        settings = evaluator.settings
+        cost, repeats, warmup = settings["cost"], settings["repeats"], settings["warmup"]
+        reference_samples, reference_stderr = settings["reference_samples"], settings["reference_stderr"]
+        reference_seed, reference_cache, device = settings["reference_seed"], settings["reference_cache"], evaluator.device
     if cost not in COSTS:
         raise ValueError(f"cost must be one of {', '.join(map(repr, COSTS))}; got {cost!r}")
     goal = _goal(budget_ms, target_rmse, budget_samples, cost)
@@ -850,6 +1010,12 @@ def tune(
         raise ValueError(f"orbit_degrees must be a finite non-zero number, got {orbit_degrees!r}")
     if not isinstance(study_name, str) or not study_name:
         raise ValueError(f"study_name must be a non-empty string, got {study_name!r}")
+    if time_limit_s is not None and (isinstance(time_limit_s, bool) or not isinstance(time_limit_s, (int, float))
+                                     or not (math.isfinite(time_limit_s) and time_limit_s > 0)):
+        raise ValueError(f"time_limit_s must be a positive number of seconds or None, got {time_limit_s!r}")
+    if holdout_rivals is not None and (isinstance(holdout_rivals, bool) or not isinstance(holdout_rivals, int)
+                                       or holdout_rivals < 0):
+        raise ValueError(f"holdout_rivals must be an integer >= 0 or None, got {holdout_rivals!r}")
     knobs = parse_space(space)
     train = resolve_views(views, base_dir)
     held = (resolve_views(holdout, base_dir, "holdout") if holdout is not None else []) + \
@@ -867,7 +1033,8 @@ def tune(
     cache = Path(reference_cache) if reference_cache is not None else None
     settings = dict(cost=cost, repeats=repeats, warmup=warmup, reference_samples=reference_samples,
                     reference_stderr=reference_stderr, reference_seed=reference_seed, reference_cache=cache)
-    evaluator = Evaluator(device=devices[0], **settings)  # checks repeats and the reference settings
+    if evaluator is None:
+        evaluator = Evaluator(device=devices[0], **settings)  # checks repeats and the reference settings
 
     opened = open_storage(storage)
     fingerprint = _fingerprint(train, knobs, cost, {k: str(settings[k]) for k in
@@ -889,7 +1056,9 @@ def tune(
         raise ValueError(f"storage {str(storage)!r} already holds study {study_name!r} for other views, space, cost or "
                          "reference settings; give another storage or study_name")
 
-    spec = _WorkerSpec(study_name, None if storage is None else str(storage), train, knobs, trials, seed, settings)
+    deadline = None if time_limit_s is None else time.time() + float(time_limit_s)
+    spec = _WorkerSpec(study_name, None if storage is None else str(storage), train, knobs, trials, seed, settings,
+                       deadline)
     if workers == 1:
         _work(study, spec, 0, evaluator, progress)
     else:
@@ -898,21 +1067,39 @@ def tune(
         _run_workers(spec, devices, study, progress)
         _work(study, spec, 0, evaluator, False)  # what a killed worker left: its stale trial, retried here
 
-    return _report(study, train, held, knobs, goal, cost, evaluator, spec, out)
+    return _report(study, train, held, knobs, goal, cost, evaluator, spec, out, holdout_rivals)
+
+
+class _BaseTrial:
+    """A stand-in for an Optuna trial that answers every question with the base's value and
+    records what was asked, so that :func:`suggest` tells which knobs the base configuration uses."""
+
+    def __init__(self, base: HBAOParams):
+        self.base, self.params = base, {}
+
+    def _answer(self, name, *args, **kwargs):
+        self.params[name] = getattr(self.base, name)
+        return self.params[name]
+
+    suggest_categorical = suggest_int = suggest_float = _answer
 
 
 def _default_trial(knobs: dict, base: HBAOParams) -> dict | None:
-    """The sampled knobs' values of ``base``, or None where one lies outside the space."""
-    values = {}
-    for name, knob in knobs.items():
-        value = getattr(base, name)
-        if knob.is_fixed or (knob.choices is not None and len(knob.choices) == 1):
-            continue
-        inside = value in knob.choices if knob.choices is not None else knob.low <= value <= knob.high
+    """The values of ``base`` for the knobs its configuration asks of a trial, or None where one
+    lies outside the space (the default is then not a point of the study)."""
+    probe = _BaseTrial(base)
+    suggest(probe, knobs, base)
+    for name, value in probe.params.items():
+        knob = knobs[name]
+        if name == "layers" and base.estimator in LAYERED_ESTIMATORS:
+            knob = _layer_values(knob) or knob
+        if knob.choices is not None:
+            inside = value in knob.choices
+        else:
+            inside = isinstance(value, (int, float)) and not isinstance(value, bool) and knob.low <= value <= knob.high
         if not inside:
             return None
-        values[name] = value
-    return values
+    return probe.params
 
 
 def _pretrace(evaluator: Evaluator, views: list[TuneView], knobs: dict) -> None:
@@ -986,7 +1173,7 @@ def _generalisation(goal, chosen, holdout) -> tuple[bool | None, str]:
     return True, f"on held-out views it stays the most accurate within the budget (mean error {c_err:.4g})"
 
 
-def _report(study, train, held, knobs, goal, cost, evaluator, spec, out) -> TuneResult:
+def _report(study, train, held, knobs, goal, cost, evaluator, spec, out, rivals=None) -> TuneResult:
     rows = _trial_rows(study)
     # A repeated configuration is one point, not two of the Pareto set.
     front = pareto([r for r in rows if r["same_as"] is None], x="cost", y="error")
@@ -1003,8 +1190,9 @@ def _report(study, train, held, knobs, goal, cost, evaluator, spec, out) -> Tune
         name, value = goal
         meets = (lambda r: r["error"] <= value) if name == "target_rmse" else (lambda r: r["cost"] <= value)
         candidates = [("chosen", chosen["number"], chosen["knobs"]), ("default", None, None)]
-        candidates += [(f"trial {r['number']}", r["number"], r["knobs"]) for r in front
-                       if meets(r) and r["number"] != chosen["number"]]
+        others = sorted((r for r in front if meets(r) and r["number"] != chosen["number"]),
+                        key=lambda r: (r["error"], r["cost"], r["number"]))
+        candidates += [(f"trial {r['number']}", r["number"], r["knobs"]) for r in others[:rivals]]
         holdout = _holdout_rows(evaluator, held, candidates)
         generalises, note = _generalisation(goal, chosen, holdout)
     chosen_params = None

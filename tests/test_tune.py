@@ -20,9 +20,10 @@ optuna = pytest.importorskip("optuna", reason="the tune extra: pip install 'hbao
 from hbao_warp import cli, metrics, pipeline
 from hbao_warp.config import load_config, scene_from_config
 from hbao_warp.io import read_exr
-from hbao_warp.params import HBAOParams
+from hbao_warp.params import LAYERED_ESTIMATORS, HBAOParams
 from hbao_warp.sweep import read_csv
 from hbao_warp.tune import (
+    DEFAULT_SPACE,
     Evaluator,
     open_storage,
     _generalisation,
@@ -187,17 +188,145 @@ def test_the_space_asks_only_for_the_knobs_a_configuration_uses():
     knobs = parse_space(None)
     base = HBAOParams()
     # A FixedTrial refuses any knob it was not given: these are all a GTAO configuration asks for.
-    gtao = suggest(optuna.trial.FixedTrial({"estimator": "gtao", "directions": 3, "steps": 5, "blur_radius": 0}),
-                   knobs, base)
+    gtao = suggest(optuna.trial.FixedTrial({"estimator": "gtao", "directions": 3, "steps": 5, "guard_band": 16,
+                                            "fallback_rays": 2, "blur_radius": 0}), knobs, base)
     assert gtao["estimator"] == "gtao" and gtao["fast_math"] is False and gtao["ao_resolution"] == "full"
+    assert gtao["guard_band"] == 16 and gtao["layers"] == 1 and gtao["fallback_rays"] == 2
+    # Half resolution is a speed variant: no guard band is asked, none is used.
     split = suggest(optuna.trial.FixedTrial({"estimator": "hbao", "formulation": "split", "directions": 2, "steps": 2,
                                              "normal_rays": 3, "angle_bias": 0.0, "ao_resolution": "half",
                                              "blur_radius": 2, "blur_sharpness": 10.0}), knobs, base)
     HBAOParams(**split)  # a valid configuration: no fast math or deinterleaving with "split"
     assert split["normal_rays"] == 3 and split["deinterleaved"] is False and split["fast_math"] is False
+    assert split["guard_band"] == 0 and split["fallback_rays"] == 0
     with pytest.raises(ValueError, match="normal_rays"):
         suggest(optuna.trial.FixedTrial({"estimator": "hbao", "formulation": "split", "directions": 2, "steps": 2,
-                                         "angle_bias": 0.0, "ao_resolution": "full", "blur_radius": 0}), knobs, base)
+                                         "angle_bias": 0.0, "ao_resolution": "full", "guard_band": 0,
+                                         "blur_radius": 0}), knobs, base)
+    # The layered bitmask asks for its layers; the plain bitmask for its thickness.
+    layered = suggest(optuna.trial.FixedTrial({"estimator": "bitmask_layers", "directions": 2, "steps": 2, "layers": 3,
+                                               "guard_band": 0, "fallback_rays": 0, "blur_radius": 0}), knobs, base)
+    assert layered["layers"] == 3
+    bitmask = suggest(optuna.trial.FixedTrial({"estimator": "bitmask", "directions": 2, "steps": 2, "thickness": 0.1,
+                                               "guard_band": 0, "fallback_rays": 0, "blur_radius": 0}),
+                      parse_space({**DEFAULT_SPACE, "thickness": {"low": 0.01, "high": 1.0, "log": True}}), base)
+    assert bitmask["thickness"] == 0.1 and bitmask["layers"] == 1
+
+
+def _asked(space, trials=300, base=HBAOParams()):
+    """``trials`` random configurations of ``space``: (what each asked of its trial, its knob values)."""
+    knobs = parse_space(space)
+    study = optuna.create_study(directions=["minimize", "minimize"], sampler=optuna.samplers.RandomSampler(seed=3))
+    out = []
+    for _ in range(trials):
+        trial = study.ask()
+        values = suggest(trial, knobs, base)
+        out.append((set(trial.params), values))
+        study.tell(trial, [0.0, 0.0])
+    return out
+
+
+def test_every_configuration_of_the_default_space_is_valid_and_asks_only_what_it_uses():
+    space = {**DEFAULT_SPACE, "thickness": {"low": 0.01, "high": 1.0, "log": True}, "fallback_slices": ["auto", "all"]}
+    for asked, values in _asked(space):
+        HBAOParams(**values)  # the constraints between knobs hold: HBAOParams takes every configuration
+        est, exact = values["estimator"], not (values["fast_math"] or values["deinterleaved"]
+                                                 or values["ao_resolution"] != "full")
+        assert ("formulation" in asked) == (est == "hbao")
+        assert ("normal_rays" in asked) == (est == "hbao" and values["formulation"] == "split")
+        assert ("angle_bias" in asked) == (est in ("hbao", "horizon_layers"))
+        marches_screen = est not in ("ssao_so",) and not (est == "hbao" and values["formulation"] == "split")
+        assert ("fallback_rays" in asked) == (exact and marches_screen)
+        assert values["fallback_rays"] == 0 or (exact and marches_screen)
+        assert ("fallback_slices" in asked) == (values["fallback_rays"] > 0)
+        by_steps = values["fallback_rays"] > 0 and values["fallback_slices"] == "auto"
+        assert ("thickness" in asked) == (est in ("bitmask", "bitmask_layers", "horizon_layers") or by_steps)
+        assert ("layers" in asked) == (est in LAYERED_ESTIMATORS)
+        assert values["layers"] >= 2 if est in LAYERED_ESTIMATORS else values["layers"] == 1
+        assert ("guard_band" in asked) == exact
+        assert values["guard_band"] == 0 or exact
+        assert ("deinterleaved" in asked) == (est == "hbao" and values["formulation"] == "horizon"
+                                              and values["ao_resolution"] == "full")
+        assert ("fast_math" in asked) == (est == "hbao" and values["formulation"] == "horizon")
+        assert ("blur_sharpness" in asked) == (values["blur_radius"] > 0)
+
+
+def test_layered_estimators_get_two_layers_or_more_from_the_space():
+    runs = _asked({"estimator": ["bitmask", "bitmask_layers"], "layers": [1, 2, 3]}, trials=60)
+    layered = [v["layers"] for asked, v in runs if v["estimator"] == "bitmask_layers"]
+    assert layered and set(layered) <= {2, 3} and {2, 3} <= set(layered)
+    assert all(v["layers"] == 1 for _, v in runs if v["estimator"] == "bitmask")
+    # Without a layers knob a layered estimator reads two layers; a space that offers it none is refused.
+    runs = _asked({"estimator": ["bitmask_layers", "gtao"]}, trials=20)
+    assert {v["layers"] for _, v in runs if v["estimator"] == "bitmask_layers"} == {2}
+    with pytest.raises(ValueError, match=r"estimator 'bitmask_layers' reads depth layers, so layers must offer a value in \[2"):
+        parse_space({"estimator": ["bitmask_layers", "gtao"], "layers": [1]})
+
+
+@pytest.mark.parametrize("space,words", [
+    ({"guard_band": {"low": 0, "high": 0.5}}, ["guard_band", "both be pixel counts", "both fractions"]),
+    ({"guard_band": [0, 1.5]}, ["guard_band", "[0, 1]"]),
+    ({"layers": {"low": 2, "high": 9}}, ["layers", "[1, 8]", "got 9"]),
+    ({"thickness": [0.1, -1.0]}, ["thickness", "positive", "-1.0"]),
+])
+def test_bad_scene_knowledge_ranges_are_named(space, words):
+    with pytest.raises(ValueError) as info:
+        parse_space(space)
+    for w in words:
+        assert w in str(info.value)
+
+
+def test_guard_band_only_with_the_exact_kernels():
+    runs = _asked({"fast_math": [False, True], "ao_resolution": ["full", "half"], "guard_band": [0, 8],
+                   "directions": [2, 4]}, trials=80)
+    for asked, v in runs:
+        HBAOParams(**v)
+        variant = v["fast_math"] or v["ao_resolution"] == "half"
+        assert ("guard_band" in asked) != variant and (v["guard_band"] == 0 or not variant)
+    assert {v["guard_band"] for _, v in runs if not (v["fast_math"] or v["ao_resolution"] == "half")} == {0, 8}
+
+
+def test_scene_knowledge_choice_is_the_one_an_exhaustive_grid_finds(tmp_path):
+    """The thickness of the bitmask and of the layered bitmask, and the layers of the latter: six
+    configurations, each costing the proxy's (the layered one reads every layer), the most accurate
+    within a budget of samples chosen, as scoring every one of them confirms."""
+    space = {"estimator": ["bitmask", "bitmask_layers"], "thickness": [0.05, 0.4], "layers": [2, 3],
+             "directions": [4], "steps": [4]}
+    blur = 2 * (2 * 4 + 1)  # the view's default blur, radius 4
+    budget = 2 * 4 * 4 * 2 + blur  # the layered bitmask with 2 layers, not 3
+    result = tune([VIEW], budget_samples=budget, cost="samples", space=space, trials=16, seed=2,
+                  reference_cache=tmp_path / "refs", **REF)
+    ev = Evaluator(device="cpu", cost="samples", reference_samples=64, reference_cache=tmp_path / "refs")
+    view = resolve_views([VIEW])[0]
+    base = view.scene.params.replace(directions=4, steps=4)
+    configs = [base.replace(estimator="bitmask", thickness=t) for t in (0.05, 0.4)]
+    configs += [base.replace(estimator="bitmask_layers", thickness=t, layers=k) for t in (0.05, 0.4) for k in (2, 3)]
+    grid = {(p.estimator, p.thickness, p.layers): ev.evaluate(view, p) for p in configs}
+    assert grid[("bitmask", 0.05, 1)]["cost"] == 2 * 4 * 4 + blur
+    assert grid[("bitmask_layers", 0.05, 3)]["cost"] == 2 * 4 * 4 * 3 + blur > budget
+    seen = {(r["knobs"]["estimator"], r["knobs"]["thickness"], r["knobs"]["layers"]) for r in result.trials}
+    assert seen == set(grid)  # sixteen trials of six configurations find every one
+    for r in result.trials:
+        g = grid[(r["knobs"]["estimator"], r["knobs"]["thickness"], r["knobs"]["layers"])]
+        assert r["cost"] == g["cost"] and r["error"] == pytest.approx(g["error"], rel=1e-12)
+    within = [g for g in grid.values() if g["cost"] <= budget]
+    assert result.chosen["error"] == pytest.approx(min(g["error"] for g in within), rel=1e-12)
+    # The knowledge matters: the thickness changes the error of either estimator.
+    assert grid[("bitmask", 0.05, 1)]["error"] != pytest.approx(grid[("bitmask", 0.4, 1)]["error"], rel=1e-3)
+
+
+def test_the_default_trial_is_what_the_default_configuration_asks():
+    from hbao_warp.tune import _default_trial
+
+    knobs = parse_space(DEFAULT_SPACE)
+    assert _default_trial(knobs, HBAOParams()) == {
+        "estimator": "hbao", "directions": 8, "steps": 8, "formulation": "horizon", "angle_bias": 10.0,
+        "ao_resolution": "full", "deinterleaved": False, "fast_math": False, "guard_band": 0, "fallback_rays": 0,
+        "blur_radius": 4, "blur_sharpness": 40.0}
+    layered = HBAOParams(estimator="bitmask_layers", layers=3, blur_radius=0)
+    assert _default_trial(knobs, layered) == {"estimator": "bitmask_layers", "directions": 8, "steps": 8, "layers": 3,
+                                              "guard_band": 0, "fallback_rays": 0, "blur_radius": 0}
+    assert _default_trial(knobs, HBAOParams(guard_band=32)) is None  # 32 px is not one of the space's bands
 
 
 def test_a_chosen_configuration_that_misses_the_target_on_held_out_views_is_said_to():
