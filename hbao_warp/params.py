@@ -20,6 +20,9 @@ _ATTENUATION = {"bitmask": "none", "bitmask_layers": "none"}
 # Estimators that read the rasteriser's depth layers (HBAOParams.layers >= 2).
 LAYERED_ESTIMATORS = ("bitmask_layers", "horizon_layers")
 MAX_LAYERS = 8
+# Hybrid estimator: rays a flagged slice traces in the scene's BVH (0 = off), and which slices are traced.
+MAX_FALLBACK_RAYS = 256
+FALLBACK_SLICES = ("auto", "all", "none")
 MAX_GUARD_PIXELS = 16384
 _USER_ESTIMATORS: list[str] = []
 ATTENUATIONS = ("quadratic", "linear", "none")
@@ -143,6 +146,15 @@ class HBAOParams:
         Depth layers the rasteriser peels, in [1, 8], each with its back face (so its thickness).
         1 (default) is the one depth layer every screen-space estimator sees; estimators that read
         layers (``"bitmask_layers"``, ``"horizon_layers"``) need 2 or more.
+    fallback_rays:
+        Hybrid estimator: rays each flagged slice traces in the scene's BVH instead of its screen
+        march, an integer in [0, 256]; 0 (default) is off (the screen-space kernel as it is). Needs
+        the scene's mesh and an estimator that marches screen slices (:mod:`hbao_warp.ao.hybrid`).
+    fallback_slices:
+        Which slices the hybrid traces: ``"auto"`` (default; where the march cannot decide what
+        the direction sees: it leaves the G-buffer, passes behind the last depth layer, or crosses
+        a depth step wider than the thickness), ``"all"`` (the ray tracer) or ``"none"`` (the
+        screen-space estimator, bit for bit).
     ao_resolution:
         ``"full"`` (default) or ``"half"``: estimate on a 2x-downsampled G-buffer and upsample with
         depth-aware weights (:mod:`hbao_warp.ao.upsample`), about 4x less AO work for a slightly
@@ -186,6 +198,8 @@ class HBAOParams:
     fast_math: bool = False
     guard_band: int | float = 0
     layers: int = 1
+    fallback_rays: int = 0
+    fallback_slices: str = "auto"
 
     def __post_init__(self):
         _check_int("directions", self.directions, 1, 256)
@@ -228,6 +242,8 @@ class HBAOParams:
         else:
             _check_float("guard_band", self.guard_band, 0.0, 1.0)
         _check_int("layers", self.layers, 1, MAX_LAYERS)
+        _check_int("fallback_rays", self.fallback_rays, 0, MAX_FALLBACK_RAYS)
+        _check_choice("fallback_slices", self.fallback_slices, FALLBACK_SLICES)
         if self.estimator in LAYERED_ESTIMATORS and self.layers < 2:
             raise ValueError(f"estimator {self.estimator!r} reads depth layers: layers must be in [2, {MAX_LAYERS}], "
                              f"got {self.layers}")
@@ -237,6 +253,9 @@ class HBAOParams:
                              "or ao_resolution='half')")
         if self.fast_math and self.formulation != "horizon":
             raise ValueError("fast_math=True needs formulation 'horizon' (allowed: fast_math=False with 'split')")
+        if self.fallback_rays and variant:
+            raise ValueError("fallback_rays needs the exact kernels (allowed: fallback_rays=0 with fast_math, "
+                             "deinterleaved or ao_resolution='half')")
 
     def resolve_radius(self, scene_width: float) -> float:
         """World radius: ``radius`` if set, else a quarter of ``scene_width``."""

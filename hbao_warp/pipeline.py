@@ -13,7 +13,7 @@ import warp as wp
 
 from . import io, metrics
 from ._device import StageTimer, resolve_device, time_gpu
-from .ao.api import AOResult, hbao_raw
+from .ao.api import AOResult, hbao_raw, hbao_raw_stats
 from .ao.gbuffer import resolve_ao_radius
 from .blur import bilateral_blur
 from .camera import Camera
@@ -45,6 +45,7 @@ class RenderResult:
     clock: str = "cpu-wall"
     device: str = "cpu"
     scene_name: str = "hbao"  # render() sets the scene's name: save() names the files after it, as the CLI does
+    fallback: object = None  # the hybrid's FallbackStats (params.fallback_rays), None without it
 
     @property
     def mask(self) -> np.ndarray:
@@ -136,13 +137,14 @@ class RenderResult:
 
 
 
-def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device=None, timer=None) -> AOResult:
+def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device=None, timer=None,
+         scene=None) -> AOResult:
     """AO of a G-buffer: raw visibility, its cross-bilateral blur and the radius used.
 
     ``camera`` is optional (the intrinsics come from the G-buffer); if given it must match the
     G-buffer's resolution and intrinsics. ``blur_radius`` 0 makes ``blurred`` a copy of ``raw``.
     ``timer``, a :class:`~hbao_warp._device.StageTimer`, records the stages "ao" (normals from
-    depth included) and "blur".
+    depth included) and "blur". ``scene``: what the hybrid estimator (``params.fallback_rays``) traces.
     """
     params = params_or_default(params)
     height, width = check_gbuffer(gbuffer)
@@ -153,14 +155,14 @@ def hbao(gbuffer: GBuffer, camera=None, params: HBAOParams | None = None, device
             raise ValueError("camera must match the gbuffer's resolution and intrinsics (or be None)")
     world_radius = resolve_ao_radius(gbuffer, params)
     with timer.stage("ao") if timer is not None else nullcontext():
-        raw = hbao_raw(gbuffer, params, radius=world_radius, device=device)
+        raw, fallback = hbao_raw_stats(gbuffer, params, radius=world_radius, device=device, scene=scene)
     with timer.stage("blur") if timer is not None else nullcontext():
         if params.blur_radius == 0:
             blurred = wp.clone(raw)
         else:
             blurred = bilateral_blur(raw, gbuffer, params.blur_radius, params.blur_sharpness, device=raw.device,
                                      fast_math=params.fast_math)
-    return AOResult(raw=raw, blurred=blurred, radius=world_radius)
+    return AOResult(raw=raw, blurred=blurred, radius=world_radius, fallback=fallback)
 
 
 def render(
@@ -181,7 +183,7 @@ def render(
     if gbuffer is None:
         gbuffer = rasterize(scene, camera, device=dev, smooth_normals=smooth_normals, timer=timer,
                             **params.raster_options())
-    ao = hbao(gbuffer, camera, params, device=dev, timer=timer)
+    ao = hbao(gbuffer, camera, params, device=dev, timer=timer, scene=scene)
     with timer.stage("composite"):
         rgb = composite(ao.blurred, gbuffer, device=dev)
     times = timer.resolve()
@@ -197,6 +199,7 @@ def render(
         clock=timer.kind,
         device=str(dev),
         scene_name=getattr(scene, "name", "hbao"),
+        fallback=ao.fallback,
     )
 
 
@@ -211,6 +214,7 @@ class Frame:
     def __init__(self, scene, camera: Camera, params: HBAOParams | None = None, device=None, smooth_normals=False):
         self.params = params_or_default(params)
         self.device = resolve_device(device)
+        self.scene = scene
         self.rasterizer = Rasterizer(scene, camera, device=self.device, smooth_normals=smooth_normals,
                                      **self.params.raster_options())
         self.gbuffer = self.rasterizer.gbuffer
@@ -233,7 +237,8 @@ class Frame:
     def stage_ao(self):
         if self._ao_plan is not None:
             return self._ao_plan.run()
-        return hbao_raw(self.gbuffer, self.params, radius=self.radius, device=self.device, out=self.raw)
+        return hbao_raw(self.gbuffer, self.params, radius=self.radius, device=self.device, out=self.raw,
+                        scene=self.scene)
 
     def stage_blur(self):
         p = self.params
@@ -270,7 +275,8 @@ class Frame:
         """Capture the frame in a CUDA graph so that :meth:`run` replays it; False where it cannot:
         on the CPU, for the baseline estimators, and for normals from depth outside the performance
         plan: their launchers allocate per call, and a graph must only write memory that outlives it."""
-        allocates = self.params.estimator != "hbao" or (self.params.normals == "depth" and self._ao_plan is None)
+        allocates = self.params.estimator != "hbao" or (self.params.normals == "depth" and self._ao_plan is None) \
+            or self.params.fallback_rays > 0
         if not self.device.is_cuda or allocates:
             return False
         self.run()  # compile every kernel before capturing

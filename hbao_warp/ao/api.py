@@ -8,10 +8,11 @@ from dataclasses import dataclass
 import warp as wp
 
 from .._memory import gbuffer_arrays, output_array
-from ..params import HBAOParams, params_or_default
+from ..params import ATTENUATION_CODE, HBAOParams, params_or_default, reference_settings
 from ..raster import GBuffer, guard_band_pixels
 from .estimators import GTAO, estimator_of
 from .gbuffer import depth_normals, resolve_ao_radius
+from .hybrid import FallbackStats, check_hybrid, fallback_constants, fallback_stats, view_mesh
 from .kernels import ao_constants, check_finite, compiled_kernel, gbuffer_view, launch_ao, make_kernel
 from .plan import AOPlan, uses_ao_plan
 
@@ -19,11 +20,14 @@ from .plan import AOPlan, uses_ao_plan
 @dataclass
 class AOResult:
     """Ambient visibility of one G-buffer: ``raw`` estimator output and ``blurred`` (both (H, W)
-    float32 Warp arrays, 1 = unoccluded, background 1), and the world ``radius`` used."""
+    float32 Warp arrays, 1 = unoccluded, background 1), and the world ``radius`` used;
+    ``fallback``, the hybrid estimator's :class:`~hbao_warp.ao.hybrid.FallbackStats` (how much was
+    traced), None without it."""
 
     raw: wp.array
     blurred: wp.array
     radius: float
+    fallback: FallbackStats | None = None
 
 
 def scene_knowledge(gbuffer: GBuffer, params: HBAOParams, estimator):
@@ -48,9 +52,17 @@ def scene_knowledge(gbuffer: GBuffer, params: HBAOParams, estimator):
     return source, layers
 
 
-def _run_estimator(gbuffer, params, radius, device, out=None, want_bent=False):
+def _run_estimator(gbuffer, params, radius, device, out=None, want_bent=False, scene=None):
+    """The estimator's image, its bent normals (or None) and, with ``params.fallback_rays``, the
+    hybrid's :class:`FallbackStats` (else None)."""
     world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
     estimator = estimator_of(params)
+    hybrid = bool(params.fallback_rays)
+    if hybrid:
+        check_hybrid(params, estimator, scene)
+        if gbuffer.camera is None:
+            raise ValueError(f"fallback_rays={params.fallback_rays} traces the scene from the G-buffer's camera, and "
+                             "this G-buffer has none (given as arrays): rasterise it, or set fallback_rays=0")
     source, layers = scene_knowledge(gbuffer, params, estimator)
     dev, depth, normal, mask = gbuffer_arrays(source, device)
     if params.normals == "depth":
@@ -61,49 +73,74 @@ def _run_estimator(gbuffer, params, radius, device, out=None, want_bent=False):
     c = ao_constants(params, shape, source.intrinsics, world_radius, want_bent=want_bent,
                      margin=gbuffer.margin if source is not gbuffer else 0,
                      layer_count=0 if layers is None else params.layers)
-    kernel = make_kernel(estimator) if estimator.builtin else compiled_kernel(estimator, dev)
-    launch_ao(kernel, gbuffer_view(depth, normal, mask, layers), c, out, dev, bent_out=bent)
+    view = gbuffer_view(depth, normal, mask, layers)
+    stats = None
+    if hybrid:
+        mesh, eps_abs = view_mesh(scene, gbuffer.camera, dev)
+        settings = reference_settings(params.estimator, params, params.sector_weighting)
+        fallback_constants(c, params, settings["weighting"], ATTENUATION_CODE[settings["attenuation"]], eps_abs)
+        view.mesh = mesh.id
+        view.flagged = wp.zeros(shape, dtype=wp.int32, device=dev)
+    if estimator.builtin:
+        kernel = make_kernel(estimator, hybrid=hybrid)
+    else:
+        kernel = compiled_kernel(estimator, dev, hybrid=hybrid)
+    launch_ao(kernel, view, c, out, dev, bent_out=bent)
     if not estimator.builtin:
         check_finite(estimator, out)
-    return out, bent
+    if hybrid:
+        covered = gbuffer.mask.numpy().astype(bool)
+        stats = fallback_stats(view.flagged, covered, params.directions, estimator.sides, params.fallback_rays)
+    return out, bent, stats
+
+
+def hbao_raw_stats(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None, device=None,
+                   out: wp.array | None = None, scene=None) -> tuple[wp.array, FallbackStats | None]:
+    """:func:`hbao_raw` and, with ``params.fallback_rays``, the hybrid's :class:`FallbackStats`
+    (the fraction of pixels and of slices traced; None without it)."""
+    params = params_or_default(params)
+    if uses_ao_plan(params):
+        return AOPlan(gbuffer, params, radius=radius, device=device, out=out).run(), None
+    image, _, stats = _run_estimator(gbuffer, params, radius, device, out, scene=scene)
+    return image, stats
 
 
 def hbao_raw(
-    gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None, device=None, out: wp.array | None = None
+    gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None, device=None,
+    out: wp.array | None = None, scene=None,
 ) -> wp.array:
     """Raw (unblurred) ambient visibility of the estimator ``params`` selects, (H, W) float32 in
     [0, 1]; background pixels are 1.
 
     ``radius`` (world units) overrides the one ``params`` and the G-buffer give
-    (see :func:`resolve_ao_radius`).
+    (see :func:`resolve_ao_radius`). ``scene``: the scene the G-buffer was rasterised from, which
+    the hybrid estimator (``params.fallback_rays``) traces; not read without it.
     """
-    params = params_or_default(params)
-    if uses_ao_plan(params):
-        return AOPlan(gbuffer, params, radius=radius, device=device, out=out).run()
-    return _run_estimator(gbuffer, params, radius, device, out)[0]
+    return hbao_raw_stats(gbuffer, params, radius, device, out, scene)[0]
 
 
 def estimate(gbuffer: GBuffer, params: HBAOParams | None = None, estimator: str | None = None,
-             radius: float | None = None, device=None) -> wp.array:
+             radius: float | None = None, device=None, scene=None) -> wp.array:
     """Raw ambient visibility of ``gbuffer`` by ``estimator`` (a registered name, or ``"horizon"``
     / ``"split"`` for HBAO with that formulation; None: ``params.estimator``), (H, W) float32 in
-    [0, 1], background 1. Every option comes from ``params``."""
+    [0, 1], background 1. Every option comes from ``params``; ``scene`` as for :func:`hbao_raw`."""
     params = params_or_default(params)
     if estimator is not None:
         if estimator in ("horizon", "split"):
             params = params.replace(estimator="hbao", formulation=estimator)
         else:
             params = params.replace(estimator=estimator)
-    return hbao_raw(gbuffer, params, radius=radius, device=device)
+    return hbao_raw(gbuffer, params, radius=radius, device=device, scene=scene)
 
 
 def gtao(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None,
-         device=None) -> tuple[wp.array, wp.array]:
+         device=None, scene=None) -> tuple[wp.array, wp.array]:
     """GTAO visibility (H, W) float32 and bent normals (H, W) vec3 (unit, view space; 0 on
     background), from one launch; ``params.multibounce_albedo`` and ``params.falloff_range`` apply.
-    Where nothing is marched (``R_px < 1``) the bent normal is the normal."""
+    Where nothing is marched (``R_px < 1``) the bent normal is the normal; with the hybrid
+    (``params.fallback_rays``, ``scene``) it is that of the slices not traced."""
     params = params_or_default(params).replace(estimator=GTAO.name)
-    return _run_estimator(gbuffer, params, radius, device, want_bent=True)
+    return _run_estimator(gbuffer, params, radius, device, want_bent=True, scene=scene)[:2]
 
 
 def bent_normals(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None,

@@ -52,6 +52,10 @@ class GBufferView:
     mask: wp.array2d(dtype=wp.bool)
     front: wp.array3d(dtype=float)
     back: wp.array3d(dtype=float)
+    # The hybrid estimator's scene knowledge (hbao_warp.ao.hybrid): the view-space mesh's id (0:
+    # none) and, per output pixel, how many of its slices it traced (1 x 1 when off).
+    mesh: wp.uint64
+    flagged: wp.array2d(dtype=wp.int32)
 
 
 @wp.struct
@@ -70,7 +74,9 @@ class AOConstants:
     in ``GBufferView.front`` and ``back`` (0: none). Estimator options: ``bias`` (HBAO's angle bias, radians), ``contrast`` and
     ``normal_rays`` (HBAO), ``falloff_range`` (GTAO, 0 = off), ``albedo`` (GTAO's multi-bounce, < 0
     = off), ``want_bent`` (GTAO's bent normals), ``thickness`` (world units), ``sectors`` and
-    ``cosine`` (the bitmask's sector count and weighting)."""
+    ``cosine`` (the bitmask's sector count and weighting). The hybrid estimator's
+    ``fallback_rays``, ``fallback_mode``, ``fallback_seed``, ``eps_rel``, ``eps_abs``,
+    ``ray_weighting`` and ``ray_attenuation``: see :mod:`hbao_warp.ao.hybrid`."""
 
     intr: wp.vec4
     radius: float
@@ -95,6 +101,16 @@ class AOConstants:
     thickness: float
     sectors: int
     cosine: int
+    # The hybrid estimator (hbao_warp.ao.hybrid): rays a traced slice's wedge takes (0: off), which
+    # slices are traced (FALLBACK_MODE), the rays' seed, the reference's offsets, weighting
+    # (0 uniform, 1 cosine) and attenuation code for this estimator.
+    fallback_rays: int
+    fallback_mode: int
+    fallback_seed: int
+    eps_rel: float
+    eps_abs: float
+    ray_weighting: int
+    ray_attenuation: int
 
 
 @wp.struct

@@ -28,6 +28,14 @@ An estimator that marches its own rays (``march="custom"``, like the seed's "spl
 harness scores it against the ray tracer with that weighting. An optional ``bent(acc, pixel, c) ->
 vec3`` gives bent normals.
 
+The hybrid estimator (``HBAOParams.fallback_rays``, :mod:`hbao_warp.ao.hybrid`) traces the slices
+the march cannot decide in the scene's BVH: a traced slice skips ``end_slice``, its azimuth wedges
+(``sides`` of them, each ``1 / (Nd sides)`` of the hemisphere) are replaced by their traced
+visibility, and the rest is ``finish(acc, pixel, c)`` with ``c.directions`` the count of slices
+that went through ``end_slice``, weighted by their share. So ``finish`` must give the visibility
+of the slices accumulated, with ``c.directions`` their count (``ssao_so``'s sum does not, and is
+refused); an estimator that marches its own rays cannot be traced slice by slice.
+
 The built-ins:
 
 ``horizon`` (HBAO, Bavoil and Sainz 2008's later formulation), uniform.

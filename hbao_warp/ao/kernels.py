@@ -8,7 +8,11 @@ depth where covered, of texel ``floor(q)``), at the same positions from the same
 and noise, and writes their sum so that no load can be dropped. It is the memory floor that kernel
 is measured against.
 
-Each kernel is generated once per (estimator, floor) and cached; it lives in a module of its own
+``hybrid=True`` switches on the hybrid estimator (:mod:`hbao_warp.ao.hybrid`): flagged slices
+are traced in the scene's BVH instead of marched, and merged as that module says. Without it
+none of that code is compiled in.
+
+Each kernel is generated once per (estimator, floor, hybrid) and cached; it lives in a module of its own
 (``module="unique"``), so a user's estimator defined after a launch recompiles only itself.
 """
 
@@ -22,16 +26,18 @@ import warp as wp
 from ..params import ATTENUATION_CODE
 
 from ..camera import unproject
-from .device import (REL_EPS, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
+from ..reference import ray_start
+from .device import (REL_EPS, TWO_PI, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
                      smaller_difference, step_texel, surface_at, texel_load, texel_point)
 from .estimators import Estimator
+from .hybrid import tangent_azimuth, trace_wedge, turn_sense, undecided_layers, undecided_step
 from .lean import LAYOUTS, lean_kernel
 
 _CACHE: dict[tuple, wp.Kernel] = {}
 
 
 def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full", fast_math: bool = False,
-                max_registers: int | None | str = "auto") -> wp.Kernel:
+                max_registers: int | None | str = "auto", hybrid: bool = False) -> wp.Kernel:
     """The AO kernel of ``estimator`` in ``layout`` ("full" or "deinterleaved") and precision
     (``fast_math``), or (``floor``) its gather floor.
 
@@ -43,7 +49,9 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
     and may be 1 x 1). The fast-math and deinterleaved forms are the lean body of
     :mod:`hbao_warp.ao.lean`, which "horizon" has (:func:`~hbao_warp.ao.lean.lean_kernel`: its
     arguments and launch; ``max_registers`` its register cap). Half resolution is a step of the
-    plan (:mod:`hbao_warp.ao.plan`) around the full layout, not a kernel of its own."""
+    plan (:mod:`hbao_warp.ao.plan`) around the full layout, not a kernel of its own. ``hybrid``
+    (full layout only): flagged slices are traced in ``g.mesh`` and ``g.flagged`` (H, W) receives
+    each pixel's count of them (:mod:`hbao_warp.ao.hybrid`)."""
     if not isinstance(estimator, Estimator):
         raise ValueError(f"make_kernel takes an Estimator, got {type(estimator).__name__}")
     if layout not in LAYOUTS:
@@ -53,17 +61,20 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
             raise ValueError(f"estimator {estimator.name!r} has no fast-math or deinterleaved form (only 'horizon' "
                              f"has): use layout='full', fast_math=False")
         return lean_kernel(layout, fast_math, floor, max_registers)
-    key = (id(estimator), estimator.name, bool(floor))
+    key = (id(estimator), estimator.name, bool(floor), bool(hybrid))
     kernel = _CACHE.get(key)
     if kernel is None:
         if floor and estimator.march != "screen":
             raise ValueError(f"estimator {estimator.name!r} marches its own rays: it has no generated gather floor")
-        kernel = _generate(estimator, bool(floor))
+        if hybrid and (floor or estimator.march != "screen"):
+            raise ValueError(f"fallback_rays needs an estimator that marches screen slices, without a gather floor "
+                             f"(got {estimator.name!r}, floor={bool(floor)})")
+        kernel = _generate(estimator, bool(floor), bool(hybrid))
         _CACHE[key] = kernel
     return kernel
 
 
-def _generate(est: Estimator, floor: bool) -> wp.Kernel:
+def _generate(est: Estimator, floor: bool, hybrid: bool = False) -> wp.Kernel:
     custom = est.march == "custom"
     two_sided = est.sides == 2
     reads_texel = est.reads == "texel"
@@ -83,6 +94,8 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
 
     def ao_kernel(g: GBufferView, c: AOConstants, out: wp.array2d(dtype=float), bent_out: wp.array2d(dtype=wp.vec3)):
         j, i = wp.tid()  # the output pixel; (gi, gj) in the G-buffer arrays, past the guard band
+        if wp.static(hybrid):
+            g.flagged[j, i] = 0
         if wp.static(floor):
             out[j, i] = 0.0
         else:
@@ -104,16 +117,44 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
             loads = z + pixel.n[0] + pixel.n[1] + pixel.n[2]
         if pixel.radius_px >= 1.0:
             acc = wp.static(start)(pixel, c)
+            if wp.static(hybrid):
+                # The wedges of the slices (see hbao_warp.ao.hybrid): their width, the azimuth of
+                # slice 0 and the sense slice 1 turns in; what the traced ones saw, and their count.
+                wedge = TWO_PI / float(c.directions * wp.static(est.sides))
+                frame = ray_start(g.depth, g.normal, c.intr, gi, gj, c.radius, c.eps_rel, c.eps_abs).frame
+                phi_0 = float(0.0)
+                sense = float(1.0)
+                traced = float(0.0)
+                flagged = int(0)
+                rng = wp.rand_init(c.fallback_seed, j * c.noise_width + i)
             for k in range(c.directions):
                 if wp.static(custom):
                     acc = wp.static(slice_march)(acc, pixel, c, g, k)
                 else:
                     s = wp.static(begin_slice)(acc, pixel, c, k)
+                    if wp.static(hybrid):
+                        phi_k = tangent_azimuth(pixel.px, pixel.py, s.dir[0], s.dir[1], pixel.p, pixel.n, frame, c.intr)
+                        if k == 0:
+                            phi_0 = phi_k
+                        if k == 1:
+                            sense = turn_sense(phi_0, phi_k)
+                        if c.fallback_mode == 1:
+                            for side in range(wp.static(est.sides)):
+                                centre = phi_0 + sense * wedge * float(k + side * c.directions)
+                                w = trace_wedge(g, c, gi, gj, centre - 0.5 * wedge, wedge, rng)
+                                rng = w.rng
+                                traced += w.visible
+                            flagged += 1
+                            continue
                     if wp.static(has_active):
                         if not wp.static(active)(s):
                             continue
                     dx = s.dir[0]
                     dy = s.dir[1]
+                    if wp.static(hybrid):
+                        undecided = int(0)
+                        previous_0 = z  # the last sample's depth on each side, the pixel's first
+                        previous_1 = z
                     for step in range(c.steps):
                         offset = (float(step) + pixel.first) * pixel.step_px
                         for side in range(wp.static(est.sides)):
@@ -123,6 +164,22 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
                                 sign = 1.0 - 2.0 * float(side)
                                 qx = pixel.px + sign * offset * dx
                                 qy = pixel.py + sign * offset * dy
+                            if wp.static(hybrid):
+                                if c.fallback_mode == 0:
+                                    if wp.static(layered):
+                                        if undecided_layers(g, c, qx, qy) != 0:
+                                            undecided = 1
+                                    else:
+                                        previous = previous_0
+                                        if side == 1:
+                                            previous = previous_1
+                                        u = undecided_step(g.depth, g.mask, qx, qy, gi, gj, previous, c.thickness)
+                                        if u[0] != 0.0:
+                                            undecided = 1
+                                        if side == 0:
+                                            previous_0 = u[1]
+                                        else:
+                                            previous_1 = u[1]
                             if wp.static(floor):
                                 loads += texel_load(g.depth, g.mask, qx, qy, gi, gj)
                             elif wp.static(layered):
@@ -164,12 +221,32 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
                                 if r >= c.radius or r <= REL_EPS * z:
                                     continue
                                 s = wp.static(sample)(s, pixel, c, q, h, r, offset, side)
-                    if not wp.static(floor):
+                    if wp.static(hybrid):
+                        if undecided != 0:
+                            for side in range(wp.static(est.sides)):
+                                centre = phi_0 + sense * wedge * float(k + side * c.directions)
+                                w = trace_wedge(g, c, gi, gj, centre - 0.5 * wedge, wedge, rng)
+                                rng = w.rng
+                                traced += w.visible
+                            flagged += 1
+                        else:
+                            acc = wp.static(end_slice)(acc, s, pixel, c)
+                    elif not wp.static(floor):
                         acc = wp.static(end_slice)(acc, s, pixel, c)
             if wp.static(floor):
                 out[j, i] = loads
             else:
                 visibility = wp.static(finish)(acc, pixel, c)
+                if wp.static(hybrid):
+                    g.flagged[j, i] = flagged
+                    if flagged > 0:
+                        # The traced wedges' share and the other slices' own visibility.
+                        visibility = traced / float(c.directions * wp.static(est.sides))
+                        if flagged < c.directions:
+                            kept = c
+                            kept.directions = c.directions - flagged
+                            share = float(kept.directions) / float(c.directions)
+                            visibility += share * wp.static(finish)(acc, pixel, kept)
                 # A non-finite value is kept (a clamp would turn NaN into 0): the harness refuses it.
                 if c.clamp_output != 0 and wp.isfinite(visibility):
                     visibility = wp.clamp(visibility, 0.0, 1.0)
@@ -185,7 +262,7 @@ def _generate(est: Estimator, floor: bool) -> wp.Kernel:
 
     # A distinct name per generated kernel: a user's estimator redefined under the same name (a
     # notebook cell run again) gets a kernel and a module of its own.
-    ao_kernel.__name__ = f"ao_{est.name}{'_floor' if floor else ''}_{len(_CACHE)}"
+    ao_kernel.__name__ = f"ao_{est.name}{'_floor' if floor else ''}{'_hybrid' if hybrid else ''}_{len(_CACHE)}"
     ao_kernel.__qualname__ = ao_kernel.__name__
     return wp.kernel(enable_backward=False, module="unique")(ao_kernel)
 
@@ -317,11 +394,11 @@ def launch_ao(kernel: wp.Kernel, g: GBufferView, c: AOConstants, out, device, be
     wp.launch(kernel, dim=tuple(out.shape), inputs=[g, c], outputs=[out, bent_out], device=device)
 
 
-def compiled_kernel(estimator: Estimator, device, floor: bool = False) -> wp.Kernel:
+def compiled_kernel(estimator: Estimator, device, floor: bool = False, hybrid: bool = False) -> wp.Kernel:
     """:func:`make_kernel`'s kernel, compiled for ``device`` now, so that an estimator whose
     functions do not compile is named in a ValueError (with the compiler's first line) instead of
     failing inside a launch."""
-    kernel = make_kernel(estimator, floor)
+    kernel = make_kernel(estimator, floor, hybrid=hybrid)
     try:
         kernel.module.load(wp.get_device(device))
     except Exception as error:  # Warp's codegen and the C++/CUDA compilers raise several types
