@@ -13,7 +13,8 @@ import sys
 import warnings
 from pathlib import Path
 
-from .params import AO_RESOLUTIONS, ATTENUATIONS, ESTIMATORS, FORMULATIONS, NORMAL_SOURCES, SECTOR_WEIGHTINGS, HBAOParams
+from .params import (AO_RESOLUTIONS, ATTENUATIONS, ESTIMATORS, FORMULATIONS, MAX_LAYERS, NORMAL_SOURCES,
+                     SECTOR_WEIGHTINGS, HBAOParams)
 
 PARAM_FLAGS = {
     # flag dest -> HBAOParams field
@@ -40,7 +41,25 @@ PARAM_FLAGS = {
     "ao_resolution": "ao_resolution",
     "deinterleaved": "deinterleaved",
     "fast_math": "fast_math",
+    "guard_band": "guard_band",
+    "layers": "layers",
 }
+# The hybrid's knob, where this version's HBAOParams has it.
+if "fallback_rays" in HBAOParams.__dataclass_fields__:
+    PARAM_FLAGS["fallback_rays"] = "fallback_rays"
+
+
+def _guard_band_arg(text: str):
+    """A --guard-band value: pixels (an integer) or a fraction of the image's larger side (a
+    number with a decimal point); HBAOParams checks the range."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected pixels (an integer) or a fraction (e.g. 0.1), got {text!r}") from None
 
 
 def _vec3_arg(text: str) -> tuple:
@@ -124,8 +143,11 @@ def _add_render(sub):
     b = p.add_argument_group("estimator (HBAO or a baseline in the same harness)")
     b.add_argument("--estimator", choices=ESTIMATORS,
                    help="'hbao' (default; --formulation picks which), 'gtao' (Jimenez et al. 2016), 'bitmask' "
-                   "(visibility bitmask, Therrien et al. 2023) or 'ssao_so' (Shanmugam and Okan 2007)")
-    b.add_argument("--thickness", type=float, help="bitmask: surface thickness in world units (default 0.25 x radius)")
+                   "(visibility bitmask, Therrien et al. 2023), 'ssao_so' (Shanmugam and Okan 2007), or over "
+                   "--layers 2 or more, 'bitmask_layers' and 'horizon_layers'")
+    b.add_argument("--thickness", type=float,
+                   help="bitmask: surface thickness in world units (default 0.25 x radius); layered estimators: the "
+                   "largest depth step between two samples of one surface (same default)")
     b.add_argument("--sectors", type=int, help=f"bitmask: sectors per slice, 1..32 (default {d.sectors})")
     b.add_argument("--sector-weighting", choices=SECTOR_WEIGHTINGS, help="bitmask: cosine (default) or uniform sectors")
     b.add_argument("--multibounce-albedo", type=float, help="gtao: albedo in [0, 1] for the multi-bounce fit (default off)")
@@ -140,6 +162,16 @@ def _add_render(sub):
     f.add_argument("--fast-math", action=argparse.BooleanOptionalAction,
                    help="'horizon' only: the lean kernels, the same samples, values equal to float32 rounding, fast "
                    "math on CUDA (default off)")
+    k = p.add_argument_group("scene knowledge beyond one depth layer")
+    k.add_argument("--guard-band", type=_guard_band_arg, metavar="PX|FRACTION",
+                   help="rasterise a margin around the viewport that the estimators read into: pixels (an integer, "
+                   "0..16384) or a fraction of the larger side (0.0..1.0) (default 0: none)")
+    k.add_argument("--layers", type=int, help=f"depth layers the rasteriser peels, 1..{MAX_LAYERS}, each with its back "
+                   f"face; 'bitmask_layers' and 'horizon_layers' need 2 or more (default {d.layers})")
+    if "fallback_rays" in PARAM_FLAGS:
+        k.add_argument("--fallback-rays", type=int,
+                       help="hybrid: rays each flagged slice traces in the mesh instead of its screen march, >= 0 "
+                       "(default 0: off)")
     r = p.add_argument_group("ground truth")
     r.add_argument("--reference", type=int, metavar="RAYS",
                    help=f"also ray trace the reference AO with RAYS rays a pixel, 1..{MAX_REFERENCE_RAYS} (same radius, "
@@ -165,11 +197,14 @@ def _add_render(sub):
     p.set_defaults(func=cmd_render)
 
 # Flags that only some estimators read (the others would silently ignore them): flag dest -> readers.
-_HBAO_ONLY = ("formulation", "normal_rays", "angle_bias", "contrast", "ao_resolution", "deinterleaved", "fast_math")
+_HBAO_ONLY = ("formulation", "normal_rays", "ao_resolution", "deinterleaved", "fast_math")
+_BITMASKS = ("bitmask", "bitmask_layers")
 FLAG_ESTIMATORS = {**{dest: ("hbao",) for dest in _HBAO_ONLY},
-                   "thickness": ("bitmask",), "sectors": ("bitmask",), "sector_weighting": ("bitmask",),
+                   "angle_bias": ("hbao", "horizon_layers"), "contrast": ("hbao", "horizon_layers"),
+                   "thickness": _BITMASKS + ("horizon_layers",), "sectors": _BITMASKS, "sector_weighting": _BITMASKS,
                    "multibounce_albedo": ("gtao",), "falloff_range": ("gtao",),
-                   "attenuation": ("hbao", "gtao", "ssao_so")}  # the bitmask has a hard cut at R, no falloff
+                   # the bitmasks have a hard cut at R, no falloff
+                   "attenuation": ("hbao", "gtao", "ssao_so", "horizon_layers")}
 
 
 def _check_flags_apply(args, params: HBAOParams) -> None:
@@ -177,8 +212,9 @@ def _check_flags_apply(args, params: HBAOParams) -> None:
     for dest, readers in FLAG_ESTIMATORS.items():
         if getattr(args, dest) is not None and params.estimator not in readers:
             flag = "--" + dest.replace("_", "-")
+            names = readers[0] if len(readers) == 1 else f"{', '.join(readers[:-1])} and {readers[-1]}"
             raise ValueError(f"{flag} does not apply to --estimator {params.estimator} (only "
-                             f"{' and '.join(readers)} read{'s' if len(readers) == 1 else ''} it)")
+                             f"{names} read{'s' if len(readers) == 1 else ''} it)")
     if args.normal_rays is not None and params.formulation != "split":
         raise ValueError(f"--normal-rays does not apply to --formulation {params.formulation} (only split reads it)")
 
@@ -190,10 +226,14 @@ def render_header(params: HBAOParams, radius: float) -> str:
         text = f"hbao, {p.formulation} formulation: {p.directions} directions x {p.steps} steps"
         if p.formulation == "split":
             text += f" x {p.normal_rays} normal rays"
+    elif p.estimator == "horizon_layers":
+        text = f"horizon_layers: {p.directions} directions x {p.steps} steps over {p.layers} depth layers"
     elif p.estimator == "ssao_so":
         text = f"ssao_so: {p.directions} directions x {p.steps} steps ({p.directions * p.steps} spheres)"
     else:  # gtao and the bitmask march both sides of each slice
         text = f"{p.estimator}: {p.directions} slices x {p.steps} steps a side"
+        if p.estimator == "bitmask_layers":
+            text += f" over {p.layers} depth layers, {p.sectors} {p.sector_weighting} sectors"
         if p.estimator == "bitmask":
             from .ao.kernels import bitmask_thickness
 
@@ -205,7 +245,11 @@ def render_header(params: HBAOParams, radius: float) -> str:
     text += f", blur radius {p.blur_radius}"
     variants = (("half resolution", p.ao_resolution == "half"), ("deinterleaved", p.deinterleaved),
                 ("fast math", p.fast_math), ("no jitter", not p.jitter))
-    return text + "".join(f"; {name}" for name, on in variants if on)
+    knowledge = ((f"guard band {p.guard_band:g}{' px' if isinstance(p.guard_band, int) else ' of the larger side'}",
+                  bool(p.guard_band)),
+                 (f"{p.layers} depth layers rasterised", p.layers > 1 and "layers" not in p.estimator),
+                 (f"{getattr(p, 'fallback_rays', 0)} fallback rays a flagged slice", bool(getattr(p, "fallback_rays", 0))))
+    return text + "".join(f"; {name}" for name, on in variants + knowledge if on)
 
 
 

@@ -38,6 +38,13 @@ BAD_RENDER = [
     (["--config", "missing.toml"], ["missing.toml", "does not exist"]),
     (["--reference", "0"], ["--reference", "rays a pixel", "[1, 65536]", "got 0"]),
     (["--reference-cache", "refs"], ["--reference-cache", "give --reference RAYS too"]),
+    (["--guard-band", "-1"], ["guard_band", "[0, 16384]", "got -1"]),
+    (["--guard-band", "1.5"], ["guard_band", "[0, 1]", "got 1.5"]),
+    (["--layers", "9"], ["layers", "[1, 8]", "got 9"]),
+    (["--estimator", "horizon_layers"], ["estimator 'horizon_layers' reads depth layers", "[2, 8]", "got 1"]),
+    (["--estimator", "bitmask_layers", "--layers", "2", "--thickness", "0"], ["thickness must be a positive number"]),
+    (["--estimator", "horizon_layers", "--layers", "2", "--sectors", "8"],
+     ["--sectors does not apply to --estimator horizon_layers"]),
     (["--estimator", "gtao", "--falloff-range", "0"], ["falloff_range must be a number in (0, 1], got 0.0"]),
     # A flag the chosen estimator does not read is refused by name, not silently ignored.
     (["--estimator", "gtao", "--formulation", "split"], ["--formulation does not apply to --estimator gtao",
@@ -45,7 +52,8 @@ BAD_RENDER = [
     (["--estimator", "bitmask", "--attenuation", "linear"], ["--attenuation does not apply to --estimator bitmask"]),
     (["--estimator", "ssao_so", "--fast-math"], ["--fast-math does not apply to --estimator ssao_so"]),
     (["--estimator", "gtao", "--sectors", "8"], ["--sectors does not apply to --estimator gtao", "only bitmask"]),
-    (["--thickness", "0.1"], ["--thickness does not apply to --estimator hbao", "only bitmask reads it"]),
+    (["--thickness", "0.1"], ["--thickness does not apply to --estimator hbao",
+                              "only bitmask, bitmask_layers and horizon_layers read it"]),
     (["--multibounce-albedo", "0.5"], ["--multibounce-albedo does not apply to --estimator hbao", "only gtao"]),
     (["--normal-rays", "2"], ["--normal-rays does not apply to --formulation horizon", "only split reads it"]),
     (["--eye", "0,1,5"], ["--eye and --target go together"]),
@@ -148,6 +156,8 @@ def test_render_camera_flags_build_the_camera_they_name(tmp_path):
     (["render", "--attenuation", "cubic"], "argument --attenuation: invalid choice: 'cubic'"),
     (["render", "--directions", "two"], "argument --directions: invalid int value: 'two'"),
     (["render", "--radius", "big"], "argument --radius: invalid float value: 'big'"),
+    (["render", "--guard-band", "wide"],
+     "argument --guard-band: expected pixels (an integer) or a fraction (e.g. 0.1), got 'wide'"),
     (["paint"], "invalid choice: 'paint'"),
     ([], "the following arguments are required: command"),
 ])
@@ -226,6 +236,11 @@ def test_negative_vectors_are_values_not_flags(tmp_path, capsys):
     (["--estimator", "bitmask", "--sectors", "16", "--radius", "0.8"],
      "bitmask: 2 slices x 3 steps a side, 16 cosine sectors, thickness 0.2, blur radius 4"),
     (["--estimator", "ssao_so", "--no-jitter"], "ssao_so: 2 directions x 3 steps (6 spheres), blur radius 4; no jitter"),
+    (["--estimator", "horizon_layers", "--layers", "2", "--guard-band", "4", "--thickness", "0.1"],
+     "horizon_layers: 2 directions x 3 steps over 2 depth layers, blur radius 4; guard band 4 px"),
+    (["--estimator", "bitmask_layers", "--layers", "3", "--guard-band", "0.25"],
+     "bitmask_layers: 2 slices x 3 steps a side over 3 depth layers, 32 cosine sectors, blur radius 4; "
+     "guard band 0.25 of the larger side"),
 ])
 def test_render_header_names_the_estimator(flags, header, tmp_path, capsys):
     """The line after the scene's names the estimator that ran, the formulation only for HBAO, and
