@@ -63,6 +63,12 @@ wp.set_module_options({"enable_backward": False})
 WEIGHTINGS = ("uniform", "cosine")
 SAMPLERS = ("random", "stratified")
 WEIGHTING_CODE = {"uniform": 0, "cosine": 1}
+# How the tracer's BVH is built (warp.Mesh's bvh_constructor; "lbvh" builds on the GPU, and on
+# the CPU Warp falls back to "sah") and in which order its threads take the pixels: "rows" (thread
+# (j, i) is pixel (i, j)) or "tiles" (consecutive threads in RAY_TILE x RAY_TILE blocks).
+BVH_CONSTRUCTORS = ("sah", "median", "lbvh")
+RAY_ORDERS = ("rows", "tiles")
+RAY_TILE = 8
 
 # Self-intersection offset: eps = EPS_REL * (|P| + min(R, |P|)) + mesh_eps, where mesh_eps is
 # EPS_MESH_ULPS float32 rounding steps of the largest view-space vertex coordinate: the triangles'
@@ -207,13 +213,14 @@ def stratified_pair(k: int, inv_batch: float, shift1: float, shift2: float) -> w
     return wp.vec2(u1 - wp.floor(u1), u2 - wp.floor(u2))
 
 
-@wp.kernel
-def _trace_batch(
+@wp.func
+def _trace_pixel(
     mesh: wp.uint64,
     depth: wp.array2d(dtype=wp.float32),
     normal: wp.array2d(dtype=wp.vec3),
-    mask: wp.array2d(dtype=wp.bool),
     intr: wp.vec4,
+    i: int,
+    j: int,
     radius: float,
     weighting: int,
     attenuation: int,
@@ -222,13 +229,12 @@ def _trace_batch(
     batch_seed: int,
     eps_rel: float,
     eps_abs: float,
-    acc_sum: wp.array2d(dtype=wp.float64),
-    acc_sq: wp.array2d(dtype=wp.float64),
-    acc_batch_sq: wp.array2d(dtype=wp.float64),
-):
-    j, i = wp.tid()
-    if not mask[j, i]:
-        return
+    anyhit: int,
+) -> wp.vec2:
+    """The sum and the sum of squares of one batch's occlusions at covered pixel (i, j).
+
+    ``anyhit`` 1: without attenuation a ray asks only whether anything lies within R, so the
+    first hit the BVH finds ends it (the same answer as the closest hit's, found sooner)."""
     ray = ray_start(depth, normal, intr, i, j, radius, eps_rel, eps_abs)
     frame = ray.frame
     eps = ray.eps
@@ -256,7 +262,7 @@ def _trace_batch(
         # Ignore hits closer than eps along the ray: start the query there.
         start = origin + d * eps
         occ = float(0.0)
-        if attenuation == 0:
+        if attenuation == 0 and anyhit != 0:
             if wp.mesh_query_ray_anyhit(mesh, start, d, radius - eps):
                 occ = 1.0
         else:
@@ -265,10 +271,83 @@ def _trace_batch(
                 occ = falloff(q.t + eps, radius, attenuation)
         s += occ
         s2 += occ * occ
+    return wp.vec2(s, s2)
 
-    acc_sum[j, i] = acc_sum[j, i] + wp.float64(s)
-    acc_sq[j, i] = acc_sq[j, i] + wp.float64(s2)
-    acc_batch_sq[j, i] = acc_batch_sq[j, i] + wp.float64(s) * wp.float64(s)
+
+@wp.func
+def _accumulate(j: int, i: int, sums: wp.vec2, acc_sum: wp.array2d(dtype=wp.float64),
+                acc_sq: wp.array2d(dtype=wp.float64), acc_batch_sq: wp.array2d(dtype=wp.float64)):
+    acc_sum[j, i] = acc_sum[j, i] + wp.float64(sums[0])
+    acc_sq[j, i] = acc_sq[j, i] + wp.float64(sums[1])
+    acc_batch_sq[j, i] = acc_batch_sq[j, i] + wp.float64(sums[0]) * wp.float64(sums[0])
+
+
+@wp.kernel
+def _trace_batch(
+    mesh: wp.uint64,
+    depth: wp.array2d(dtype=wp.float32),
+    normal: wp.array2d(dtype=wp.vec3),
+    mask: wp.array2d(dtype=wp.bool),
+    intr: wp.vec4,
+    radius: float,
+    weighting: int,
+    attenuation: int,
+    stratified: int,
+    batch: int,
+    batch_seed: int,
+    eps_rel: float,
+    eps_abs: float,
+    anyhit: int,
+    acc_sum: wp.array2d(dtype=wp.float64),
+    acc_sq: wp.array2d(dtype=wp.float64),
+    acc_batch_sq: wp.array2d(dtype=wp.float64),
+):
+    """One batch over the image in rows: thread (j, i) is pixel (i, j)."""
+    j, i = wp.tid()
+    if not mask[j, i]:
+        return
+    sums = _trace_pixel(mesh, depth, normal, intr, i, j, radius, weighting, attenuation, stratified, batch,
+                        batch_seed, eps_rel, eps_abs, anyhit)
+    _accumulate(j, i, sums, acc_sum, acc_sq, acc_batch_sq)
+
+
+@wp.kernel
+def _trace_batch_tiles(
+    mesh: wp.uint64,
+    depth: wp.array2d(dtype=wp.float32),
+    normal: wp.array2d(dtype=wp.vec3),
+    mask: wp.array2d(dtype=wp.bool),
+    intr: wp.vec4,
+    radius: float,
+    weighting: int,
+    attenuation: int,
+    stratified: int,
+    batch: int,
+    batch_seed: int,
+    eps_rel: float,
+    eps_abs: float,
+    anyhit: int,
+    tile: int,
+    acc_sum: wp.array2d(dtype=wp.float64),
+    acc_sq: wp.array2d(dtype=wp.float64),
+    acc_batch_sq: wp.array2d(dtype=wp.float64),
+):
+    """:func:`_trace_batch` with consecutive threads in ``tile`` x ``tile`` pixel blocks, so that
+    the rays a warp traces together start close together and meet the same BVH nodes."""
+    t = wp.tid()
+    per_tile = tile * tile
+    tiles_x = (depth.shape[1] + tile - 1) / tile
+    block = t / per_tile
+    within = t - block * per_tile
+    j = (block / tiles_x) * tile + within / tile
+    i = (block - (block / tiles_x) * tiles_x) * tile + (within - (within / tile) * tile)
+    if i >= depth.shape[1] or j >= depth.shape[0]:
+        return
+    if not mask[j, i]:
+        return
+    sums = _trace_pixel(mesh, depth, normal, intr, i, j, radius, weighting, attenuation, stratified, batch,
+                        batch_seed, eps_rel, eps_abs, anyhit)
+    _accumulate(j, i, sums, acc_sum, acc_sq, acc_batch_sq)
 
 
 @wp.kernel
@@ -318,8 +397,13 @@ _MESH_CACHE: dict = {}
 _MESH_CACHE_SIZE = 4
 
 
-def _view_mesh(scene, camera: Camera, device) -> tuple[wp.Mesh, float]:
-    key = (id(scene), camera, str(device))
+def _view_mesh(scene, camera: Camera, device, bvh: str | None = None) -> tuple[wp.Mesh, float]:
+    """The scene's view-space mesh for ``camera`` on ``device`` (its BVH built by ``bvh``, one of
+    ``BVH_CONSTRUCTORS``; None: Warp's default for the device) and the absolute part of the
+    self-intersection offset."""
+    if bvh == "lbvh" and not wp.get_device(device).is_cuda:
+        bvh = "sah"  # what Warp builds for a CPU tree anyway, without its warning
+    key = (id(scene), camera, str(device), bvh)
     hit = _MESH_CACHE.get(key)
     if hit is not None and hit[0] is scene:
         return hit[1], hit[2]
@@ -327,6 +411,7 @@ def _view_mesh(scene, camera: Camera, device) -> tuple[wp.Mesh, float]:
     mesh = wp.Mesh(
         points=wp.array(points, dtype=wp.vec3, device=device),
         indices=wp.array(scene.faces.reshape(-1), dtype=wp.int32, device=device),
+        bvh_constructor=bvh,
     )
     if len(_MESH_CACHE) >= _MESH_CACHE_SIZE:
         _MESH_CACHE.pop(next(iter(_MESH_CACHE)))
@@ -410,19 +495,32 @@ class RayTracer:
 
     ``device`` defaults to the G-buffer's device if one is given. ``visibility`` and ``stderr``
     (device arrays, ``(height, width)``) hold the result of the last :meth:`statistics`.
+
+    Ray throughput: ``bvh`` (one of ``BVH_CONSTRUCTORS``, None for Warp's default), ``order``
+    (``RAY_ORDERS``) and ``anyhit`` (without attenuation, stop each ray at the first hit within R
+    instead of finding the closest; False finds the closest) change how fast the rays are traced,
+    not what they find: every choice gives the same image.
     """
 
     def __init__(self, scene, camera: Camera, radius: float, weighting: str = "uniform",
-                 attenuation: str = "quadratic", gbuffer=None, device=None):
+                 attenuation: str = "quadratic", gbuffer=None, device=None, bvh: str | None = None,
+                 order: str = "rows", anyhit: bool = True):
         check_scene_and_camera(scene, camera)
         _validate(radius, weighting, attenuation, 1, None, 1, 0)
+        if bvh is not None and bvh not in BVH_CONSTRUCTORS:
+            raise ValueError(f"bvh must be None or one of {', '.join(map(repr, BVH_CONSTRUCTORS))}; got {bvh!r}")
+        if order not in RAY_ORDERS:
+            raise ValueError(f"order must be one of {', '.join(map(repr, RAY_ORDERS))}; got {order!r}")
+        if not isinstance(anyhit, bool):
+            raise ValueError(f"anyhit must be True or False, got {anyhit!r}")
+        self.bvh, self.order, self.anyhit = bvh, order, anyhit
         if device is None and gbuffer is not None:
             device = gbuffer.device
         self.device = resolve_device(device)
         self.radius = float(radius)
         self.weighting, self.attenuation = weighting, attenuation
         self.gbuffer, (self.depth, self.normal, self.mask) = _gbuffer_for(scene, camera, gbuffer, self.device)
-        self.mesh, self.eps_abs = _view_mesh(scene, camera, self.device)
+        self.mesh, self.eps_abs = _view_mesh(scene, camera, self.device, bvh)
         self.shape = (camera.height, camera.width)
         self.acc = [wp.zeros(self.shape, dtype=wp.float64, device=self.device) for _ in range(3)]
         self.visibility = wp.zeros(self.shape, dtype=wp.float32, device=self.device)
@@ -439,11 +537,16 @@ class RayTracer:
         of seed ``seed`` draws the rays of that batch of ``reference_ao(seed=seed)``; stratified,
         they are one Cranley-Patterson-shifted Hammersley set of ``rays`` points."""
         _check_int("rays", rays, 1)
-        wp.launch(_trace_batch, dim=self.shape, device=self.device,
-                  inputs=[self.mesh.id, self.depth, self.normal, self.mask, wp.vec4(*self.gbuffer.intrinsics),
-                          self.radius, WEIGHTING_CODE[self.weighting], ATTENUATION_CODE[self.attenuation],
-                          int(stratified), rays, _batch_seed(seed, batch_index), EPS_REL, self.eps_abs,
-                          *self.acc])
+        inputs = [self.mesh.id, self.depth, self.normal, self.mask, wp.vec4(*self.gbuffer.intrinsics), self.radius,
+                  WEIGHTING_CODE[self.weighting], ATTENUATION_CODE[self.attenuation], int(stratified), rays,
+                  _batch_seed(seed, batch_index), EPS_REL, self.eps_abs, int(self.anyhit)]
+        if self.order == "rows":
+            wp.launch(_trace_batch, dim=self.shape, device=self.device, inputs=inputs + self.acc)
+        else:
+            height, width = self.shape
+            tiles = -(-height // RAY_TILE) * -(-width // RAY_TILE)
+            wp.launch(_trace_batch_tiles, dim=tiles * RAY_TILE * RAY_TILE, device=self.device,
+                      inputs=inputs + [RAY_TILE] + self.acc)
 
     def statistics(self, batches: int, batch: int, stratified: bool = True, target_stderr: float | None = None) -> None:
         """``visibility`` and ``stderr`` from the sums of ``batches`` launches of ``batch`` rays, and

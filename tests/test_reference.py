@@ -8,7 +8,8 @@ import warp as wp
 
 from hbao_warp import Camera, Scene
 from hbao_warp.camera import view_ray
-from hbao_warp.raster import GBuffer
+from hbao_warp.raster import GBuffer, rasterize
+from hbao_warp.scene import builtin_camera, builtin_scene
 from hbao_warp.reference import (
     RayTracer,
     ReferenceResult,
@@ -339,6 +340,25 @@ def test_ray_tracer_launches_give_reference_ao_images(corner):
         tracer.trace(0)
     with pytest.raises(ValueError, match="radius"):
         RayTracer(CORNER, CORNER_CAMERA, -1.0, gbuffer=g)
+
+
+@pytest.mark.parametrize("attenuation", ["none", "quadratic"])
+def test_ray_throughput_options_give_the_same_image(attenuation):
+    """The BVH's constructor, the threads' pixel order and the any-hit query change the speed
+    only: the same rays find the same hits. A 37 x 29 image, so the tiles overhang both edges."""
+    scene = builtin_scene("room")
+    camera = builtin_camera("room", 37, 29)
+    g = rasterize(scene, camera, device=DEVICE)
+    plain = RayTracer(scene, camera, 1.0, attenuation=attenuation, gbuffer=g).image(16, seed=4)
+    assert 0.1 < plain[g.mask.numpy()].mean() < 0.99  # the room occludes: the images say something
+    for options in ({"order": "tiles"}, {"bvh": "median"}, {"bvh": "lbvh"}, {"anyhit": False},
+                    {"bvh": "median", "order": "tiles", "anyhit": False}):
+        image = RayTracer(scene, camera, 1.0, attenuation=attenuation, gbuffer=g, **options).image(16, seed=4)
+        assert np.array_equal(image, plain), options
+    with pytest.raises(ValueError, match="bvh"):
+        RayTracer(scene, camera, 1.0, gbuffer=g, bvh="octree")
+    with pytest.raises(ValueError, match="order"):
+        RayTracer(scene, camera, 1.0, gbuffer=g, order="columns")
 
 
 def test_disk_cache_round_trip(corner, tmp_path):
