@@ -13,7 +13,7 @@ seconds a frame at 4K, so keep ``--repeats`` small (5).
 import numpy as np
 
 from benchmarks.common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene, pick_device,
-                               print_table, write_json)
+                               print_table, record, write_json)
 from hbao_warp import Camera, Scene
 from hbao_warp.timing import time_gpu
 from hbao_warp.raster import Rasterizer
@@ -39,6 +39,7 @@ def main():
                           height=args.height, near=0.05, far=500)
     name, fine = load_benchmark_scene(args)
     fine_camera = benchmark_camera(args, fine, args.width, args.height, direction=None)
+    head = record(dev, device, scene=name, size=[args.width, args.height])  # once: on CUDA it runs nvidia-smi
     rows = []
     # (tiled pass, tiles per side, capacity): off, the default, and larger tile counts.
     settings = [(False, 32, 2048), (True, 32, 2048), (True, 64, 512), (True, 128, 256), (True, 128, 2048)]
@@ -56,11 +57,11 @@ def main():
             rows.append({"scene": label, "tiled_pass": tiled, "tiles": tiles if tiled else None,
                          "capacity": capacity if tiled else None, "cover_ms": t_cover, "raster_ms": t_all,
                          "covered_px": covered, "big_triangles": int(r.big_count.numpy()[0])})
-            write_json(args.json, {"device": device, "rows": rows, "complete": False})
+            write_json(args.json, {**head, "rows": rows, "complete": False})
     print(f"device: {device}; {args.width}x{args.height}; {reps} runs per median")
     print_table("large triangles against a fine mesh", rows,
                 ["scene", "tiled_pass", "tiles", "capacity", "cover_ms", "raster_ms", "covered_px", "big_triangles"])
-    write_json(args.json, {"device": device, "rows": rows, "complete": True})
+    write_json(args.json, {**head, "rows": rows, "complete": True})
 
 
 if __name__ == "__main__":

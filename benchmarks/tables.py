@@ -1,19 +1,26 @@
 """Regenerate the tables of README.md and docs/*.md from the results of record in benchmarks/results/.
 
-    python benchmarks/tables.py            # rewrite every table that is out of date, in place
-    python benchmarks/tables.py --check    # change nothing; exit 1 naming each table that differs
+    python -m benchmarks.tables            # rewrite every table that is out of date, in place
+    python -m benchmarks.tables --check    # change nothing; exit 1 naming each table that differs
 
 A table lives in a Markdown file between ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->``;
-:data:`TABLES` says which results file each NAME is made from, its header and its rows. A cell
-is text with fields ``{RUN.KEY|FORMAT}`` taken from the results file's ``measurements[RUN][KEY]``
-(or ``{seed_reported.KEY}``, the seed's own numbers, and ``{device}``), or a function of those
-measurements (whether a target is met is computed, never written by hand). Below each table a
-line names the file it came from and, for numbers transcribed from an earlier report rather than
-written by a run (``"source": "transcribed"``), says so.
+:data:`TABLES` says which groups of measurements each NAME cites, its header and its rows. A cell
+is text with fields ``{GROUP.KEY|FORMAT}`` taken from ``measurements[GROUP][KEY]`` (or
+``{seed_reported.KEY}``, the seed's own numbers, and ``{device}``), or a function of those
+measurements (whether a target is met is computed, never written by hand).
 
-A results file is JSON: ``source`` ("transcribed", or the script that wrote it), ``device``,
-``driver``, ``warp`` (its version), ``commit`` (the toolkit's commit it ran at), ``runs`` (each
-run's script and timing), ``measurements`` ({run: {key: number}}) and ``seed_reported``.
+Each group is read from the JSON a benchmark wrote with ``--json`` (:data:`RECORD`: ``seed`` from
+``python -m benchmarks.seed_dragon``, ``perf_quick`` from ``python -m benchmarks.perf --quick``,
+``temporal`` from ``python -m benchmarks.temporal``), through that group's adapter
+(:data:`ADAPTERS`), which takes the measurements out of the run's own rows and names them as the
+tables do. A run file names its ``device``, ``driver``, ``warp`` (the Warp version) and ``commit``;
+the adapter also checks that it ran the experiment the tables describe (the full Stanford Dragon,
+at 800×600 where the table says so) and ran to its end. :data:`RECORD` lists each group's files
+newest first and the first present is read; ``h100_transcribed.json`` (``"source":
+"transcribed"``: numbers transcribed from an earlier report, whose driver, Warp version and commit
+were not recorded; its ``measurements`` already named as the tables name them) stands in where no
+run file of that group is there. Below each table a line names the files it came from, the
+command, device, driver, Warp version and commit of each, and says which numbers were transcribed.
 
 Only the standard library: it runs without the package installed.
 """
@@ -32,6 +39,24 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 TRANSCRIBED = "h100_transcribed.json"
 
+# The files each group of measurements may come from, newest first: the first present is read.
+RECORD = {
+    "seed": ("seed_dragon.json", TRANSCRIBED),
+    "perf_quick": ("perf_quick.json", "perf_quick_h100_kernel_family.json"),
+    "temporal": ("temporal.json", TRANSCRIBED),
+}
+# How a table's note names each group where a table cites more than one.
+GROUP_LABELS = {"seed": "the seed's experiment", "perf_quick": "the kernels, frames and speed variants",
+                "temporal": "temporal reuse"}
+
+# The seed's own numbers: Bavoil, Sainz and Dimitrov, "Image-Space Horizon-Based Ambient
+# Occlusion", SIGGRAPH 2008 talk, the Dragon at 800x600 on a 2008 GPU.
+SEED_REPORTED = {"split_8x8_ms": 7.9, "split_16x16_ms": 26.9, "split_over_horizon": 1.5}
+
+# What the tables describe, which a run of record must have measured.
+DRAGON = "dragon_vrip.ply.gz"
+DRAGON_TRIANGLES = 871_414
+
 FORMATS = {
     # Milliseconds: three significant digits, at least three decimals below 1 ms (0.030, 0.691, 2.67).
     "ms": lambda v: (f"{v:.3g}" if abs(v) >= 1 else f"{v:.3f}") + " ms",
@@ -40,9 +65,26 @@ FORMATS = {
     "times": lambda v: f"{v:,.0f}×",
     "signed": lambda v: f"{v:+.5f}".replace("-", "−"),
     "g": lambda v: f"{v:g}",
+    "g3": lambda v: f"{v:.3g}",
     "rmse": lambda v: f"{v:.3f}",
 }
 _FIELD = re.compile(r"\{(\w+)(?:\.(\w+))?(?:\|(\w+))?\}")
+
+
+def error(message: str):
+    """Stop with one line on stderr (exit status 1)."""
+    raise SystemExit(f"tables.py: error: {message}")
+
+
+class _Group(dict):
+    """One group's measurements; a missing one stops with a line naming the file it should be in."""
+
+    def __init__(self, values: dict, path):
+        super().__init__(values)
+        self.path = path
+
+    def __missing__(self, key):
+        error(f"results file {self.path} has no measurement {key!r}")
 
 
 def _value(results: dict, run: str, key: str | None):
@@ -67,9 +109,114 @@ def met(condition):
     return lambda results: "yes" if condition(results["measurements"]) else "no"
 
 
+# ---------------------------------------------------------------------------------------------
+# Adapters: a run's JSON -> the measurements of its group, named as the tables name them
+# ---------------------------------------------------------------------------------------------
+def _by(rows, *keys):
+    return {tuple(row[k] for k in keys) if len(keys) > 1 else row[keys[0]]: row for row in rows}
+
+
+def seed_measurements(run: dict) -> dict:
+    """``python -m benchmarks.seed_dragon``: each formulation's AO pass at 8×8 and 16×16, their
+    ratio, the whole frame (8×8 "horizon") replayed from a CUDA graph, and the rasteriser launched
+    from Python and replayed from a graph."""
+    by = _by(run["rows"], "config", "formulation")
+    m = {}
+    for d in (8, 16):
+        split, horizon = by.get((f"{d}x{d}x1", "split")), by.get((f"{d}x{d}", "horizon"))
+        if split:
+            m[f"split_{d}x{d}_ms"] = split["ao_ms"]
+        if horizon:
+            m[f"horizon_{d}x{d}_ms"] = horizon["ao_ms"]
+        if split and horizon:
+            m[f"split_over_horizon_{d}x{d}"] = split["ao_ms"] / horizon["ao_ms"]
+    if ("8x8", "horizon") in by:
+        m["frame_graph_ms"] = by[("8x8", "horizon")].get("graph_frame_ms")
+    raster = run.get("raster") or {}
+    m["raster_ms"], m["raster_graph_ms"] = raster.get("ms"), raster.get("graph_ms")
+    return {k: v for k, v in m.items() if v is not None}
+
+
+# perf's variant names, as the tables name them
+PERF_VARIANTS = {"generic": "exact", "fast": "fast", "deinterleaved fast": "fast_deinterleaved"}
+KERNEL_LABELS = {"generic": "exact", "fast": "fast math", "deinterleaved fast": "fast math, deinterleaved"}
+
+
+def perf_measurements(run: dict) -> dict:
+    """``python -m benchmarks.perf``: per resolution ``R`` and configuration ``C`` the "horizon"
+    passes ``ao_R_C_V_ms`` and their floors ``floor_R_C_V_ms`` (V: exact, fast, fast_deinterleaved),
+    the whole frames ``frame_R_V_ms`` (8×8, blur fused with the composite, one graph); at the largest
+    size the HBAO kernels within 2× of their floor and the worst; half resolution, deinterleaving,
+    PyTorch and the ray tracer at equal error, as perf's summary picks them."""
+    m = {}
+    for res, section in (run.get("resolutions") or {}).items():
+        for row in section.get("rows", []):
+            if row["estimator"] == "horizon" and row["variant"] in PERF_VARIANTS:
+                v = PERF_VARIANTS[row["variant"]]
+                m[f"ao_{res}_{row['config']}_{v}_ms"] = row["ao_ms"]
+                m[f"floor_{res}_{row['config']}_{v}_ms"] = row["floor_ms"]
+        for frame in section.get("frames", []):
+            words = frame["case"].split()  # "800x600 8x8 horizon fast fused": the tables' frames are of 8x8
+            variant = " ".join(words[3:-1])
+            if words[1] == "8x8" and words[-1] == "fused" and variant in PERF_VARIANTS:
+                m[f"frame_{res}_{PERF_VARIANTS[variant]}_ms"] = frame["frame_ms"]
+    big = run.get("config", {}).get("big")
+    big_rows = [row for row in (run.get("resolutions") or {}).get(f"{big[0]}x{big[1]}" if big else "", {}).get("rows", [])
+                if row["estimator"] in ("horizon", "split")]
+    if big_rows:
+        worst = max(big_rows, key=lambda row: row["ao/floor"])
+        m["floor_kernels"] = len(big_rows)
+        m["floor_kernels_within_2x"] = sum(row["ao/floor"] <= 2.0 for row in big_rows)
+        m["floor_worst_ratio"] = worst["ao/floor"]
+        m["floor_worst_kernel"] = (f"{worst['config'].replace('x', '×')} \"{worst['estimator']}\" "
+                                   f"({KERNEL_LABELS.get(worst['variant'], worst['variant'])})")
+    half = run.get("half") or {}
+    rows = _by(half.get("rows", []), "resolution", "variant")
+    if ("half", "fast") in rows:
+        res = f"{half['width']}x{half['height']}"
+        m[f"half_{res}_8x8_fast_ms"] = rows[("half", "fast")]["ao_ms"]
+        m[f"half_full_{res}_8x8_fast_ms"] = rows[("full", "fast")]["ao_ms"]
+        m[f"half_speedup_{res}_8x8_fast"] = rows[("half", "fast")]["speedup_vs_full"]
+        m["half_rmse_change"] = rows[("half", "fast")]["rmse_increase"]
+    for row in (run.get("deinterleaved") or {}).get("rows", []):
+        if row["variant"] in ("deinterleaved", "deinterleaved fast") and "speedup_same_math" in row:
+            math = "fast" if row["variant"].endswith("fast") else "exact"
+            m[f"deinterleaved_speedup_{row['config']}_{math}"] = row["speedup_same_math"]
+            m[f"deinterleaved_rmse_{row['config']}_{math}"] = row["rmse_same_math"]
+    torch = run.get("torch") or {}
+    warp_rows = [row for row in torch.get("rows", []) if row["implementation"].startswith("warp")]
+    if warp_rows:
+        m[f"torch_speedup_{torch['width']}x{torch['height']}_8x8"] = max(row["torch/warp"] for row in warp_rows)
+    pick = _by([row for row in (run.get("vs_reference") or {}).get("rows", []) if "rt/hbao" in row],
+               "config", "variant", "image").get(("8x8", "fast", "blurred"))
+    if pick and (pick.get("bound") is None or "rt/hbao_interp" in pick):  # a bound is not a measurement
+        m["raytracer_speedup_equal_rmse"] = pick.get("rt/hbao_interp", pick["rt/hbao"])
+        m["raytracer_rays_equal_rmse"] = pick.get("rays_interp", pick["rays_n"])
+    return m
+
+
+TEMPORAL_ROWS = {"temporal_4x4": "temporal 4x4", "temporal_2x8": "temporal 2x8", "single_16x16": "single 16x16",
+                 "limit_4_steps": "limit of 4-step frames"}
+
+
+def temporal_measurements(run: dict) -> dict:
+    """``python -m benchmarks.temporal``: the last frame's RMSE after the blur against the
+    ray-traced reference, ``rmse_NAME`` for temporal 4×4 and 2×8, a single 16×16 frame and the
+    limit of 4-step frames; and the number of ``frames``."""
+    by = _by(run["rows"], "config")
+    m = {f"rmse_{key}": by[name]["last_ref_blur"] for key, name in TEMPORAL_ROWS.items() if name in by}
+    m["frames"] = run.get("frames")
+    return m
+
+
+ADAPTERS = {"seed": seed_measurements, "perf_quick": perf_measurements, "temporal": temporal_measurements}
+# What each group's run must have measured: the scene, and the image size where the tables name one.
+EXPERIMENTS = {"seed": {"size": [800, 600]}, "perf_quick": {}, "temporal": {"size": [800, 600], "frames": 8}}
+
+
 TABLES = {
     "headline": {
-        "results": TRANSCRIBED,
+        "groups": ("seed", "perf_quick"),
         "header": ["the Stanford Dragon (871,414 triangles) on one {device}", "hbao-warp", "the seed, on a 2008 GPU"],
         "rows": [
             ["800×600, 8×8 AO pass, the seed's \"split\" estimator", "{seed.split_8x8_ms|ms2}",
@@ -84,21 +231,21 @@ TABLES = {
         ],
     },
     "seed": {
-        "results": TRANSCRIBED,
+        "groups": ("seed",),
         "header": ["", "seed (2008 GPU)", "hbao-warp"],
         "rows": [
             ["8×8 \"split\" AO pass, 1 normal ray", "{seed_reported.split_8x8_ms|ms}", "{seed.split_8x8_ms|ms2}"],
             ["16×16 \"split\" AO pass, 1 normal ray", "{seed_reported.split_16x16_ms|ms}", "{seed.split_16x16_ms|ms2}"],
             ["8×8 \"horizon\" AO pass", "", "{seed.horizon_8x8_ms|ms2}"],
             ["split / horizon time", "{seed_reported.split_over_horizon|g}× (claimed)",
-             "{seed.split_over_horizon_8x8|g}× (8×8), {seed.split_over_horizon_16x16|g}× (16×16)"],
+             "{seed.split_over_horizon_8x8|ratio} (8×8), {seed.split_over_horizon_16x16|ratio} (16×16)"],
             ["whole frame (raster, 8×8 horizon, blur, composite) in a CUDA graph", "", "{seed.frame_graph_ms|ms2}"],
             ["rasterising 871k triangles", "",
              "{seed.raster_ms|ms2} launched from Python, {seed.raster_graph_ms|ms2} in a graph"],
         ],
     },
     "variants": {
-        "results": "h100_variants_kernel_family.json",
+        "groups": ("perf_quick",),
         "header": ["\"horizon\" AO pass", "exact kernel", "fast_math", "fast_math + deinterleaved"],
         "rows": [
             [label] + [f"{{perf_quick.{prefix}_{variant}_ms|ms}}" for variant in ("exact", "fast", "fast_deinterleaved")]
@@ -109,7 +256,7 @@ TABLES = {
         ],
     },
     "targets": {
-        "results": TRANSCRIBED,
+        "groups": ("perf_quick", "temporal"),
         "header": ["target", "measured", "met"],
         "rows": [
             ["Dragon at 800×600, whole frame ≤ 0.15 ms",
@@ -123,16 +270,12 @@ TABLES = {
              met(lambda m: m["perf_quick"]["ao_3840x2160_8x8_fast_deinterleaved_ms"] <= 0.40
                  and m["perf_quick"]["ao_3840x2160_16x16_fast_deinterleaved_ms"] <= 1.2)],
             ["every 4K AO kernel within 2× of its gather floor",
-             lambda r: (f"{r['measurements']['perf_quick']['floor_kernels_within_2x']} of "
-                        f"{r['measurements']['perf_quick']['floor_kernels']}; the deinterleaved 16×16 one at "
-                        + FORMATS["ratio"](r["measurements"]["perf_quick"]["ao_3840x2160_16x16_fast_deinterleaved_ms"]
-                                           / r["measurements"]["perf_quick"]["floor_3840x2160_16x16_deinterleaved_ms"])
-                        + cell(" ({perf_quick.ao_3840x2160_16x16_fast_deinterleaved_ms|ms} against "
-                               "{perf_quick.floor_3840x2160_16x16_deinterleaved_ms|ms})", r)),
+             "{perf_quick.floor_kernels_within_2x|g} of {perf_quick.floor_kernels|g}; the furthest, "
+             "{perf_quick.floor_worst_kernel}, at {perf_quick.floor_worst_ratio|ratio}",
              met(lambda m: m["perf_quick"]["floor_kernels_within_2x"] == m["perf_quick"]["floor_kernels"])],
             ["half resolution at 4K ≥ 3× faster, RMSE up ≤ 0.01",
              "{perf_quick.half_speedup_3840x2160_8x8_fast|ratio} ({perf_quick.half_3840x2160_8x8_fast_ms|ms} against "
-             "{perf_quick.ao_3840x2160_8x8_fast_ms|ms}), RMSE {perf_quick.half_rmse_change|signed}",
+             "{perf_quick.half_full_3840x2160_8x8_fast_ms|ms}), RMSE {perf_quick.half_rmse_change|signed}",
              met(lambda m: m["perf_quick"]["half_speedup_3840x2160_8x8_fast"] >= 3.0
                  and m["perf_quick"]["half_rmse_change"] <= 0.01)],
             ["deinterleaved ≥ 1.5× faster at 4K, twice the radius",
@@ -148,7 +291,7 @@ TABLES = {
             ["Warp ≥ 10× the same estimator in PyTorch", "{perf_quick.torch_speedup_1920x1080_8x8|times} (1920×1080, 8×8)",
              met(lambda m: m["perf_quick"]["torch_speedup_1920x1080_8x8"] >= 10)],
             ["HBAO against the ray tracer at equal RMSE",
-             "{perf_quick.raytracer_speedup_equal_rmse|times} faster (800×600, {perf_quick.raytracer_rays_equal_rmse|g} "
+             "{perf_quick.raytracer_speedup_equal_rmse|times} faster (800×600, {perf_quick.raytracer_rays_equal_rmse|g3} "
              "rays a pixel for the same error)", ""],
         ],
     },
@@ -156,27 +299,120 @@ TABLES = {
 
 # The files that hold tables.
 DOCUMENTS = ("README.md", "docs/performance.md")
+PROVENANCE = ("device", "driver", "warp", "commit")
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        error(f"results file {path} does not exist")
+    except (OSError, UnicodeDecodeError) as exc:
+        error(f"results file {path} cannot be read: {exc}")
+    except json.JSONDecodeError as exc:
+        error(f"results file {path} is not valid JSON: {exc}")
+    if not isinstance(data, dict):
+        error(f"results file {path} holds {type(data).__name__}, not an object")
+    return data
 
 
 def load_results(name: str, results_dir: Path = RESULTS) -> dict:
+    """A transcribed results file: ``source``, ``device``, ``driver``, ``warp``, ``commit`` (the
+    last three None: not recorded) and ``measurements`` named as the tables name them."""
     path = Path(results_dir) / name
-    try:
-        results = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SystemExit(f"tables.py: error: results file {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise SystemExit(f"tables.py: error: results file {path} is not valid JSON: {exc}") from None
-    for key in ("source", "device", "driver", "warp", "commit", "measurements"):
+    results = _read_json(path)
+    for key in ("source", *PROVENANCE, "measurements"):
         if key not in results:
-            raise SystemExit(f"tables.py: error: results file {path} has no {key!r} (a results file holds "
-                             "source, device, driver, warp, commit and measurements)")
+            error(f"results file {path} has no {key!r} (a results file holds source, device, driver, warp, commit "
+                  "and measurements)")
     return results
+
+
+def load_run(group: str, path: Path) -> dict:
+    """The run file ``path`` of ``group``: its provenance (``source``: the command; ``device``,
+    ``driver``, ``warp``, ``commit``) and its measurements through the group's adapter. One line
+    and exit 1 where a field is missing, the run stopped before its end, or it measured another
+    experiment than the tables describe."""
+    run = _read_json(path)
+    head = {"file": path.name, "source": run.get("command") or run.get("source"),
+            # benchmarks.perf names the device in a line of its own; its provenance, by name
+            "device": run.get("device_name") or str(run.get("device") or "").split(" (")[0] or None,
+            **{key: run.get(key) for key in ("driver", "warp", "commit")}}
+    for key in ("source", *PROVENANCE):
+        if not head[key]:
+            error(f"results file {path} has no {key!r} (a run of record names its command, device, driver, warp and "
+                  "commit)")
+    if run.get("complete") is False:
+        error(f"results file {path} is of a run that stopped before its end (\"complete\": false)")
+    scene, triangles = run.get("scene"), run.get("triangles")
+    if scene != DRAGON or triangles not in (None, DRAGON_TRIANGLES):
+        error(f"results file {path} measured {scene!r}, not the full Stanford Dragon ({DRAGON}) the tables cite")
+    for key, wanted in EXPERIMENTS[group].items():
+        if run.get(key) != wanted:
+            error(f"results file {path} measured {key} {run.get(key)!r}, not the {wanted!r} the tables cite")
+    try:
+        measurements = ADAPTERS[group](run)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError) as exc:
+        error(f"results file {path} is not a run of {GROUP_SCRIPTS[group]} as this script reads it "
+              f"({type(exc).__name__}: {exc})")
+    return {**head, "measurements": _Group(measurements, path)}
+
+
+GROUP_SCRIPTS = {"seed": "benchmarks.seed_dragon", "perf_quick": "benchmarks.perf", "temporal": "benchmarks.temporal"}
+
+
+def group_source(group: str, results_dir: Path) -> dict:
+    """The group's measurements and provenance from the first of its :data:`RECORD` files present."""
+    for name in RECORD[group]:
+        path = Path(results_dir) / name
+        if not path.exists():
+            continue
+        if name == TRANSCRIBED:
+            results = load_results(name, results_dir)
+            if group not in results["measurements"]:
+                error(f"results file {path} has no {group!r} measurements")
+            return {"file": name, "transcribed": True, "source": results["source"],
+                    **{key: results[key] for key in PROVENANCE},
+                    "measurements": _Group(results["measurements"][group], path)}
+        return {**load_run(group, path), "transcribed": False}
+    error(f"no results file for the {group!r} measurements in {results_dir}: expected one of "
+          f"{', '.join(RECORD[group])} (the JSON of `python -m {GROUP_SCRIPTS[group]} --json FILE`)")
+
+
+def _note(sources: dict) -> str:
+    """The line under a table: where each group's numbers came from."""
+    by_file = {}
+    for group, src in sources.items():
+        by_file.setdefault(src["file"], (src, []))[1].append(group)
+    parts = []
+    for name, (src, groups) in by_file.items():
+        where = f"`benchmarks/results/{name}`"
+        if src["transcribed"]:
+            text = (f"transcribed into {where} from an earlier report of runs on the {src['device']} (its driver, Warp "
+                    "version and commit were not recorded)")
+        else:
+            text = (f"from {where} (`{src['source']}` on the {src['device']}, driver {src['driver']}, Warp "
+                    f"{src['warp']}, commit {str(src['commit'])[:10]})")
+        if len(by_file) > 1:
+            label = " and ".join(GROUP_LABELS[g] for g in groups)
+            text = f"{label[0].upper()}{label[1:]}: {text}"
+        else:
+            text = text[0].upper() + text[1:]
+        parts.append(text + ".")
+    return " ".join(parts) + " `python -m benchmarks.tables` regenerates this table."
 
 
 def render(name: str, results_dir: Path = RESULTS) -> str:
     """The Markdown of table ``name``, its source line included, without the markers."""
     spec = TABLES[name]
-    results = load_results(spec["results"], results_dir)
+    sources = {group: group_source(group, results_dir) for group in spec["groups"]}
+    devices = sorted({src["device"] for src in sources.values()})
+    if len(devices) > 1:
+        error(f"table {name!r} would mix devices: " + "; ".join(f"{src['file']} ran on the {src['device']}"
+                                                               for src in sources.values())
+              + " (run its benchmarks on one device)")
+    results = {"device": devices[0], "seed_reported": SEED_REPORTED,
+               "measurements": {group: src["measurements"] for group, src in sources.items()}}
 
     def text(c):
         return c(results) if callable(c) else cell(c, results)
@@ -184,15 +420,7 @@ def render(name: str, results_dir: Path = RESULTS) -> str:
     header = [text(c) for c in spec["header"]]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     lines += ["| " + " | ".join(text(c) for c in row) + " |" for row in spec["rows"]]
-    source = f"`benchmarks/results/{spec['results']}`"
-    if results["source"] == "transcribed":
-        note = (f"Transcribed into {source} from an earlier report of runs on the {results['device']} (its driver, "
-                "Warp version and commit were not recorded); `python benchmarks/tables.py` regenerates this table.")
-    else:
-        note = (f"From {source}: `{results['source']}` on the {results['device']}, driver {results['driver']}, Warp "
-                f"{results['warp']}, commit {str(results['commit'])[:10]}; `python benchmarks/tables.py` regenerates "
-                "this table.")
-    return "\n".join(lines) + "\n\n*" + note + "*\n"
+    return "\n".join(lines) + "\n\n*" + _note(sources) + "*\n"
 
 
 def _markers(name: str) -> re.Pattern:
@@ -204,12 +432,12 @@ def update(text: str, results_dir: Path = RESULTS) -> tuple[str, list[str]]:
     changed = []
     for name in re.findall(r"<!-- table:(\w+) -->", text):
         if name not in TABLES:
-            raise SystemExit(f"tables.py: error: unknown table {name!r}; known: {', '.join(TABLES)}")
+            error(f"unknown table {name!r}; known: {', '.join(TABLES)}")
         new = render(name, results_dir)
         pattern = _markers(name)
         match = pattern.search(text)
         if match is None:
-            raise SystemExit(f"tables.py: error: table {name!r} has no closing <!-- /table:{name} -->")
+            error(f"table {name!r} has no closing <!-- /table:{name} -->")
         if match.group(2) != new:
             changed.append(name)
             text = text[: match.start(2)] + new + text[match.end(2):]
@@ -227,8 +455,13 @@ def _write_atomically(path: Path, text: str) -> None:
         raise
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not the usage block
+        self.exit(2, f"tables.py: error: {message} (see --help)\n")
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(prog="tables.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table is out of date")
     p.add_argument("--root", type=Path, default=ROOT, help="the repository whose documents to update (default: this one)")
     p.add_argument("--results", type=Path, default=None, help="the results folder (default: ROOT/benchmarks/results)")
@@ -243,7 +476,7 @@ def main(argv=None) -> int:
         if changed and not args.check:
             _write_atomically(path, new)
     if args.check and stale:
-        print("out of date (run python benchmarks/tables.py): " + "; ".join(stale), file=sys.stderr)
+        print("out of date (run python -m benchmarks.tables): " + "; ".join(stale), file=sys.stderr)
         return 1
     print(("regenerated: " + "; ".join(stale)) if stale else "every table matches its results")
     return 0

@@ -2,6 +2,7 @@
 ("horizon", 4 directions x 4 steps) reach the single-frame error of 16x16?
 
     python -m benchmarks.temporal [DATA_DIR] [--device cuda:0] [--json F] [--size 800x600] [--frames 8] [--rays 512]
+    python -m benchmarks.temporal DATA_DIR --quick --json temporal.json --commit HASH  # the table's run, fewer timings
     python -m benchmarks.temporal --device cpu --size 160x120 --rays 128              # a few minutes on a CPU
     python -m benchmarks.temporal --scene courtyard --size 160x120 --rays 128        # a built-in scene
 
@@ -29,14 +30,17 @@ bound what any estimate can score: ``converged 32x32`` (the screen-space answer 
 reference) and ``reference, blurred`` (the blur applied to the reference itself: what the blur
 alone costs at this resolution). Times: the AO pass and the reprojection of one frame (median of
 ``--repeats`` after ``--warmup``, CUDA events on a GPU, wall clock on the CPU), and on CUDA the
-temporal step replayed from a CUDA graph. Prints the target check and the table last.
+temporal step replayed from a CUDA graph (``--quick``: 10 timed runs after 2, the scores
+unchanged). Prints the target check and the table last. ``--json`` writes a results file of
+record (benchmarks/tables.py reads its rows into the targets table): the device, its driver, the
+Warp version, the commit and the command with the numbers.
 """
 
 import numpy as np
 import warp as wp
 
 from benchmarks.common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene, parse_size,
-                               pick_device, print_table, write_json)
+                               pick_device, print_table, record, write_json)
 from hbao_warp import HBAOParams
 from hbao_warp.timing import time_gpu
 from hbao_warp.ao import AOPlan, hbao_raw
@@ -82,6 +86,8 @@ def table_rows(scores, times, restarted):
 
 def main():
     p = base_parser(__doc__)
+    p.set_defaults(repeats=None, warmup=None)  # 50 and 5, or as --quick says
+    p.add_argument("--quick", action="store_true", help="time with 10 runs after 2 warm-up (else 50 after 5)")
     p.add_argument("--size", type=lambda text: parse_size(text, least=8), default="800x600",
                    help="WIDTHxHEIGHT, at least 8x8 (default 800x600)")
     p.add_argument("--frames", type=int, default=8, help="frames of the camera path, >= 1 (default 8)")
@@ -94,8 +100,8 @@ def main():
     if args.frames < 1 or args.rays < 1:
         p.error("--frames and --rays must be >= 1")
     dev = pick_device(args.device)
-    reps = args.repeats if dev.is_cuda else 3
-    warm = args.warmup if dev.is_cuda else 1
+    reps = (args.repeats or (10 if args.quick else 50)) if dev.is_cuda else 3
+    warm = (args.warmup if args.warmup is not None else (2 if args.quick else 5)) if dev.is_cuda else 1
 
     scene_name, scene = load_benchmark_scene(args)
     last = benchmark_camera(args, scene, width, height)
@@ -145,9 +151,9 @@ def main():
         covered = int(mask.sum())
 
     device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
-    setup = {"device": device, "scene": scene_name, "size": [width, height], "frames": args.frames,
-             "degrees": args.degrees, "dolly": args.dolly, "alpha": args.alpha, "rays": args.rays,
-             "ref_stderr": ref_stderr, "radius": radius}
+    setup = {**record(dev, device), "scene": scene_name, "triangles": scene.num_triangles, "size": [width, height],
+             "frames": args.frames, "repeats": reps, "degrees": args.degrees, "dolly": args.dolly, "alpha": args.alpha,
+             "rays": args.rays, "ref_stderr": ref_stderr, "radius": radius}
 
     # Times on the last frame's G-buffer: the AO pass, and for the temporal rows the reprojection.
     # The scores are saved first and again with each timed configuration, so a stopped run keeps them.

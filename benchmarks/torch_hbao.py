@@ -14,14 +14,16 @@ Warp to float32 rounding, except where a rounding difference moves a step across
 Run as a script it checks that agreement, on the CPU or the GPU (PyTorch needed; benchmarks/perf.py
 times the two):
 
-    python -m benchmarks.torch_hbao [DATA_DIR] [--device cpu] [--size 128x96] [--json F]
+    python -m benchmarks.torch_hbao [DATA_DIR] [--device cpu] [--size 128x96] [--json F] [--commit HASH]
     python -m benchmarks.torch_hbao --scene room    # a built-in scene in place of the Dragon
 
 two scenes (the Dragon at its second resolution, or ``--scene``; the built-in courtyard) and
 parameter sets that cover one and many directions and steps, each attenuation, the angle bias,
 the contrast, a pixel cap on the radius and tiny and huge radii, each against
 hbao_warp.ao.hbao_raw with the same noise; it exits 1 where an image differs by more than 1e-3
-on more than 0.1% of its covered pixels, or at all on the background.
+on more than 0.1% of its covered pixels, or at all on the background. ``--json`` writes a results
+file of record: the device, its driver, the Warp and PyTorch versions, the commit and the command
+with every image's agreement. Without PyTorch it stops with one line (exit 2).
 """
 
 from __future__ import annotations
@@ -29,7 +31,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
+
+try:
+    import torch
+except ImportError:  # benchmarks.perf imports this module only where PyTorch is installed
+    torch = None
 
 GRAZING = 1.0e-3
 REL_EPS = 1.0e-6
@@ -146,8 +152,8 @@ TOLERATED_SHARE = 1.0e-3
 
 
 def main() -> int:
-    from benchmarks.common import (base_parser, describe_device, load_benchmark_scene, parse_size, pick_device,
-                                   print_table, write_json)
+    from benchmarks.common import (base_parser, describe_device, fail, load_benchmark_scene, parse_size, pick_device,
+                                   print_table, record, write_json)
     from hbao_warp import Camera, HBAOParams, builtin_camera, builtin_scene
     from hbao_warp.ao import hbao_raw
     from hbao_warp.ao.plan import horizon_noise
@@ -157,8 +163,11 @@ def main() -> int:
                     mesh="stanford/dragon_vrip_res2.ply.gz")
     p.add_argument("--size", type=lambda text: parse_size(text, least=8), default="128x96")
     args = p.parse_args()
+    if torch is None:
+        fail("benchmarks.torch_hbao needs PyTorch: install torch (for CUDA, a build for the machine's CUDA)")
     dev = pick_device(args.device)
     device = describe_device(dev)  # once: on CUDA it runs nvidia-smi
+    head = record(dev, device, torch=torch.__version__, size=list(args.size))
     torch_device = "cuda" if dev.is_cuda else "cpu"
     width, height = args.size
     name, first = load_benchmark_scene(args)
@@ -184,8 +193,9 @@ def main() -> int:
                          "max_abs_diff": float(diff[mask].max()), "share_over_1e-3": share,
                          "background_max_diff": float(diff[~mask].max()) if (~mask).any() else 0.0,
                          "ok": share <= TOLERATED_SHARE and bool(np.all(diff[~mask] == 0.0))})
-            write_json(args.json, {"device": device, "torch": torch.__version__, "rows": rows, "complete": False})
-    write_json(args.json, {"device": device, "torch": torch.__version__, "rows": rows, "complete": True})
+            write_json(args.json, {**head, "rows": rows, "complete": False})
+    write_json(args.json, {**head, "rows": rows, "agree": sum(r["ok"] for r in rows), "images": len(rows),
+                           "complete": True})
     print(f"device: {device}; torch {torch.__version__}; {width}x{height}")
     print_table(f"PyTorch against Warp, the same noise: {sum(r['ok'] for r in rows)} of {len(rows)} images agree", rows,
                 ["scene", "params", "mean_abs_diff", "max_abs_diff", "share_over_1e-3", "background_max_diff", "ok"])

@@ -10,22 +10,37 @@ script runs as a module from the repository root, as the GPU suite runs it.
 
 import json
 import math
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import warp
+
+from benchmarks import tables
 
 ROOT = Path(__file__).resolve().parents[1]
 # The device line of every script, as benchmarks.common.describe_device names the CPU.
 DEVICE_NAMED = r"CPU .*\(Warp CPU backend, one thread\)"
 
 
-def run_module(name: str, *args, timeout: int = 900) -> subprocess.CompletedProcess:
-    """``python -m benchmarks.<name> args...`` from the repository root."""
+def run_module(name: str, *args, timeout: int = 900, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``python -m benchmarks.<name> args...`` from the repository root (``env``: variables added)."""
     return subprocess.run([sys.executable, "-m", f"benchmarks.{name}", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT)
+                          text=True, timeout=timeout, cwd=ROOT, env=None if env is None else {**os.environ, **env})
+
+
+def assert_of_record(saved: dict, command: str, commit: str, commit_from: str) -> None:
+    """A results file of record names the device, its driver (none on the CPU), Warp, the commit given
+    and where it came from, and the command as it can be typed again from the root."""
+    assert saved["device"].startswith("CPU") and saved["driver"] is None, saved["device"]
+    assert re.search(DEVICE_NAMED, saved["device_detail"])
+    assert saved["warp"] == warp.__version__ and saved["python"]
+    assert (saved["commit"], saved["commit_from"]) == (commit, commit_from)
+    assert saved["source"] == saved["command"] == command
+    assert saved["complete"] is True
 
 
 def messages(stderr: str) -> list[str]:
@@ -53,6 +68,9 @@ def test_perf_names_the_device_and_what_it_measured(perf_smoke):
     assert f"device: {result['device']}" in stdout
     assert result["scene"] == "courtyard" and result["triangles"] > 0
     assert result["warp"] and "commit" in result  # None outside a git checkout
+    # benchmarks.common.provenance()'s fields, which benchmarks.tables reads from a run of record
+    assert result["device_name"].startswith("CPU") and "driver" in result
+    assert result["command"].startswith("python -m benchmarks.perf --cpu-smoke --scene courtyard --json perf.json")
     assert stdout.rstrip().splitlines()[-1].startswith("HBAO vs ray-traced reference")  # the targets table prints last
     assert result["graph_capture_failures"] == 0
 
@@ -117,6 +135,29 @@ def test_perf_summary_reports_every_target(perf_smoke):
         assert 0.0 < row["rmse"] < 0.3 and row["rays_n"] >= 1, row
 
 
+def test_the_tables_read_perfs_rows_by_size_configuration_and_variant(perf_smoke):
+    result, _, _ = perf_smoke
+    read = tables.perf_measurements(result)
+    rows = {(row["res"], row["config"], row["estimator"], row["variant"]): row
+            for res in result["resolutions"].values() for row in res["rows"]}
+    for (res, config, estimator, variant), row in rows.items():
+        if estimator == "horizon":
+            name = tables.PERF_VARIANTS[variant]
+            assert read[f"ao_{res}_{config}_{name}_ms"] == row["ao_ms"]
+            assert read[f"floor_{res}_{config}_{name}_ms"] == row["floor_ms"]
+    # The tables' whole frames are of 8x8 "horizon"; the smoke run's frames, of 4x4, are not read as those.
+    assert {f["case"].split()[1] for res in result["resolutions"].values() for f in res["frames"]} == {"4x4"}
+    assert not [key for key in read if key.startswith("frame_")]
+    big = [row for row in rows.values() if row["res"] == "160x90" and row["estimator"] in ("horizon", "split")]
+    assert read["floor_kernels"] == len(big) == 8
+    assert read["floor_kernels_within_2x"] == sum(row["ao/floor"] <= 2.0 for row in big)
+    assert read["floor_worst_ratio"] == max(row["ao/floor"] for row in big)
+    half = {row["resolution"]: row for row in result["half"]["rows"] if row["variant"] == "fast"}
+    assert read["half_160x90_8x8_fast_ms"] == half["half"]["ao_ms"]
+    assert read["half_speedup_160x90_8x8_fast"] == half["half"]["speedup_vs_full"]
+    assert {f"deinterleaved_speedup_{c}_{m}" for c in ("4x4", "8x8") for m in ("exact", "fast")} <= set(read)
+
+
 def test_perf_needs_no_matplotlib():
     # It draws nothing: importing it must not need matplotlib (it used to install a stand-in for it).
     run = subprocess.run([sys.executable, "-c", "import sys; sys.modules['matplotlib'] = None; import benchmarks.perf"],
@@ -152,10 +193,18 @@ def test_compare_perf_holds_ao_blur_and_frames_to_the_tolerance(perf_smoke, tmp_
 def test_temporal_reuse_on_a_builtin_scene(tmp_path):
     out = tmp_path / "temporal.json"
     succeeded(run_module("temporal", "--scene", "courtyard", "--size", "64x48", "--frames", "3", "--rays", "16",
-                         "--json", out))
+                         "--json", out, env={"HBAO_WARP_COMMIT": "abc1234"}))
     saved = json.loads(out.read_text())
-    assert saved["complete"] is True and saved["scene"] == "courtyard"
+    assert_of_record(saved, "python -m benchmarks.temporal --scene courtyard --size 64x48 --frames 3 --rays 16 --json "
+                            "temporal.json", "abc1234", "$HBAO_WARP_COMMIT")
+    assert saved["scene"] == "courtyard" and saved["frames"] == 3
     rows = {row["config"]: row for row in saved["rows"]}
+    # The targets table reads the last frame's blurred error against the reference of each row.
+    read = tables.temporal_measurements(saved)
+    assert read == {"rmse_temporal_4x4": rows["temporal 4x4"]["last_ref_blur"],
+                    "rmse_temporal_2x8": rows["temporal 2x8"]["last_ref_blur"],
+                    "rmse_single_16x16": rows["single 16x16"]["last_ref_blur"],
+                    "rmse_limit_4_steps": rows["limit of 4-step frames"]["last_ref_blur"], "frames": 3}
     assert {"temporal 4x4", "temporal 2x8", "single 4x4", "single 16x16", "limit of 4-step frames"} <= set(rows)
     # More samples in one frame come closer to the converged answer of that frame.
     assert rows["single 16x16"]["last_conv_raw"] < rows["single 4x4"]["last_conv_raw"]
@@ -165,13 +214,48 @@ def test_temporal_reuse_on_a_builtin_scene(tmp_path):
 
 def test_seed_experiment_on_a_builtin_scene(tmp_path):
     out = tmp_path / "seed.json"
-    succeeded(run_module("seed_dragon", "--scene", "courtyard", "--width", "64", "--height", "48", "--json", out))
-    rows = json.loads(out.read_text())["rows"]
+    succeeded(run_module("seed_dragon", "--scene", "courtyard", "--width", "64", "--height", "48", "--json", out,
+                         "--commit", "0123abc", env={"HBAO_WARP_COMMIT": "fffffff"}))  # the option wins
+    saved = json.loads(out.read_text())
+    assert_of_record(saved, "python -m benchmarks.seed_dragon --scene courtyard --width 64 --height 48 --json seed.json "
+                            "--commit 0123abc", "0123abc", "--commit")
+    rows = saved["rows"]
     assert [(row["config"], row["formulation"]) for row in rows] == [
         ("8x8x1", "split"), ("8x8", "horizon"), ("16x16x1", "split"), ("16x16", "horizon")]
     for row in rows:
         assert 0.0 < row["mean_A"] < 1.0 and row["ao_ms"] > 0.0, row
     assert rows[1]["split/horizon"] > 0.0 and rows[3]["split/horizon"] > 0.0
+    # The seed's table reads each pass and the rasteriser (no CUDA graph on the CPU: no graph times).
+    read = tables.seed_measurements(saved)
+    assert read == {"split_8x8_ms": rows[0]["ao_ms"], "horizon_8x8_ms": rows[1]["ao_ms"],
+                    "split_16x16_ms": rows[2]["ao_ms"], "horizon_16x16_ms": rows[3]["ao_ms"],
+                    "split_over_horizon_8x8": pytest.approx(rows[1]["split/horizon"]),
+                    "split_over_horizon_16x16": pytest.approx(rows[3]["split/horizon"]),
+                    "raster_ms": saved["raster"]["ms"]}
+    assert saved["raster"]["graph_ms"] is None and saved["raster"]["ms"] > 0.0
+
+
+def test_a_commit_that_is_not_a_hash_is_refused_in_one_line():
+    for args, env, named in ((["--commit", "HEAD"], None, "argument --commit"),
+                             ([], {"HBAO_WARP_COMMIT": "not a hash"}, "$HBAO_WARP_COMMIT")):
+        run = run_module("seed_dragon", "--scene", "courtyard", "--width", "8", "--height", "8", *args, env=env)
+        assert run.returncode == 2, run.stdout + run.stderr
+        message = messages(run.stderr)
+        assert len(message) == 1 and named in message[0] and "7 to 40 hex digits" in message[0], run.stderr
+
+
+def test_torch_check_runs_where_pytorch_is_and_says_so_in_one_line_where_not(tmp_path):
+    out = tmp_path / "torch.json"
+    run = run_module("torch_hbao", "--scene", "courtyard", "--size", "32x24", "--json", out)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        assert run.returncode == 2 and messages(run.stderr) == [
+            "benchmarks.torch_hbao needs PyTorch: install torch (for CUDA, a build for the machine's CUDA)"], run.stderr
+        return
+    succeeded(run)
+    saved = json.loads(out.read_text())
+    assert saved["agree"] == saved["images"] == 2 * 7 and saved["torch"] and saved["complete"] is True
 
 
 def test_rasteriser_passes_on_a_builtin_scene(tmp_path):
@@ -270,3 +354,34 @@ converged_steps = 8
     for png in ("sweep_seed_dragon_pareto.png", "sweep_seed_dragon_convergence.png"):
         assert (tmp_path / png).stat().st_size > 0
     assert "8x8, blur off" in run.stdout  # the seed's case, both formulations timed
+
+
+def test_beyond_one_layer_measures_the_ladder_the_front_and_the_goals(tmp_path):
+    """The issue's GPU measurement at tiny sizes on the CPU, a built-in scene for the Dragon: both
+    views hold the one-layer rows beside the layered ones with their scores, the ladder's parts,
+    the goal's verdict, and the error maps are written."""
+    out, figure = tmp_path / "beyond.json", tmp_path / "beyond.png"
+    succeeded(run_module("beyond_one_layer", "--scene", "courtyard", "--quick", "--json", out, "--figure", figure,
+                         "--commit", "0123abc"))
+    saved = json.loads(out.read_text())
+    assert_of_record(saved, "python -m benchmarks.beyond_one_layer --scene courtyard --quick --json beyond.json "
+                            f"--figure {figure} --commit 0123abc", "0123abc", "--commit")
+    assert [v["view"] for v in saved["views"]] == ["dragon", "room"]
+    for view in saved["views"]:
+        rows = {r["config"]: r for r in view["rows"]}
+        assert {"horizon 4x4", "horizon_layers 4x6 L2", "bitmask_layers 4x6 L2"} <= set(rows)
+        for row in rows.values():
+            assert "error" not in row, row
+            assert row["ms_total"] > 0 and 0.0 <= row["rmse"] < 0.5 and abs(row["bias"]) < 0.5, row
+        assert rows["horizon 4x4"]["one_layer"] and not rows["horizon_layers 4x6 L2"]["one_layer"]
+        assert view["pareto"] and set(view["pareto"]) <= set(rows)
+        ladder = view["ladder"]
+        assert set(ladder["rmse"]) == {"sampling", "estimator", "guard_band", "layers", "rest", "total"}
+        # The biases of the parts add up to the total bias.
+        parts = sum(v for k, v in ladder["bias"].items() if k != "total")
+        assert parts == pytest.approx(ladder["bias"]["total"], abs=1e-5)
+        goal = view["goal"]
+        assert goal["met"] == (goal["best_within"] is not None and goal["best_within"]["rmse"] <= goal["rmse"]
+                               and (goal["bias"] is None or abs(goal["best_within"]["bias"]) <= goal["bias"]))
+    assert saved["complete"] is True and " vs " in saved["figure"]
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
