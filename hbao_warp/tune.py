@@ -529,6 +529,19 @@ class Evaluator:
                                                   repeats=self.repeats)["median_ms"]
         return self._plain_raster_ms[key]
 
+    def _time(self, view: TuneView, params: HBAOParams) -> float:
+        """The stages of :func:`hbao_warp.pipeline.time_frame` that the cost counts, timed alone:
+        the AO pass, the blur where it is on, and the rasteriser where scene knowledge changes it."""
+        from ._device import time_gpu
+
+        frame = pipeline.Frame(view.scene.scene, view.scene.camera, params, device=self.device)
+        stages = [frame.stage_ao] + ([frame.stage_blur] if params.blur_radius > 0 else [])
+        cost = sum(time_gpu(fn, self.device, warmup=self.warmup, repeats=self.repeats)["median_ms"] for fn in stages)
+        if params.raster_options() != HBAOParams().raster_options():
+            raster = time_gpu(frame.stage_raster, self.device, warmup=self.warmup, repeats=self.repeats)["median_ms"]
+            cost += max(0.0, raster - self._plain_raster(view))
+        return float(cost)
+
     def _measure(self, view: TuneView, params: HBAOParams) -> dict:
         s = view.scene
         result = pipeline.render(s.scene, s.camera, params, device=self.device)
@@ -540,12 +553,7 @@ class Evaluator:
         if self.cost == "samples":
             cost = samples_per_pixel(params)
         else:
-            timing = pipeline.time_frame(s.scene, s.camera, params, device=self.device, repeats=self.repeats,
-                                         warmup=self.warmup)
-            stages = timing["stages"]
-            cost = float(stages["ao"]) + (float(stages["blur"]) if params.blur_radius > 0 else 0.0)
-            if params.raster_options() != HBAOParams().raster_options():
-                cost += max(0.0, float(stages["raster"]) - self._plain_raster(view))
+            cost = self._time(view, params)
         return {"view": view.name, "error": error, "cost": cost, "clock": self.clock, "device": str(self.device)}
 
     def evaluate_all(self, views: list[TuneView], values: dict) -> list[dict]:

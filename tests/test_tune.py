@@ -421,22 +421,42 @@ def test_the_default_configuration_is_the_first_trial():
     assert first["cost"] == result.default["cost"] and first["error"] == pytest.approx(result.default["error"], rel=1e-12)
 
 
-def test_tune_defaults_script_runs_its_studies(tmp_path):
+def test_tune_defaults_runs_its_studies_and_reports_tuned_against_default(tmp_path):
     root = Path(__file__).resolve().parents[1]
     cfg = tmp_path / "study.toml"
     cfg.write_text("\n".join([
         "[params]", "radius_fraction = 0.25", "[tune]",
         f"scenes = [{json.dumps(str(root / 'data' / 'courtyard.toml'))}, {json.dumps(str(root / 'data' / 'room.toml'))}]",
-        'cost = "time"', "trials = 3", "repeats = 3", "reference_samples = 16", "holdout_orbit = 1",
-        "[tune.space]", "directions = [2, 4]", "steps = [2, 4]"]) + "\n")
+        f"holdout = [{json.dumps(str(root / 'data' / 'terrain.toml'))}]",
+        'cost = "time"', "trials = 5", "holdout_orbit = 1",
+        "[tune.space]", "directions = [2, 8]", "steps = [2, 8]", "blur_radius = [0, 4]"]) + "\n")
     out = tmp_path / "r.json"
-    run = subprocess.run([sys.executable, str(root / "benchmarks" / "tune_defaults.py"), str(cfg), "--device", "cpu",
-                          "--size", "32x24", "--budgets", "1000", "--out", str(tmp_path / "o"), "--json", str(out)],
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run([sys.executable, "-m", "benchmarks.tune_defaults", str(cfg), "--quick", "--device", "cpu",
+                          "--budgets", "1000", "0.001", "--study-seconds", "60", "--across-seconds", "60",
+                          "--out", str(tmp_path / "o"), "--json", str(out)],
+                         capture_output=True, text=True, timeout=600, cwd=root)
     assert run.returncode == 0, run.stderr[-2000:]
     report = json.loads(out.read_text())
-    assert set(report["per_scene"]["32x24"]) == {"courtyard", "room"}
-    room = report["per_scene"]["32x24"]["room"]
-    # A budget of 1000 ms holds every CPU trial at 32x24: the choice is the most accurate trial.
-    assert room["budget 1000 ms"]["chosen"]["error"] == min(p["error"] for p in room["budget 1000 ms"]["pareto"])
-    assert report["across"]["32x24"]["clock"] == "cpu-wall"
+    assert report["device"].startswith("CPU") and report["warp"] and "commit" in report
+    assert report["clock"] == "cpu-wall" and report["sizes"] == ["40x30"]
+    assert set(report["per_scene"]["40x30"]) == {"courtyard", "room"}
+    for name, runs in report["per_scene"]["40x30"].items():
+        assert set(runs) == {"budget 1000 ms", "budget 0.001 ms", "equal time"}
+        # A budget of 1000 ms holds every CPU trial at 40x30: the choice is the most accurate trial.
+        loose = runs["budget 1000 ms"]
+        assert loose["trials"] == 5 and loose["chosen"]["error"] == min(p["error"] for p in loose["pareto"])
+        # No configuration takes a microsecond: the fastest is named instead.
+        assert runs["budget 0.001 ms"]["chosen"] is None and "the fastest" in runs["budget 0.001 ms"]["message"]
+        # The default is a trial of the study, so at its own time the tuned error is at most its error.
+        equal = runs["equal time"]
+        assert equal["chosen"]["cost"] <= equal["default"]["cost"] and equal["chosen"]["error"] <= equal["default"]["error"]
+        assert {r["view"] for r in equal["holdout"]["chosen"]} == {f"{name}@orbit1"}
+    across = report["across"]["40x30"]
+    assert {r["view"] for r in across["holdout"]["default"]} == {"terrain", "courtyard@orbit1", "room@orbit1"}
+    assert across["chosen"]["knobs"]["estimator"] == "hbao"
+    proposal = report["proposal"]["40x30"]
+    assert isinstance(proposal["beats_default_on_holdout"], bool)
+    assert all(set(v) == {"from", "to"} for v in proposal["candidate"].values())
+    rows = [r for r in report["table"] if r["goal"] == "equal time"]
+    assert [r["scene"] for r in rows] == ["courtyard", "room", "across"]
+    assert "tuned against default" in run.stdout and "defaults at 40x30" in run.stdout
