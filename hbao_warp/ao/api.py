@@ -52,46 +52,69 @@ def scene_knowledge(gbuffer: GBuffer, params: HBAOParams, estimator):
     return source, layers
 
 
+class AOLaunch:
+    """One exact-kernel AO launch of ``params``' estimator on ``gbuffer``, everything prepared in
+    the constructor (the G-buffer's arrays, the constants, and with ``params.fallback_rays`` the
+    scene's view-space mesh, its BVH built by ``bvh``: see :data:`hbao_warp.reference.BVH_CONSTRUCTORS`),
+    so that :meth:`run` is the launch alone and can be timed. ``out`` receives the image, ``bent``
+    the bent normals where ``want_bent``."""
+
+    def __init__(self, gbuffer, params, radius=None, device=None, out=None, want_bent=False, scene=None, bvh=None):
+        world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
+        self.params = params
+        self.estimator = estimator = estimator_of(params)
+        self.hybrid = hybrid = bool(params.fallback_rays)
+        if hybrid:
+            check_hybrid(params, estimator, scene)
+            if gbuffer.camera is None:
+                raise ValueError(f"fallback_rays={params.fallback_rays} traces the scene from the G-buffer's camera, "
+                                 "and this G-buffer has none (given as arrays): rasterise it, or set fallback_rays=0")
+        source, layers = scene_knowledge(gbuffer, params, estimator)
+        dev, depth, normal, mask = gbuffer_arrays(source, device)
+        if params.normals == "depth":
+            normal = depth_normals(source, device=dev)
+        shape = tuple(gbuffer.depth.shape)
+        self.device = dev
+        self.covered = gbuffer.mask
+        self.out = output_array(out, shape, wp.float32, dev)
+        self.bent = wp.empty(shape, dtype=wp.vec3, device=dev) if want_bent else None
+        self.constants = ao_constants(params, shape, source.intrinsics, world_radius, want_bent=want_bent,
+                                      margin=gbuffer.margin if source is not gbuffer else 0,
+                                      layer_count=0 if layers is None else params.layers)
+        self.view = gbuffer_view(depth, normal, mask, layers)
+        if hybrid:
+            self.mesh, eps_abs = view_mesh(scene, gbuffer.camera, dev, bvh)
+            settings = reference_settings(params.estimator, params, params.sector_weighting)
+            fallback_constants(self.constants, params, settings["weighting"],
+                               ATTENUATION_CODE[settings["attenuation"]], eps_abs)
+            self.view.mesh = self.mesh.id
+            self.view.flagged = wp.zeros(shape, dtype=wp.int32, device=dev)
+        if estimator.builtin:
+            self.kernel = make_kernel(estimator, hybrid=hybrid)
+        else:
+            self.kernel = compiled_kernel(estimator, dev, hybrid=hybrid)
+
+    def run(self) -> wp.array:
+        """Launch, and return ``out``."""
+        launch_ao(self.kernel, self.view, self.constants, self.out, self.device, bent_out=self.bent)
+        return self.out
+
+    def fallback_stats(self) -> FallbackStats | None:
+        """What the last :meth:`run` traced (None without the hybrid)."""
+        if not self.hybrid:
+            return None
+        return fallback_stats(self.view.flagged, self.covered.numpy().astype(bool), self.params.directions,
+                              self.estimator.sides, self.params.fallback_rays)
+
+
 def _run_estimator(gbuffer, params, radius, device, out=None, want_bent=False, scene=None):
     """The estimator's image, its bent normals (or None) and, with ``params.fallback_rays``, the
     hybrid's :class:`FallbackStats` (else None)."""
-    world_radius = resolve_ao_radius(gbuffer, params, radius)  # checks the G-buffer
-    estimator = estimator_of(params)
-    hybrid = bool(params.fallback_rays)
-    if hybrid:
-        check_hybrid(params, estimator, scene)
-        if gbuffer.camera is None:
-            raise ValueError(f"fallback_rays={params.fallback_rays} traces the scene from the G-buffer's camera, and "
-                             "this G-buffer has none (given as arrays): rasterise it, or set fallback_rays=0")
-    source, layers = scene_knowledge(gbuffer, params, estimator)
-    dev, depth, normal, mask = gbuffer_arrays(source, device)
-    if params.normals == "depth":
-        normal = depth_normals(source, device=dev)
-    shape = tuple(gbuffer.depth.shape)
-    out = output_array(out, shape, wp.float32, dev)
-    bent = wp.empty(shape, dtype=wp.vec3, device=dev) if want_bent else None
-    c = ao_constants(params, shape, source.intrinsics, world_radius, want_bent=want_bent,
-                     margin=gbuffer.margin if source is not gbuffer else 0,
-                     layer_count=0 if layers is None else params.layers)
-    view = gbuffer_view(depth, normal, mask, layers)
-    stats = None
-    if hybrid:
-        mesh, eps_abs = view_mesh(scene, gbuffer.camera, dev)
-        settings = reference_settings(params.estimator, params, params.sector_weighting)
-        fallback_constants(c, params, settings["weighting"], ATTENUATION_CODE[settings["attenuation"]], eps_abs)
-        view.mesh = mesh.id
-        view.flagged = wp.zeros(shape, dtype=wp.int32, device=dev)
-    if estimator.builtin:
-        kernel = make_kernel(estimator, hybrid=hybrid)
-    else:
-        kernel = compiled_kernel(estimator, dev, hybrid=hybrid)
-    launch_ao(kernel, view, c, out, dev, bent_out=bent)
-    if not estimator.builtin:
-        check_finite(estimator, out)
-    if hybrid:
-        covered = gbuffer.mask.numpy().astype(bool)
-        stats = fallback_stats(view.flagged, covered, params.directions, estimator.sides, params.fallback_rays)
-    return out, bent, stats
+    launch = AOLaunch(gbuffer, params, radius, device, out, want_bent, scene)
+    launch.run()
+    if not launch.estimator.builtin:
+        check_finite(launch.estimator, launch.out)
+    return launch.out, launch.bent, launch.fallback_stats()
 
 
 def hbao_raw_stats(gbuffer: GBuffer, params: HBAOParams | None = None, radius: float | None = None, device=None,

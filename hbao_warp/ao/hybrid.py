@@ -189,10 +189,11 @@ def check_hybrid(params, estimator, scene) -> None:
                          "its samples (allowed: fallback_rays=0)")
 
 
-def view_mesh(scene, camera, device):
-    """The scene's view-space :class:`warp.Mesh` for ``camera`` and its absolute self-intersection
-    offset, as the reference builds them (and caches them)."""
-    return _view_mesh(scene, camera, device)
+def view_mesh(scene, camera, device, bvh=None):
+    """The scene's view-space :class:`warp.Mesh` for ``camera`` (its BVH built by ``bvh``, one of
+    :data:`hbao_warp.reference.BVH_CONSTRUCTORS`, None: Warp's default) and its absolute
+    self-intersection offset, as the reference builds them (and caches them)."""
+    return _view_mesh(scene, camera, device, bvh)
 
 
 def fallback_constants(c: AOConstants, params, weighting: str, attenuation_code: int, eps_abs: float) -> AOConstants:
