@@ -43,9 +43,10 @@ def test_every_results_file_says_where_it_ran():
     assert files
     for path in files:
         results = json.loads(path.read_text())
-        assert {"source", "device", "driver", "warp", "commit"} <= set(results), path.name
+        # a run names its command (benchmarks.common.provenance), a transcription its source
+        assert {"device", "driver", "warp", "commit"} <= set(results) and {"source", "command"} & set(results), path.name
         assert results["device"]
-        if results["source"] == "transcribed":
+        if results.get("source") == "transcribed":
             assert results["transcribed_from"]["commit"] and "note" in results and results["measurements"]
         else:  # the JSON of a run records what it ran on
             assert results["driver"] and results["warp"] and results["commit"], path.name
@@ -92,7 +93,8 @@ def set_fused_fast_frame(results, ms):
 
 
 def test_a_changed_measurement_makes_the_check_fail_until_regenerated(copy):
-    edit(copy, KERNEL_FAMILY, lambda r: set_fused_fast_frame(r, 0.2))  # now above the 0.15 ms target
+    perf = tables_module.group_source("perf_quick", copy / "benchmarks" / "results")["file"]  # the perf run read now
+    edit(copy, perf, lambda r: set_fused_fast_frame(r, 0.2))  # now above the 0.15 ms target
     run = tables("--check", "--root", str(copy))
     assert run.returncode == 1
     assert all(f"{doc}: {name}" in run.stderr for doc, name in (
@@ -102,8 +104,9 @@ def test_a_changed_measurement_makes_the_check_fail_until_regenerated(copy):
 
     run = tables("--root", str(copy))
     assert run.returncode == 0, run.stderr
-    readme = (copy / "README.md").read_text()
-    assert "| 0.200 ms |" in readme and "| 0.120 ms |" not in readme
+    frame_row = "| whole 800×600 frame: rasterise, 8×8 \"horizon\" AO, blur, composite (fast math, one CUDA graph) |"
+    assert f"{frame_row} 0.200 ms |" in (copy / "README.md").read_text()
+    assert f"{frame_row} 0.200 ms |" not in (ROOT / "README.md").read_text()
     target = next(line for line in (copy / "docs" / "performance.md").read_text().splitlines()
                   if line.startswith("| Dragon at 800×600, whole frame ≤ 0.15 ms"))
     assert target.endswith("| no |"), target  # computed from the measurement, not copied
@@ -111,15 +114,36 @@ def test_a_changed_measurement_makes_the_check_fail_until_regenerated(copy):
     assert not list(copy.rglob("*.tmp"))
 
 
+def transcribed(**changes):
+    """A transcribed results file of the seed's numbers, as h100_transcribed.json holds them."""
+    results = {"source": "transcribed", "note": "numbers of an earlier report", "transcribed_from": {"commit": "c21d853"},
+               "device": "NVIDIA H100 80GB HBM3", "driver": None, "warp": None, "commit": None,
+               "measurements": {"seed": {"split_8x8_ms": 0.31, "split_16x16_ms": 0.93, "horizon_8x8_ms": 0.20,
+                                         "split_over_horizon_8x8": 1.55, "split_over_horizon_16x16": 1.77,
+                                         "frame_graph_ms": 0.22, "raster_ms": 0.25, "raster_graph_ms": 0.09}}}
+    results.update(changes)
+    return results
+
+
+def only_transcribed_seed(root, results):
+    """The seed's numbers from a transcribed file alone (a run file of the seed's, if any, removed)."""
+    folder = root / "benchmarks" / "results"
+    (folder / "seed_dragon.json").unlink(missing_ok=True)
+    path = folder / tables_module.TRANSCRIBED
+    path.write_text(json.dumps(results))
+    return path
+
+
 def test_a_results_file_without_its_provenance_is_refused_in_one_line(copy):
-    transcribed = copy / "benchmarks" / "results" / "h100_transcribed.json"
-    original = transcribed.read_text()
-    path = edit(copy, "h100_transcribed.json", lambda r: r.pop("warp"))
+    results = transcribed()
+    del results["warp"]
+    path = only_transcribed_seed(copy, results)
     assert one_line(tables("--check", "--root", str(copy))) == (
         f"tables.py: error: results file {path} has no 'warp' (a results file holds source, device, driver, warp, "
         "commit and measurements)")
-    transcribed.write_text(original)
-    path = edit(copy, KERNEL_FAMILY, lambda r: r.pop("driver"))
+    only_transcribed_seed(copy, transcribed())
+    perf = tables_module.group_source("perf_quick", copy / "benchmarks" / "results")["file"]
+    path = edit(copy, perf, lambda r: r.pop("driver"))
     assert one_line(tables("--check", "--root", str(copy))) == (
         f"tables.py: error: results file {path} has no 'driver' (a run of record names its command, device, driver, "
         "warp and commit)")
@@ -203,14 +227,13 @@ def perf_run():
                 {"config": "8x8", "variant": "fast", "image": "raw", "rt/hbao": 99.0, "rays_n": 16, "bound": None}]}}
 
 
-def land(root, *, transcribed=False):
-    """The three runs of record written into ROOT's results folder; the transcribed file deleted."""
+def land(root):
+    """The three runs of record written into ROOT's results folder, the transcribed file deleted."""
     results = root / "benchmarks" / "results"
     for name, run in (("seed_dragon.json", seed_run()), ("temporal.json", temporal_run()),
                       ("perf_quick.json", perf_run())):
         (results / name).write_text(json.dumps(run, indent=1))
-    if not transcribed:
-        (results / tables_module.TRANSCRIBED).unlink()
+    (results / tables_module.TRANSCRIBED).unlink(missing_ok=True)
 
 
 def table_lines(path, name):
@@ -300,15 +323,15 @@ def test_a_run_of_record_that_is_not_the_experiment_is_refused_in_one_line(copy)
 
 
 def test_one_table_does_not_mix_devices(copy):
-    land(copy, transcribed=True)
-    (copy / "benchmarks" / "results" / "seed_dragon.json").unlink()  # the seed's rows from the H100 transcription
+    land(copy)
+    only_transcribed_seed(copy, transcribed())  # the seed's rows from an H100 transcription, perf's from another GPU
     line = one_line(tables("--check", "--root", str(copy)))
     assert line.startswith("tables.py: error: table 'headline' would mix devices:"), line
     assert "h100_transcribed.json ran on the NVIDIA H100 80GB HBM3" in line and "perf_quick.json ran on the NVIDIA " \
                                                                                 "Example GPU" in line
     # and where no file of a group is left, it says which files it looks for and how to make one
-    for name in ("perf_quick.json", KERNEL_FAMILY):
-        (copy / "benchmarks" / "results" / name).unlink()
+    for name in tables_module.RECORD["perf_quick"]:
+        (copy / "benchmarks" / "results" / name).unlink(missing_ok=True)
     line = one_line(tables("--check", "--root", str(copy)))
     assert "no results file for the 'perf_quick' measurements" in line and "python -m benchmarks.perf --json" in line
 
