@@ -147,9 +147,10 @@ class HBAOParams:
         1 (default) is the one depth layer every screen-space estimator sees; estimators that read
         layers (``"bitmask_layers"``, ``"horizon_layers"``) need 2 or more.
     fallback_rays:
-        Hybrid estimator: rays each flagged slice traces in the scene's BVH instead of its screen
-        march, an integer in [0, 256]; 0 (default) is off (the screen-space kernel as it is). Needs
-        the scene's mesh and an estimator that marches screen slices (:mod:`hbao_warp.ao.hybrid`).
+        Hybrid estimator: rays each side of a flagged slice traces in the scene's BVH instead of
+        its screen march, an integer in [0, 256]; 0 (default) is off (the screen-space kernel as it
+        is). Needs the scene's mesh and an estimator that marches screen slices
+        (:mod:`hbao_warp.ao.hybrid`).
     fallback_slices:
         Which slices the hybrid traces: ``"auto"`` (default; where the march cannot decide what
         the direction sees: it leaves the G-buffer, passes behind the last depth layer, or crosses

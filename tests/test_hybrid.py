@@ -134,6 +134,7 @@ def test_estimators_the_merge_does_not_fit_are_refused(room, params):
 
 
 @pytest.mark.parametrize("params", [BASE.replace(estimator="bitmask_layers", layers=2),
+                                    BASE.replace(estimator="horizon_layers", layers=3),
                                     BASE.replace(guard_band=6)])
 def test_layers_and_guard_band_keep_the_screen_image_where_nothing_is_flagged(params):
     g = rasterize(ROOM, ROOM_CAMERA, device="cpu", **params.raster_options())
