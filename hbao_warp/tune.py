@@ -114,6 +114,9 @@ UPSAMPLE_READS = 4
 # Relative margin of the held-out comparison: candidates whose held-out errors differ by less are
 # equally good there (their estimators' noise differs from view to view by about this much).
 HOLDOUT_TOLERANCE = 0.05
+# How far from the sides of the scene's bounding box (a fraction of its size) an orbit keeps an
+# interior camera.
+INTERIOR_MARGIN = 0.02
 
 
 # ------------------------------------------------------------------------------------ space
@@ -426,14 +429,31 @@ def resolve_views(views, base_dir=".", what="views") -> list[TuneView]:
 
 def orbit_views(views: list[TuneView], count: int, degrees: float) -> list[TuneView]:
     """``count`` other cameras of each view from :func:`hbao_warp.scene.camera_orbit` (turned by
-    ``degrees``, ``2 * degrees``, ... about the camera's up axis), named ``<view>@orbit<k>``."""
-    from .scene import camera_orbit
+    ``degrees``, ``2 * degrees``, ... about the camera's up axis), named ``<view>@orbit<k>``.
+
+    A view from inside the scene's bounding box (an interior, such as the room) stays inside: an
+    orbit that would take the eye through a wall brings it towards the target until it is back
+    within the box (:data:`INTERIOR_MARGIN` of its size from the sides), where it would otherwise
+    see the back of that wall, which scores every configuration perfect."""
+    from .scene import camera_looking_at, camera_orbit
 
     out = []
     for v in views:
         s = v.scene
+        lo, hi = (np.asarray(a, dtype=np.float64) for a in (s.scene.vertices.min(axis=0), s.scene.vertices.max(axis=0)))
+        margin = INTERIOR_MARGIN * (hi - lo)
+        inside = lambda p: bool(np.all(p > lo + margin) and np.all(p < hi - margin))  # noqa: E731
+        interior = inside(np.asarray(s.camera.eye, dtype=np.float64))
         cameras = camera_orbit(s.scene, s.camera, frames=count + 1, degrees=-degrees, dolly=0.0)[:-1]
         for k, cam in enumerate(reversed(cameras), start=1):
+            eye, target = np.asarray(cam.eye, dtype=np.float64), np.asarray(cam.target, dtype=np.float64)
+            if interior and not inside(eye):
+                # The largest fraction of the way from the target to the eye that stays inside.
+                d = eye - target
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    bounds = np.where(d > 0, (hi - margin - target) / d, np.where(d < 0, (lo + margin - target) / d, np.inf))
+                eye = target + d * max(0.0, float(np.min(bounds)))
+                cam = camera_looking_at(s.scene, tuple(eye), tuple(target), cam.width, cam.height, cam.fov_y, cam.up)
             out.append(TuneView(SweepScene(f"{s.name}@orbit{k}", s.scene, cam, s.params), v.scene_table))
     return out
 

@@ -315,6 +315,32 @@ def test_scene_knowledge_choice_is_the_one_an_exhaustive_grid_finds(tmp_path):
     assert grid[("bitmask", 0.05, 1)]["error"] != pytest.approx(grid[("bitmask", 0.4, 1)]["error"], rel=1e-3)
 
 
+def test_held_out_cameras_of_an_interior_stay_inside_it():
+    """The room is seen from inside: orbiting its camera by 15 degrees would put the eye behind a
+    wall, which then hides the room and scores any configuration 0. The held-out cameras stay in
+    the room and see it occluded; an exterior view's are camera_orbit's own."""
+    from hbao_warp.scene import camera_orbit
+    from hbao_warp.tune import orbit_views
+
+    room = resolve_views([{"scene": {"builtin": "room"}, "camera": {"width": W, "height": H}, "params": {"radius": 0.5}}])
+    scene = room[0].scene.scene
+    lo, hi = scene.vertices.min(axis=0), scene.vertices.max(axis=0)
+    plain = camera_orbit(scene, room[0].scene.camera, frames=3, degrees=-15.0, dolly=0.0)[0]
+    assert not np.all((np.asarray(plain.eye) > lo) & (np.asarray(plain.eye) < hi))  # the orbit leaves the room
+    ev = Evaluator(device="cpu", cost="samples", reference_samples=32)
+    for view in orbit_views(room, 2, 15.0):
+        eye = np.asarray(view.scene.camera.eye)
+        assert np.all((eye > lo) & (eye < hi)), view.name
+        s = view.scene
+        r = pipeline.render(s.scene, s.camera, s.params, device="cpu")
+        ref = ev.reference_for(view, s.params, r.radius, r.gbuffer)
+        assert float(np.mean(ref.visibility[ref.mask])) < 0.95  # walls, furniture and corners occlude
+        assert ev.evaluate(view, s.params)["error"] > 0.02
+    court = resolve_views([VIEW])[0]
+    cams = camera_orbit(court.scene.scene, court.scene.camera, frames=3, degrees=-15.0, dolly=0.0)[:-1]
+    assert [v.scene.camera for v in orbit_views([court], 2, 15.0)] == list(reversed(cams))
+
+
 def test_the_default_trial_is_what_the_default_configuration_asks():
     from hbao_warp.tune import _default_trial
 
