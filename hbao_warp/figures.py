@@ -18,11 +18,15 @@ from . import metrics
 
 # One colour per method: the two HBAO formulations and the baseline estimators.
 FORMULATION_COLORS = {"horizon": "tab:blue", "split": "tab:orange", "gtao": "tab:green", "bitmask": "tab:purple",
-                      "ssao_so": "tab:red"}
+                      "ssao_so": "tab:red", "horizon_layers": "teal", "bitmask_layers": "indigo"}
 # One colour per speed variant (sweep.variant_tag: half resolution, deinterleaved, fast math).
 VARIANT_COLORS = {"fm": "tab:cyan", "di": "tab:olive", "di fm": "tab:brown", "half": "tab:pink", "half fm": "tab:gray",
                   "half di": "gold", "half di fm": "navy"}
 BLUR_MARKERS = {False: "o", True: "s"}
+# One marker per kind of scene knowledge beyond one depth layer (sweep.knowledge_tag: guard band,
+# depth layers, fallback rays); rows with it show the blur by their edge (black: on) instead.
+KNOWLEDGE_MARKERS = {("gb",): "^", ("L",): "D", ("gb", "L"): "h", ("fb",): "P", ("gb", "fb"): "X", ("L", "fb"): "p",
+                     ("gb", "L", "fb"): "*"}
 ERROR_CMAP = "RdBu_r"
 
 
@@ -54,6 +58,14 @@ def _variant(row) -> str:
     from .sweep import variant_tag
 
     return variant_tag(row)
+
+
+def _knowledge(row) -> tuple:
+    """The kinds of scene knowledge a row reads: a sub-tuple of ("gb", "L", "fb")."""
+    from .sweep import knowledge_tag
+
+    kinds = {word.rstrip("0123456789.") for word in knowledge_tag(row).split()}
+    return tuple(k for k in ("gb", "L", "fb") if k in kinds)
 
 
 def _label(row) -> str:
@@ -124,9 +136,11 @@ def pareto_plot(rows, frontier=None, x: str = "ms_total", y: str = "rmse", title
                 log: bool = True, label_frontier: bool = True) -> Figure:
     """Error against time of every row, the Pareto frontier as a line, its points labelled.
 
-    Points are coloured by formulation, or by speed variant (half resolution, deinterleaved, fast
-    math: :data:`VARIANT_COLORS`), and shaped by blur (circle off, square on); rows whose
-    ``x`` or ``y`` is missing are left out. ``frontier`` defaults to ``pareto(rows, x, y)``.
+    Points are coloured by formulation or estimator, or by speed variant (half resolution,
+    deinterleaved, fast math: :data:`VARIANT_COLORS`), and shaped by blur (circle off, square on)
+    or, for rows that read more than one depth layer, by the scene knowledge they read (guard band,
+    layers, fallback rays: :data:`KNOWLEDGE_MARKERS`, blur on with a black edge); rows whose ``x``
+    or ``y`` is missing are left out. ``frontier`` defaults to ``pareto(rows, x, y)``.
     ``log`` uses logarithmic axes (where all values are positive).
     """
     from .sweep import pareto
@@ -138,14 +152,17 @@ def pareto_plot(rows, frontier=None, x: str = "ms_total", y: str = "rmse", title
     ax = fig.add_subplot()
     groups = {}
     for r in valid:
-        groups.setdefault((_method(r), _variant(r), bool(r.get("blur"))), []).append(r)
-    for (formulation, variant, blur), members in sorted(groups.items()):
+        groups.setdefault((_method(r), _variant(r), _knowledge(r), bool(r.get("blur"))), []).append(r)
+    for (formulation, variant, knowledge, blur), members in sorted(groups.items()):
         color = _color(formulation, variant)
         # A variant of another method than "horizon" (half-resolution "split") is drawn hollow.
         hollow = bool(variant) and formulation != "horizon"
+        marker = KNOWLEDGE_MARKERS[knowledge] if knowledge else BLUR_MARKERS[blur]
+        edge = ("black" if blur else color) if knowledge else color
+        name = " ".join([formulation] + ([variant] if variant else []) + list(knowledge))
         ax.scatter([float(r[x]) for r in members], [float(r[y]) for r in members],
-                   c="none" if hollow else color, edgecolors=color, marker=BLUR_MARKERS[blur], s=28, alpha=0.75,
-                   label=f"{formulation}{' ' + variant if variant else ''}, blur {'on' if blur else 'off'}", zorder=2)
+                   c="none" if hollow else color, edgecolors=edge, marker=marker, s=34 if knowledge else 28,
+                   alpha=0.75, label=f"{name}, blur {'on' if blur else 'off'}", zorder=2)
     if frontier:
         fx = [float(r[x]) for r in frontier]
         fy = [float(r[y]) for r in frontier]

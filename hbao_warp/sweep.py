@@ -22,6 +22,10 @@ What the columns mean:
   command line ranks by.
 * ``sampling_error`` / ``screen_space_error`` (and ``sampling_error_blurred``) are filled when
   the decomposition is asked for (see :func:`decompose_error`).
+* ``guard_band``, ``layers``, ``thickness`` and ``fallback_rays`` are the scene knowledge the
+  configuration reads beyond one depth layer (HBAOParams fields; any of them is a grid axis);
+  ``ladder_one_layer``, ``ladder_guard_band`` and ``ladder_layers`` are filled with ``ladder``
+  (see :func:`sweep`): the RMSE of the ladder's rungs a, b and c against the same reference.
 * ``ref_samples`` and ``ref_stderr_mean`` describe the reference (rays per pixel, mean
   per-pixel standard error over covered pixels): an RMSE near ``ref_stderr_mean`` is at the
   reference's noise floor.
@@ -76,21 +80,34 @@ AXIS_ORDER = ("resolution", "estimator", "formulation", "blur", "radius", "radiu
 METRIC_NAMES = ("rmse", "rmse_corrected", "mae", "bias", "max_abs", "psnr", "ssim", "flip")
 # Columns later versions added: a CSV that lacks only these is migrated (rewritten with them
 # empty), so that a sweep begun by an earlier version still resumes.
-ADDED_COLUMNS = ("rmse_corrected", "rmse_corrected_blurred")
+# The scene knowledge a configuration reads beyond one depth layer (HBAOParams fields); a row of
+# a CSV from before they had columns gets them from its key.
+KNOWLEDGE_COLUMNS = ("guard_band", "layers", "thickness", "fallback_rays")
+# The error of the ladder's rungs against the reference (sweep(ladder=True)): the best any
+# estimator that knows one layer, plus a guard band, plus depth layers can do.
+LADDER_COLUMNS = ("ladder_one_layer", "ladder_guard_band", "ladder_layers")
+ADDED_COLUMNS = ("rmse_corrected", "rmse_corrected_blurred") + KNOWLEDGE_COLUMNS + LADDER_COLUMNS
+# The columns of each earlier version, by what it lacked (a CSV with one of them is migrated).
+_EARLIER_LACKS = (KNOWLEDGE_COLUMNS + LADDER_COLUMNS, ADDED_COLUMNS)
 STAGES = ("raster", "ao", "blur", "composite")
 
 COLUMNS = (
     ["scene", "width", "height", "estimator", "formulation", "directions", "steps", "normal_rays", "radius",
-     "radius_fraction", "blur", "blur_radius", "angle_bias", "attenuation", "device", "clock", "repeats"]
+     "radius_fraction", "blur", "blur_radius", "angle_bias", "attenuation"]
+    + list(KNOWLEDGE_COLUMNS)
+    + ["device", "clock", "repeats"]
     + [f"ms_{s}" for s in STAGES]
     + ["ms_total", "ms_frame"]
     + list(METRIC_NAMES)
     + [f"{m}_blurred" for m in METRIC_NAMES]
     + ["sampling_error", "sampling_error_blurred", "screen_space_error"]
+    + list(LADDER_COLUMNS)
     + ["ref_samples", "ref_stderr_mean", "error", "key"]
 )
-_INT_COLUMNS = {"width", "height", "directions", "steps", "normal_rays", "blur_radius", "repeats", "ref_samples"}
-_STR_COLUMNS = {"scene", "estimator", "formulation", "attenuation", "device", "clock", "error", "key"}
+_INT_COLUMNS = {"width", "height", "directions", "steps", "normal_rays", "blur_radius", "repeats", "ref_samples",
+                "layers", "fallback_rays"}
+# guard_band is pixels ("16") or a fraction of the larger side ("0.25"), as HBAOParams takes it.
+_STR_COLUMNS = {"scene", "estimator", "formulation", "attenuation", "device", "clock", "error", "key", "guard_band"}
 _BOOL_COLUMNS = {"blur"}
 
 # The converged screen-space answer of the error decomposition.
@@ -301,11 +318,12 @@ def variant_tag(row) -> str:
 def config_label(row) -> str:
     """Short name of a configuration, e.g. ``"h 8x8 b"``: formulation initial (or the baseline
     estimator's name), directions x steps, ``b`` when blurred, then its speed variants
-    (:func:`variant_tag`: ``half``, ``di`` deinterleaved, ``fm`` fast math)."""
+    (:func:`variant_tag`: ``half``, ``di`` deinterleaved, ``fm`` fast math) and the scene knowledge it
+    reads (:func:`knowledge_tag`: ``gb`` guard band, ``L`` depth layers, ``fb`` fallback rays)."""
     blur = row.get("blur")
     estimator = row.get("estimator") or "hbao"
     name = str(row.get("formulation", "?"))[:1] if estimator == "hbao" else estimator
-    tag = variant_tag(row)
+    tag = " ".join(t for t in (variant_tag(row), knowledge_tag(row)) if t)
     return f"{name} {row.get('directions')}x{row.get('steps')}" + (" b" if blur else "") + (f" {tag}" if tag else "")
 
 
@@ -374,8 +392,56 @@ def _parse_rows(path: Path, text: str, header: list) -> list[dict]:
         except ValueError as exc:
             warnings.warn(f"{path}:{line}: skipped a malformed row ({exc})", SweepCSVWarning, stacklevel=3)
             continue
-        rows.append(row)
+        rows.append(_knowledge_from_key(row))
     return rows
+
+
+def _knowledge_from_key(row: dict) -> dict:
+    """``row`` with its empty scene-knowledge columns read from its key (a row an earlier version
+    wrote; a key without the field means the default, as :func:`current_key` reads it)."""
+    if row["layers"] is not None:
+        return row
+    items = _key_items(current_key(row["key"]))
+    defaults = HBAOParams()
+    for name in KNOWLEDGE_COLUMNS:
+        text = items.get(name)
+        value = getattr(defaults, name) if text is None else _literal(text)
+        row[name] = _knowledge_value(name, value)
+    return row
+
+
+def _literal(text: str):
+    """The value of a key's repr'd field (numbers and None only: what the knowledge fields hold)."""
+    if text == "None":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+def _knowledge_value(name: str, value):
+    """A scene-knowledge field as its column holds it (a string for guard_band, NaN for no thickness)."""
+    if name == "guard_band":
+        return str(value)
+    if name == "thickness":
+        return math.nan if value is None else float(value)
+    return int(value)
+
+
+def knowledge_tag(row) -> str:
+    """The scene knowledge a row's configuration reads beyond one depth layer, e.g. ``"gb16 L2 fb4"``
+    ("" for none): its guard band, depth layers and fallback rays (the thickness only changes how
+    much of it is trusted, and is not tagged)."""
+    tags = []
+    guard = str(row.get("guard_band") or "0")
+    if guard not in ("0", "0.0", "nan", ""):
+        tags.append(f"gb{guard}")
+    if (row.get("layers") or 1) > 1:
+        tags.append(f"L{row['layers']}")
+    if row.get("fallback_rays"):
+        tags.append(f"fb{row['fallback_rays']}")
+    return " ".join(tags)
 
 
 def _header_of(path: Path, data: bytes) -> list:
@@ -386,7 +452,7 @@ def _header_of(path: Path, data: bytes) -> list:
         header = next(csv.reader([first.decode("utf-8")]), [])
     except (UnicodeDecodeError, csv.Error):
         header = None
-    if header not in (COLUMNS, [c for c in COLUMNS if c not in ADDED_COLUMNS]):
+    if header not in [COLUMNS] + [[c for c in COLUMNS if c not in lacks] for lacks in _EARLIER_LACKS]:
         shown = header if header is not None else "not text"
         raise ValueError(f"out_csv {str(path)!r} has other columns than a sweep writes; give a new file "
                          f"(its columns: {shown})")
@@ -550,7 +616,8 @@ def decompose_error(scene, camera, params: HBAOParams, reference, device=None, *
     if gbuffer is None:
         from .raster import rasterize
 
-        gbuffer = rasterize(scene, camera, device=dev)
+        # The guard band and the layers change what the estimator reads: the same G-buffer as it renders.
+        gbuffer = rasterize(scene, camera, device=dev, **params.raster_options())
     mask = gbuffer.mask.numpy().astype(bool)
     if hasattr(reference, "visibility"):  # a ReferenceResult
         ref_vis = np.asarray(reference.visibility)
@@ -617,7 +684,12 @@ def _scores(prefix_suffix: str, scores: dict) -> dict:
     return {f"{m}{prefix_suffix}": scores.get(m, math.nan) for m in METRIC_NAMES}
 
 
-def _run_configuration(cfg: Configuration, dev, repeats, warmup, ref_for, decompose, conv_for) -> dict:
+def _knowledge(params: HBAOParams) -> dict:
+    return {name: _knowledge_value(name, getattr(params, name)) for name in KNOWLEDGE_COLUMNS}
+
+
+def _run_configuration(cfg: Configuration, dev, repeats, warmup, ref_for, decompose, conv_for,
+                       ladder_for=None) -> dict:
     scene, camera, params = cfg.scene.scene, cfg.camera, cfg.params
     result = pipeline.render(scene, camera, params, device=dev)
     timing = pipeline.time_frame(scene, camera, params, device=dev, repeats=repeats, warmup=warmup)
@@ -642,6 +714,7 @@ def _run_configuration(cfg: Configuration, dev, repeats, warmup, ref_for, decomp
         "blur_radius": params.blur_radius,
         "angle_bias": params.angle_bias,
         "attenuation": params.attenuation,
+        **_knowledge(params),
         "device": timing.get("device", str(dev)),
         "clock": timing.get("clock", ""),
         "repeats": timing.get("repeats", repeats),
@@ -659,6 +732,8 @@ def _run_configuration(cfg: Configuration, dev, repeats, warmup, ref_for, decomp
         parts = decompose_error(scene, camera, params, ref, dev, gbuffer=result.gbuffer,
                                 estimate=(result.ao_raw, result.ao), converged=conv_for(cfg, result.gbuffer))
         row.update({k: parts[k] for k in ("sampling_error", "sampling_error_blurred", "screen_space_error")})
+    if ladder_for is not None:
+        row.update(ladder_for(cfg, ref))
     return row
 
 
@@ -669,7 +744,7 @@ def _error_row(cfg: Configuration, dev, exc: Exception) -> dict:
         "scene": cfg.scene.name, "width": cfg.camera.width, "height": cfg.camera.height,
         "estimator": p.estimator, "formulation": p.formulation, "directions": p.directions, "steps": p.steps,
         "normal_rays": p.normal_rays, "radius": p.radius, "radius_fraction": p.radius / float(cfg.scene.scene.width), "blur": p.blur_radius > 0,
-        "blur_radius": p.blur_radius, "angle_bias": p.angle_bias, "attenuation": p.attenuation,
+        "blur_radius": p.blur_radius, "angle_bias": p.angle_bias, "attenuation": p.attenuation, **_knowledge(p),
         "device": str(dev), "error": message, "key": cfg.key,
     }
 
@@ -691,6 +766,7 @@ def sweep(
     progress: bool = True,
     keep_errors: bool = False,
     base_dir=".",
+    ladder: bool = False,
 ) -> list[dict]:
     """Render, time and score every configuration of ``grid`` for every scene; append rows to ``out_csv``.
 
@@ -726,6 +802,12 @@ def sweep(
         again (by default they are removed and recomputed: the failure may have been transient).
     base_dir:
         Folder that relative scene TOML paths are relative to.
+    ladder:
+        Also fill ``ladder_one_layer``, ``ladder_guard_band`` and ``ladder_layers``: the RMSE
+        against the reference of rungs a, b and c of the ladder of oracles
+        (:func:`hbao_warp.oracles.oracle_ladder`, with the reference's own rays, a guard band and
+        depth layers at the ladder's defaults), traced once per reference: the best any estimator
+        knowing that much of the scene can do, beside what each row does.
 
     Returns the rows of this sweep's configurations (earlier ones read back from the CSV, new
     ones as written), typed, in grid order. See the module docstring for the columns.
@@ -734,6 +816,8 @@ def sweep(
     configs = expand(resolve_scenes(scenes, base_dir), grid)
     _check_options(configs, dev, repeats, warmup, reference_samples, reference_stderr, reference_seed, decompose,
                    converged_directions, converged_steps, keep_errors)
+    if not isinstance(ladder, bool):
+        raise ValueError(f"ladder must be true or false, got {ladder!r}")
     out_csv = Path(out_csv)
     cache_dir = Path(reference_cache) if reference_cache is not None else out_csv.parent / "reference_cache"
     if out_csv.is_dir():
@@ -741,11 +825,12 @@ def sweep(
     out_csv.parent.mkdir(parents=True, exist_ok=True)
     with SweepLock(out_csv):
         return _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_samples, reference_stderr,
-                             reference_seed, decompose, converged_directions, converged_steps, progress, keep_errors)
+                             reference_seed, decompose, converged_directions, converged_steps, progress, keep_errors,
+                             ladder)
 
 
 def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_samples, reference_stderr,
-                  reference_seed, decompose, converged_directions, converged_steps, progress, keep_errors):
+                  reference_seed, decompose, converged_directions, converged_steps, progress, keep_errors, ladder):
     # What killed writers left: a temporary CSV rewrite or cache entry of a process that is gone.
     remove_stale_temps(out_csv.parent, out_csv.name)
     remove_stale_temps(cache_dir)
@@ -778,6 +863,21 @@ def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_s
             converged[key] = converged_ao(gbuffer, cfg.params, converged_directions, converged_steps, device=dev)
         return converged[key]
 
+    ladders: dict = {}
+
+    def ladder_for(cfg: Configuration, ref) -> dict:
+        from .oracles import oracle_ladder
+
+        settings = reference_settings(cfg.params.estimator, cfg.params, cfg.params.sector_weighting)
+        key = (cfg.scene.name, cfg.camera, cfg.params.radius, settings["weighting"], settings["attenuation"])
+        if key not in ladders:
+            # The reference's own rays (its samples and seed), so that it is rung d of this ladder.
+            result = oracle_ladder(cfg.scene.scene, cfg.camera, cfg.params, samples=int(ref.samples),
+                                   seed=reference_seed, estimator=False, reference=ref, device=dev)
+            errors = result.errors()
+            ladders[key] = {f"ladder_{rung}": errors[rung] for rung in ("one_layer", "guard_band", "layers")}
+        return ladders[key]
+
     from tqdm.auto import tqdm
 
     if not todo:  # nothing to write: the CSV is not even opened for writing
@@ -790,7 +890,8 @@ def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_s
         for cfg in todo:
             bar.set_postfix_str(f"{cfg.scene.name} {cfg.camera.width}x{cfg.camera.height} {config_label(_label_fields(cfg))}")
             try:
-                row = _run_configuration(cfg, dev, repeats, warmup, ref_for, decompose, conv_for)
+                row = _run_configuration(cfg, dev, repeats, warmup, ref_for, decompose, conv_for,
+                                         ladder_for if ladder else None)
             except (OSError, MemoryError):  # the machine's fault, not the configuration's: stop, rerun later
                 raise
             except Exception as exc:  # recorded, not fatal: one bad configuration must not stop a long sweep
@@ -803,7 +904,7 @@ def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_s
 def _label_fields(cfg: Configuration) -> dict:
     p = cfg.params
     return {"estimator": p.estimator, "formulation": p.formulation, "directions": p.directions, "steps": p.steps,
-            "blur": p.blur_radius > 0}
+            "blur": p.blur_radius > 0, **_knowledge(p)}
 
 
 # ---------------------------------------------------------------------------------- Pareto
@@ -866,7 +967,7 @@ def format_table(rows, columns=None) -> str:
 
 SWEEP_OPTIONS = ("scenes", "repeats", "warmup", "reference_samples", "reference_stderr", "reference_seed",
                  "reference_cache", "output", "pareto_png", "decompose", "converged_directions",
-                 "converged_steps", "keep_errors")
+                 "converged_steps", "keep_errors", "ladder")
 
 
 @dataclass
@@ -900,7 +1001,7 @@ def load_sweep_config(path, out_csv=None, allow_outside: bool = False) -> SweepC
     list of scene TOMLs relative to this file; then this file has no [scene] or [camera] and its
     [params] apply to every scene), ``repeats``, ``warmup``, ``reference_samples``,
     ``reference_stderr``, ``reference_seed``, ``reference_cache``, ``decompose``,
-    ``converged_directions``, ``converged_steps``, ``keep_errors``, ``output`` (the CSV) and
+    ``converged_directions``, ``converged_steps``, ``keep_errors``, ``ladder``, ``output`` (the CSV) and
     ``pareto_png``; paths are relative to this file. ``out_csv`` overrides ``output``; the PNG then
     goes beside it as ``<stem>_pareto.png``.
 
@@ -971,7 +1072,7 @@ def load_sweep_config(path, out_csv=None, allow_outside: bool = False) -> SweepC
     options.pop("pareto_png", None)
     if "reference_cache" in options:
         options["reference_cache"] = rel(options["reference_cache"], "reference_cache")
-    for name in ("decompose", "keep_errors"):
+    for name in ("decompose", "keep_errors", "ladder"):
         if name in options and not isinstance(options[name], bool):
             raise ValueError(f"{path}: [sweep] {name} must be true or false, got {options[name]!r}")
     return SweepConfig(scenes=scenes, grid=grid, options=options, output=output, pareto_png=png)

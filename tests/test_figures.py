@@ -43,3 +43,26 @@ def test_log_axes_label_values_above_and_below_a_tenth(plot):
     # Written plainly, as the values they are: no powers of ten.
     assert all(float(text) == pytest.approx(t) for t, text in labelled), labelled
     assert np.all(np.diff(values) > 0)
+
+
+def test_scene_knowledge_has_its_own_markers_and_colours():
+    """Rows that read a guard band, depth layers or fallback rays get their own marker, and the
+    layered estimators their own colour, apart from the one-layer rows of the same method."""
+    base = dict(scene="courtyard", width=96, height=72, formulation="horizon", directions=8, steps=8, blur=True,
+                clock="cpu-wall", device="cpu", guard_band="0", layers=1, fallback_rays=0)
+    rows = [dict(base, estimator="hbao", rmse=0.1, ms_total=1.0),
+            dict(base, estimator="hbao", guard_band="16", rmse=0.09, ms_total=1.1),
+            dict(base, estimator="horizon_layers", layers=2, rmse=0.08, ms_total=1.3),
+            dict(base, estimator="horizon_layers", layers=2, guard_band="0.1", fallback_rays=4, rmse=0.05,
+                 ms_total=3.0)]
+    fig = figures.pareto_plot(rows)
+    ax = fig.axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"horizon, blur on", "horizon gb, blur on", "horizon_layers L, blur on",
+            "horizon_layers gb L fb, blur on"} <= set(legend), legend
+    points = ax.collections
+    markers = {c.get_label(): tuple(np.round(c.get_paths()[0].vertices, 3).ravel()) for c in points}
+    assert len(set(markers.values())) == 4  # four shapes: square, triangle, diamond, star
+    colours = {c.get_label(): tuple(np.round(c.get_facecolor()[0][:3], 3)) for c in points}
+    assert colours["horizon, blur on"] == colours["horizon gb, blur on"]
+    assert colours["horizon_layers L, blur on"] != colours["horizon, blur on"]

@@ -17,7 +17,10 @@ from hbao_warp.params import HBAOParams
 from hbao_warp.raster import rasterize
 from hbao_warp.scene import builtin_camera, builtin_scene
 from hbao_warp.sweep import (
+    ADDED_COLUMNS,
     COLUMNS,
+    KNOWLEDGE_COLUMNS,
+    LADDER_COLUMNS,
     config_label,
     current_key,
     SWEEP_OPTIONS,
@@ -258,13 +261,16 @@ def test_rows_of_an_older_version_count_as_done(courtyard, tmp_path, render_call
     assert current_key(rows[0]["key"].replace("jitter=True", "jitter=False")) != rows[0]["key"]
 
 
-def test_a_csv_without_the_added_columns_is_migrated_and_resumed(courtyard, tmp_path, render_calls):
-    """A sweep begun before rmse_corrected existed: its rows are kept (the new scores empty), the
-    file gets the current header, and only the missing configurations are rendered."""
+@pytest.mark.parametrize("lacks", [ADDED_COLUMNS, KNOWLEDGE_COLUMNS + LADDER_COLUMNS],
+                         ids=["before rmse_corrected", "before the scene-knowledge columns"])
+def test_a_csv_without_the_added_columns_is_migrated_and_resumed(courtyard, tmp_path, render_calls, lacks):
+    """A sweep begun by an earlier version (before rmse_corrected, or before the scene-knowledge
+    columns): its rows are kept (the new scores empty), the file gets the current header, and only
+    the missing configurations are rendered."""
     out = tmp_path / "s.csv"
     grid = {"directions": [2, 4], "steps": [1], "formulation": ["horizon"], "blur": [False]}
     rows = sweep([courtyard], grid, out, **SMALL)
-    old_columns = [c for c in COLUMNS if c not in ("rmse_corrected", "rmse_corrected_blurred")]
+    old_columns = [c for c in COLUMNS if c not in lacks]
     with open(out, newline="") as f:
         first = list(csv.DictReader(f))[:1]
     with open(out, "w", newline="") as f:  # what the earlier version wrote: its columns, one row done
@@ -277,7 +283,10 @@ def test_a_csv_without_the_added_columns_is_migrated_and_resumed(courtyard, tmp_
     with open(out, newline="") as f:
         assert next(csv.reader(f)) == COLUMNS
     assert [r["key"] for r in again] == [r["key"] for r in rows] and again[0]["rmse"] == rows[0]["rmse"]
-    assert math.isnan(again[0]["rmse_corrected"]) and again[1]["rmse_corrected"] == rows[1]["rmse_corrected"]
+    assert math.isnan(again[0]["rmse_corrected"]) == ("rmse_corrected" in lacks)
+    assert again[1]["rmse_corrected"] == rows[1]["rmse_corrected"]
+    # The scene knowledge it read comes from its key: the defaults then.
+    assert (again[0]["guard_band"], again[0]["layers"], again[0]["fallback_rays"]) == ("0", 1, 0)
     assert read_csv(out) == again
     # Columns of another kind are still refused.
     with open(out, "w") as f:
@@ -371,6 +380,42 @@ def test_sweep_fills_decomposition_columns(courtyard, tmp_path):
     by = {(r["directions"], r["steps"]): r for r in rows}
     assert by[(2, 2)]["sampling_error"] > by[(8, 8)]["sampling_error"] > 0.0
     assert len({r["screen_space_error"] for r in rows}) == 1
+
+
+def test_scene_knowledge_is_an_axis_with_columns_labels_decomposition_and_ladder(courtyard, tmp_path):
+    """Guard band, layers and thickness as grid axes: each row names them in its columns and its
+    label, the decomposition rasterises what the row read, and the ladder columns hold the
+    rungs' errors against the row's own reference: the same as a ladder traced afresh."""
+    from hbao_warp.oracles import oracle_ladder
+
+    grid = {"estimator": ["horizon_layers"], "layers": [2], "guard_band": [0, 4], "thickness": [0.2],
+            "directions": [2], "steps": [2], "blur": [False]}
+    out = tmp_path / "k.csv"
+    rows = sweep([courtyard], grid, out, reference_cache=tmp_path / "cache", decompose=True, converged_directions=8,
+                 converged_steps=8, ladder=True, **SMALL)
+    assert not any(r["error"] for r in rows)
+    assert [(r["guard_band"], r["layers"], r["thickness"]) for r in rows] == [("0", 2, 0.2), ("4", 2, 0.2)]
+    assert [config_label(r) for r in rows] == ["horizon_layers 2x2 L2", "horizon_layers 2x2 gb4 L2"]
+    assert read_csv(out) == rows
+    _, scene, camera = courtyard
+    (ref_file,) = (tmp_path / "cache").glob("*.npz")
+    with np.load(ref_file) as z:
+        ref_vis, ref_mask = z["visibility"], z["mask"].astype(bool)
+    for r in rows:
+        p = HBAOParams(estimator="horizon_layers", layers=2, guard_band=int(r["guard_band"]), thickness=0.2,
+                       directions=2, steps=2, blur_radius=0, radius=r["radius"])
+        again = pipeline.render(scene, camera, p, device="cpu")
+        # The decomposition of the row's parameters, with nothing handed in, rasterises the guard band.
+        parts = decompose_error(scene, camera, p, ref_vis, "cpu", converged_directions=8, converged_steps=8)
+        mask = again.mask & ref_mask
+        assert parts["total"] == pytest.approx(metrics.compare(again.ao_raw, ref_vis, mask)["rmse"], rel=1e-6)
+        assert r["screen_space_error"] == pytest.approx(parts["screen_space_error"], rel=1e-6)
+    fresh = oracle_ladder(scene, camera, HBAOParams(radius=rows[0]["radius"]), samples=rows[0]["ref_samples"],
+                          estimator=False, device="cpu").errors()
+    for r in rows:
+        for rung in ("one_layer", "guard_band", "layers"):
+            assert r[f"ladder_{rung}"] == pytest.approx(fresh[rung], rel=1e-5), rung
+    assert set(KNOWLEDGE_COLUMNS) | set(LADDER_COLUMNS) <= set(COLUMNS)
 
 
 # ------------------------------------------------------------------------ TOML and CLI
