@@ -273,8 +273,9 @@ class Frame:
 
     def capture(self) -> bool:
         """Capture the frame in a CUDA graph so that :meth:`run` replays it; False where it cannot:
-        on the CPU, for the baseline estimators, and for normals from depth outside the performance
-        plan: their launchers allocate per call, and a graph must only write memory that outlives it."""
+        on the CPU, for the baseline estimators, for normals from depth outside the performance plan
+        and for the hybrid (``fallback_rays``): their launchers allocate per call, and a graph must
+        only write memory that outlives it."""
         allocates = self.params.estimator != "hbao" or (self.params.normals == "depth" and self._ao_plan is None) \
             or self.params.fallback_rays > 0
         if not self.device.is_cuda or allocates:
