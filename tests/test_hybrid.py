@@ -145,3 +145,8 @@ def test_layers_and_guard_band_keep_the_screen_image_where_nothing_is_flagged(pa
     kept = g.mask.numpy().astype(bool) & (stats.counts == 0)
     assert 0.0 < stats.slices < 1.0
     assert np.array_equal(auto.numpy()[kept], screen[kept])
+
+
+def test_a_scene_that_is_not_one_is_refused_by_name(room):
+    with pytest.raises(ValueError, match="scene"):
+        hbao_raw(room, BASE.replace(fallback_rays=4), device="cpu", scene="room")

@@ -10,6 +10,7 @@ import warp as wp
 from .._memory import gbuffer_arrays, output_array
 from ..params import ATTENUATION_CODE, HBAOParams, params_or_default, reference_settings
 from ..raster import GBuffer, guard_band_pixels
+from ..scene import check_scene_and_camera
 from .estimators import GTAO, estimator_of
 from .gbuffer import depth_normals, resolve_ao_radius
 from .hybrid import FallbackStats, check_hybrid, fallback_constants, fallback_stats, view_mesh
@@ -69,6 +70,7 @@ class AOLaunch:
             if gbuffer.camera is None:
                 raise ValueError(f"fallback_rays={params.fallback_rays} traces the scene from the G-buffer's camera, "
                                  "and this G-buffer has none (given as arrays): rasterise it, or set fallback_rays=0")
+            check_scene_and_camera(scene, gbuffer.camera)
         source, layers = scene_knowledge(gbuffer, params, estimator)
         dev, depth, normal, mask = gbuffer_arrays(source, device)
         if params.normals == "depth":
