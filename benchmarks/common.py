@@ -1,5 +1,6 @@
 """Shared helpers of the benchmark scripts: argument parsing, the scene measured, device
-description, tables and JSON."""
+description, tables, JSON, and what a results file of record names besides its numbers
+(:func:`provenance`, :func:`record`)."""
 
 from __future__ import annotations
 
@@ -236,7 +237,10 @@ def device_name_and_driver(dev=None) -> tuple[str, str | None]:
         name, driver = (part.strip() for part in line.splitlines()[0].split(","))
         return name, driver
     except (OSError, subprocess.SubprocessError, IndexError, ValueError):
-        major, minor = wp.context.runtime.driver_version
+        try:
+            major, minor = wp.context.runtime.driver_version
+        except (AttributeError, TypeError, ValueError):
+            return dev.name, None
         return dev.name, f"CUDA driver {major}.{minor}"
 
 
