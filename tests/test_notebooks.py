@@ -13,7 +13,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 def test_the_notebooks_are_there():
     assert [p.name for p in NOTEBOOKS] == ["01_quickstart.ipynb", "02_parameter_sweep.ipynb", "03_accuracy.ipynb",
                                              "04_speed_and_reuse.ipynb", "05_your_own_estimator.ipynb",
-                                             "06_screen_space_error.ipynb"]
+                                             "06_screen_space_error.ipynb", "07_tuning.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
