@@ -92,7 +92,7 @@ def _row(size, scene, goal, summary) -> dict:
     return row
 
 
-def proposal(across: dict, defaults) -> dict:
+def proposal(across: dict, defaults, device: str = "") -> dict:
     """What the across-scenes study proposes for HBAOParams: the fields whose chosen value differs
     from the current default, and whether it beats the default on the held-out views at equal time."""
     from hbao_warp.tune import HOLDOUT_TOLERANCE
@@ -109,7 +109,12 @@ def proposal(across: dict, defaults) -> dict:
     beats = c["error"] < d["error"] * (1.0 - HOLDOUT_TOLERANCE) and c["cost"] <= d["cost"] * (1.0 + TIME_TOLERANCE)
     why = (f"held out: error {c['error']:.4g} against the default's {d['error']:.4g}, "
            f"{c['cost']:.4g} ms against {d['cost']:.4g} ms")
-    return {"changes": changes if beats else {}, "candidate": changes, "beats_default_on_holdout": beats, "why": why}
+    # The line of HBAOParams' docstring that says why, for each field changed.
+    docstring = {k: (f"{k}: {v['from']!r} before; {v['to']!r} is more accurate at equal time on held-out views "
+                     f"(mean rmse_corrected {c['error']:.3g} against {d['error']:.3g}, {device})")
+                 for k, v in changes.items()} if beats else {}
+    return {"changes": changes if beats else {}, "candidate": changes, "beats_default_on_holdout": beats, "why": why,
+            "docstring": docstring}
 
 
 def main(argv=None) -> int:
@@ -205,7 +210,7 @@ def main(argv=None) -> int:
         across = _summary(tune(train, budget_ms=first.default["cost"], out=out / tag / "across", holdout=held or None,
                                holdout_orbit=1, orbit_degrees=degrees, holdout_rivals=2, **dict(study, trials=1)))
         report["across"][tag] = across
-        report["proposal"][tag] = proposal(across, HBAOParams())
+        report["proposal"][tag] = proposal(across, HBAOParams(), f"{tag}, {dev.name if dev.is_cuda else 'CPU'}")
         report["table"].append(_row(tag, "across", "equal time", across))
         print(f"{tag} across scenes: {len(first.trials)} trials, {time.perf_counter() - t0:.1f} s", flush=True)
 
