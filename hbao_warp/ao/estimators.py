@@ -260,6 +260,8 @@ class SplitPixel:
     near_limit: float
     t1: wp.vec3
     t2: wp.vec3
+    sin_bias: float
+    cos_bias: float
 
 
 @wp.func
@@ -275,6 +277,10 @@ def split_start(pixel: Pixel, c: AOConstants) -> SplitPixel:
     a.near_limit = -REL_EPS * pixel.z  # ray points must stay in front of the camera to be projected
     a.t1 = any_perpendicular(pixel.n)
     a.t2 = wp.cross(pixel.n, a.t1)
+    # Once a pixel, not once a slice: IEEE sine and cosine carry a slow range reduction whose
+    # local-memory traffic would land in the direction loop.
+    a.sin_bias = wp.sin(c.bias)
+    a.cos_bias = wp.cos(c.bias)
     return a
 
 
@@ -287,8 +293,8 @@ def split_slice(a: SplitPixel, pixel: Pixel, c: AOConstants, g: GBufferView, k: 
     z = pixel.z
 
     # Horizon component: step along the tangent ray, deflected towards n by the horizon found.
-    sin_h = wp.sin(c.bias)
-    cos_h = wp.cos(c.bias)
+    sin_h = a.sin_bias
+    cos_h = a.cos_bias
     occlusion = float(0.0)
     for s in range(c.steps):
         q = p + ((float(s) + pixel.first) * a.step) * (cos_h * t + sin_h * n)

@@ -32,6 +32,7 @@ from .device import (REL_EPS, TWO_PI, AOConstants, GBufferView, covered_depth, e
 from .estimators import Estimator
 from .hybrid import tangent_azimuth, trace_wedge, turn_sense, undecided_layers, undecided_step
 from .lean import LAYOUTS, lean_kernel
+from .tuning import GENERATED_REGISTERS
 
 _CACHE: dict[tuple, wp.Kernel] = {}
 
@@ -48,7 +49,9 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
     where the estimator gives one and ``c.want_bent`` is 1 (otherwise ``bent_out`` is not touched
     and may be 1 x 1). The fast-math and deinterleaved forms are the lean body of
     :mod:`hbao_warp.ao.lean`, which "horizon" has (:func:`~hbao_warp.ao.lean.lean_kernel`: its
-    arguments and launch; ``max_registers`` its register cap). Half resolution is a step of the
+    arguments and launch). ``max_registers`` caps the registers a thread (None: the compiler's
+    choice; "auto": :data:`~hbao_warp.ao.tuning.GENERATED_REGISTERS` for a built-in, the lean
+    kernels' own table for those; it never changes the image). Half resolution is a step of the
     plan (:mod:`hbao_warp.ao.plan`) around the full layout, not a kernel of its own. ``hybrid``
     (full layout only): flagged slices are traced in ``g.mesh`` and ``g.flagged`` (H, W) receives
     each pixel's count of them (:mod:`hbao_warp.ao.hybrid`)."""
@@ -61,7 +64,9 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
             raise ValueError(f"estimator {estimator.name!r} has no fast-math or deinterleaved form (only 'horizon' "
                              f"has): use layout='full', fast_math=False")
         return lean_kernel(layout, fast_math, floor, max_registers)
-    key = (id(estimator), estimator.name, bool(floor), bool(hybrid))
+    if max_registers == "auto":
+        max_registers = GENERATED_REGISTERS.get(estimator.name) if estimator.builtin and not floor else None
+    key = (id(estimator), estimator.name, bool(floor), bool(hybrid), max_registers)
     kernel = _CACHE.get(key)
     if kernel is None:
         if floor and estimator.march != "screen":
@@ -69,12 +74,12 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
         if hybrid and (floor or estimator.march != "screen"):
             raise ValueError(f"fallback_rays needs an estimator that marches screen slices, without a gather floor "
                              f"(got {estimator.name!r}, floor={bool(floor)})")
-        kernel = _generate(estimator, bool(floor), bool(hybrid))
+        kernel = _generate(estimator, bool(floor), bool(hybrid), max_registers)
         _CACHE[key] = kernel
     return kernel
 
 
-def _generate(est: Estimator, floor: bool, hybrid: bool = False) -> wp.Kernel:
+def _generate(est: Estimator, floor: bool, hybrid: bool = False, max_registers: int | None = None) -> wp.Kernel:
     custom = est.march == "custom"
     two_sided = est.sides == 2
     reads_texel = est.reads == "texel"
@@ -264,7 +269,8 @@ def _generate(est: Estimator, floor: bool, hybrid: bool = False) -> wp.Kernel:
     # notebook cell run again) gets a kernel and a module of its own.
     ao_kernel.__name__ = f"ao_{est.name}{'_floor' if floor else ''}{'_hybrid' if hybrid else ''}_{len(_CACHE)}"
     ao_kernel.__qualname__ = ao_kernel.__name__
-    return wp.kernel(enable_backward=False, module="unique")(ao_kernel)
+    extra = {} if max_registers is None else {"cuda_max_registers": int(max_registers)}
+    return wp.kernel(enable_backward=False, module="unique", **extra)(ao_kernel)
 
 
 @wp.func

@@ -6,6 +6,10 @@ A register cap trades resident warps (which hide the loads' latency) against spi
 the choice to the compiler.
 """
 
+# Register caps of the generated exact kernels of the built-in estimators, by name (absent: the
+# compiler's choice); benchmarks/register_caps.py times the candidates against each other.
+GENERATED_REGISTERS = {}
+
 # Register caps of the lean "horizon" kernels by (fast math, layout), where no size band applies.
 DEFAULTS = {
     (True, "full"): None,
