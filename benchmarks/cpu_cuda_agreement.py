@@ -67,6 +67,16 @@ PARAMS = {
     "deinterleaved": HBAOParams(directions=8, steps=8, deinterleaved=True),
 }
 
+# What reads the scene beyond one depth layer: a guard band of GUARD pixels and LAYERS depth
+# layers, rasterised on each side (the peeling passes are kernels of their own), and the
+# estimators that read them, each from its own side's G-buffer.
+GUARD, LAYERS = 12, 3
+KNOWLEDGE_PARAMS = {
+    "horizon_guard_band": HBAOParams(directions=8, steps=8, guard_band=GUARD),
+    "bitmask_layers": HBAOParams(directions=8, steps=8, estimator="bitmask_layers", layers=LAYERS),
+    "horizon_layers": HBAOParams(directions=8, steps=8, estimator="horizon_layers", layers=LAYERS),
+}
+
 
 def run_all(args, device, inputs=None):
     """Every kernel's output; with ``inputs`` (the CPU results) each kernel reads the CPU inputs."""
@@ -92,6 +102,13 @@ def run_all(args, device, inputs=None):
         out[f"{name}/composite"] = to_numpy_rgb(composite(comp_in, g, device=device))
         ref = reference_ao(scene, camera, radius, samples=64, seed=7, gbuffer=g, device=device)
         out[f"{name}/reference"] = ref.visibility
+        grown = rasterize(scene, camera, device=device, guard_band=GUARD, layers=LAYERS)
+        out[f"{name}/raster_guard/depth"] = grown.guard.depth.numpy()
+        out[f"{name}/raster_guard/mask"] = grown.guard.mask.numpy()
+        for k in ("front_depth", "back_depth", "front_triangle", "back_triangle"):
+            out[f"{name}/raster_layers/{k}"] = getattr(grown.layers, k).numpy()
+        for pname, params in KNOWLEDGE_PARAMS.items():
+            out[f"{name}/ao/{pname}"] = hbao_raw(grown, params, radius=radius, device=device).numpy()
     return out
 
 
@@ -105,11 +122,11 @@ def compare(cpu, cuda):
         diff = np.abs(a - b)
         row = {"output": key, "max_abs": float(diff.max()), "mean_abs": float(diff.mean()),
                "frac_over_1e-4": float(np.mean(diff > 1e-4))}
-        if key.endswith("raster/depth"):
+        if key.endswith(("raster/depth", "raster_guard/depth", "_depth")):
             rel = diff / np.maximum(np.abs(a), 1e-30)
             row["max_rel"] = float(rel.max())
             row["ok"] = bool(rel.max() <= TOL["max_rel_depth"])
-        elif key.endswith(("raster/mask", "raster/triangle_id")):
+        elif key.endswith(("raster/mask", "raster/triangle_id", "raster_guard/mask", "_triangle")):
             row["ok"] = bool(np.array_equal(a, b))
         else:
             row["ok"] = bool(row["mean_abs"] <= TOL["mean_abs"] and row["frac_over_1e-4"] <= TOL["frac_over_1e-4"])
