@@ -12,7 +12,7 @@ progressively richer knowledge of the scene:
 * rung (d) ``"mesh"``: the full mesh, which is the reference itself.
 
 The differences of consecutive rungs split the total error of an estimator (:meth:`LadderResult.parts`):
-sampling (the estimate against its own converged value, :func:`hbao_warp.sweep.converged_ao`), the
+sampling (the estimate against its own converged value, :func:`converged_ao`), the
 estimator (its converged value against rung a: a horizon against "a hit within R" on the same one
 layer), the guard band (a against b), hidden layers and thickness (b against c) and the rest (c
 against d: surfaces beyond the layers kept, in front of the near plane, or thinner than a pixel).
@@ -72,6 +72,9 @@ STEP_PX = 0.5
 MIN_STEPS = 128
 MAX_STEPS = 8192
 BISECTIONS = 8
+# The converged screen-space answer: the estimator with this many directions and steps, no jitter.
+CONVERGED_DIRECTIONS = 64
+CONVERGED_STEPS = 64
 # The ladder's defaults: a guard band of a quarter of the image's larger side, four layers.
 DEFAULT_GUARD_BAND = 0.25
 DEFAULT_LAYERS = 4
@@ -384,6 +387,22 @@ class LadderResult:
         return {n: score(self.image(n), self.rungs["mesh"], self.mask) for n in self.names()}
 
 
+def converged_params(params: HBAOParams, directions: int = CONVERGED_DIRECTIONS,
+                     steps: int = CONVERGED_STEPS) -> HBAOParams:
+    """The same estimator with many directions and steps, no jitter, no blur: its output is the
+    screen-space answer the configuration converges to."""
+    return params.replace(directions=directions, steps=steps, jitter=False, blur_radius=0)
+
+
+def converged_ao(gbuffer, params: HBAOParams, directions: int = CONVERGED_DIRECTIONS,
+                 steps: int = CONVERGED_STEPS, device=None) -> np.ndarray:
+    """(H, W) float32 converged screen-space visibility of ``params`` (see :func:`converged_params`)."""
+    from .ao import hbao_raw, resolve_ao_radius
+
+    radius = resolve_ao_radius(gbuffer, params)
+    return hbao_raw(gbuffer, converged_params(params, directions, steps), radius=radius, device=device).numpy()
+
+
 def oracle_ladder(
     scene,
     camera: Camera,
@@ -415,7 +434,6 @@ def oracle_ladder(
     from .ao import resolve_ao_radius
     from .params import reference_settings
     from .pipeline import hbao
-    from .sweep import converged_ao
 
     params = params_or_default(params)
     check_scene_and_camera(scene, camera)

@@ -65,6 +65,8 @@ import numpy as np
 
 from . import ao as _ao
 from . import metrics, pipeline, reference
+# The converged screen-space answer of the error decomposition (the ladder's, which sits below the sweeps).
+from .oracles import CONVERGED_DIRECTIONS, CONVERGED_STEPS, converged_ao, converged_params, oracle_ladder
 from ._device import check_frame_memory, resolve_device
 from .io import atomic_open, atomic_path, remove_stale_temps
 from .camera import Camera
@@ -110,9 +112,6 @@ _INT_COLUMNS = {"width", "height", "directions", "steps", "normal_rays", "blur_r
 _STR_COLUMNS = {"scene", "estimator", "formulation", "attenuation", "device", "clock", "error", "key", "guard_band"}
 _BOOL_COLUMNS = {"blur"}
 
-# The converged screen-space answer of the error decomposition.
-CONVERGED_DIRECTIONS = 64
-CONVERGED_STEPS = 64
 # Timed frames: CUDA events need enough frames for a stable median; CPU wall clock is slow.
 MIN_REPEATS_CUDA = 20
 MIN_REPEATS_CPU = 3
@@ -570,20 +569,6 @@ def _rmse(a, b, mask) -> float:
     return float(np.sqrt(np.mean(d * d)))
 
 
-def converged_params(params: HBAOParams, directions: int = CONVERGED_DIRECTIONS,
-                     steps: int = CONVERGED_STEPS) -> HBAOParams:
-    """The same estimator with many directions and steps, no jitter, no blur: its output is the
-    screen-space answer the configuration converges to."""
-    return params.replace(directions=directions, steps=steps, jitter=False, blur_radius=0)
-
-
-def converged_ao(gbuffer, params: HBAOParams, directions: int = CONVERGED_DIRECTIONS,
-                 steps: int = CONVERGED_STEPS, device=None) -> np.ndarray:
-    """(H, W) float32 converged screen-space visibility of ``params`` (see :func:`converged_params`)."""
-    radius = _ao.resolve_ao_radius(gbuffer, params)
-    return _ao.hbao_raw(gbuffer, converged_params(params, directions, steps), radius=radius, device=device).numpy()
-
-
 def decompose_error(scene, camera, params: HBAOParams, reference, device=None, *,
                     converged_directions: int = CONVERGED_DIRECTIONS, converged_steps: int = CONVERGED_STEPS,
                     gbuffer=None, estimate=None, converged=None) -> dict:
@@ -866,8 +851,6 @@ def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_s
     ladders: dict = {}
 
     def ladder_for(cfg: Configuration, ref) -> dict:
-        from .oracles import oracle_ladder
-
         settings = reference_settings(cfg.params.estimator, cfg.params, cfg.params.sector_weighting)
         key = (cfg.scene.name, cfg.camera, cfg.params.radius, settings["weighting"], settings["attenuation"])
         if key not in ladders:
