@@ -345,10 +345,11 @@ def test_the_default_trial_is_what_the_default_configuration_asks():
     from hbao_warp.tune import _default_trial
 
     knobs = parse_space(DEFAULT_SPACE)
-    assert _default_trial(knobs, HBAOParams()) == {
-        "estimator": "hbao", "directions": 8, "steps": 8, "formulation": "horizon", "angle_bias": 10.0,
-        "ao_resolution": "full", "deinterleaved": False, "fast_math": False, "guard_band": 0, "fallback_rays": 0,
-        "blur_radius": 4, "blur_sharpness": 40.0}
+    d = HBAOParams(blur_radius=4)  # the defaults, with the blur on (its sharpness is then asked)
+    assert _default_trial(knobs, d) == {
+        "estimator": "hbao", "directions": d.directions, "steps": d.steps, "formulation": "horizon",
+        "angle_bias": d.angle_bias, "ao_resolution": "full", "deinterleaved": False, "fast_math": False, "guard_band": 0,
+        "fallback_rays": 0, "blur_radius": 4, "blur_sharpness": d.blur_sharpness}
     layered = HBAOParams(estimator="bitmask_layers", layers=3, blur_radius=0)
     assert _default_trial(knobs, layered) == {"estimator": "bitmask_layers", "directions": 8, "steps": 8, "layers": 3,
                                               "guard_band": 0, "fallback_rays": 0, "blur_radius": 0}
@@ -440,7 +441,8 @@ def test_without_optuna_tune_names_the_extra(tmp_path, monkeypatch, capsys):
 
 def test_the_default_configuration_is_the_first_trial():
     space = {"directions": [4, 8], "steps": [4, 8], "blur_radius": [0, 4]}
-    result = tune([VIEW], target_rmse=0.1, cost="samples", space=space, trials=2, **REF)
+    view = {**VIEW, "params": {"radius": 0.5, "directions": 8, "steps": 8, "blur_radius": 4}}  # the view's default
+    result = tune([view], target_rmse=0.1, cost="samples", space=space, trials=2, **REF)
     first = min(result.trials, key=lambda r: r["number"])
     assert first["number"] == 0
     assert (first["knobs"]["directions"], first["knobs"]["steps"], first["knobs"]["blur_radius"]) == (8, 8, 4)
@@ -449,13 +451,16 @@ def test_the_default_configuration_is_the_first_trial():
 
 def test_tune_defaults_runs_its_studies_and_reports_tuned_against_default(tmp_path):
     root = Path(__file__).resolve().parents[1]
+    d = HBAOParams()
     cfg = tmp_path / "study.toml"
     cfg.write_text("\n".join([
         "[params]", "radius_fraction = 0.25", "[tune]",
         f"scenes = [{json.dumps(str(root / 'data' / 'courtyard.toml'))}, {json.dumps(str(root / 'data' / 'room.toml'))}]",
         f"holdout = [{json.dumps(str(root / 'data' / 'terrain.toml'))}]",
         'cost = "time"', "trials = 5", "holdout_orbit = 1",
-        "[tune.space]", "directions = [2, 8]", "steps = [2, 8]", "blur_radius = [0, 4]"]) + "\n")
+        # The space holds HBAOParams' defaults, to which the script resets every view.
+        "[tune.space]", f"directions = {sorted({2, d.directions})}", f"steps = {sorted({2, d.steps})}",
+        f"blur_radius = {sorted({0, d.blur_radius})}"]) + "\n")
     out = tmp_path / "r.json"
     run = subprocess.run([sys.executable, "-m", "benchmarks.tune_defaults", str(cfg), "--quick", "--device", "cpu",
                           "--budgets", "1000", "0.001", "--study-seconds", "60", "--across-seconds", "60",
