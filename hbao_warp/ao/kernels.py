@@ -65,7 +65,9 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
                              f"has): use layout='full', fast_math=False")
         return lean_kernel(layout, fast_math, floor, max_registers)
     if max_registers == "auto":
-        max_registers = GENERATED_REGISTERS.get(estimator.name) if estimator.builtin and not floor else None
+        # The caps were measured on the screen-space kernels; the hybrid's BVH traversal is another load.
+        tuned = estimator.builtin and not floor and not hybrid
+        max_registers = GENERATED_REGISTERS.get(estimator.name) if tuned else None
     key = (id(estimator), estimator.name, bool(floor), bool(hybrid), max_registers)
     kernel = _CACHE.get(key)
     if kernel is None:
