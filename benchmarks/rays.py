@@ -13,7 +13,9 @@ On the full Dragon (871k triangles) at 800x600, radius a quarter of its width:
   the AO launch with the automatic flags and with every slice traced, against the screen-space
   launch alone; the fraction of pixels and slices flagged; the fallback's rays a second (the
   traced rays over the time the hybrid adds to the screen-space launch, and over the whole launch
-  where everything is traced).
+  where everything is traced);
+* the error of the screen-space image, the hybrid's and the all-traced one against a reference of
+  ``--reference-rays`` stratified rays a pixel (RMSE with the reference's noise removed, bias).
 
 Rays a second are rays traced over GPU time from CUDA events after warm-up (wall clock on the
 CPU, labelled); ``--quick`` measures a 96x72 image with fewer rays and repeats, to check the script
@@ -26,11 +28,12 @@ import time
 
 import warp as wp
 
-from hbao_warp import HBAOParams
+from hbao_warp import HBAOParams, metrics
 from hbao_warp.ao.api import AOLaunch
 from hbao_warp.ao.hybrid import view_mesh
+from hbao_warp.params import reference_settings
 from hbao_warp.raster import rasterize
-from hbao_warp.reference import BVH_CONSTRUCTORS, RAY_ORDERS, RayTracer
+from hbao_warp.reference import BVH_CONSTRUCTORS, RAY_ORDERS, RayTracer, reference_ao
 from hbao_warp.timing import time_gpu
 
 from .common import (base_parser, benchmark_camera, describe_device, load_benchmark_scene, parse_size, pick_device,
@@ -83,6 +86,21 @@ def measure_hybrid(scene, gbuffer, params, dev, warmup, repeats) -> list[dict]:
     return rows
 
 
+def measure_accuracy(scene, camera, gbuffer, params, dev, samples) -> list[dict]:
+    settings = reference_settings(params.estimator, params, params.sector_weighting)
+    # Eight batches at least: the stratified reference estimates its noise from their spread.
+    ref = reference_ao(scene, camera, params.radius, samples=samples, batch=max(1, samples // 8),
+                       sampler="stratified", gbuffer=gbuffer, device=dev, **settings)
+    rows = []
+    for label, changes in (("screen", {"fallback_rays": 0}), ("hybrid auto", {}),
+                           ("hybrid all", {"fallback_slices": "all"})):
+        image = AOLaunch(gbuffer, params.replace(**changes), device=dev, scene=scene).run().numpy()
+        score = metrics.compare(image, ref.visibility, ref.mask, ref_stderr=ref.stderr)
+        rows.append({"image": label, "rmse": score["rmse"], "rmse_corrected": score["rmse_corrected"],
+                     "bias": score["bias"], "reference_rays": ref.samples})
+    return rows
+
+
 def main(argv=None) -> None:
     p = base_parser(__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help=f"a {QUICK_SIZE[0]}x{QUICK_SIZE[1]} image, fewer rays and "
@@ -91,6 +109,8 @@ def main(argv=None) -> None:
     p.add_argument("--rays", type=int, default=None, help="reference rays a pixel per launch (default 64; --quick 4)")
     p.add_argument("--fallback-rays", type=int, default=None,
                    help="hybrid rays a traced wedge (default 8; --quick 2)")
+    p.add_argument("--reference-rays", type=int, default=None,
+                   help="rays a pixel of the reference the images are scored against (default 256; --quick 64)")
     p.set_defaults(repeats=10, warmup=2)  # 18 reference cases of tens of ms each on the full Dragon
     args = p.parse_args(argv)
     quick = args.quick
@@ -101,6 +121,9 @@ def main(argv=None) -> None:
     warmup = 1 if quick else args.warmup
     if rays < 1:
         p.error(f"--rays must be a positive integer, got {rays}")
+    reference_rays = args.reference_rays if args.reference_rays is not None else (64 if quick else 256)
+    if not 1 <= reference_rays <= 65536:
+        p.error(f"--reference-rays must be an integer in [1, 65536], got {reference_rays}")
     if fallback_rays < 1:
         p.error(f"--fallback-rays must be an integer in [1, 256] (the hybrid is measured), got {fallback_rays}")
     dev = pick_device(args.device)
@@ -117,18 +140,21 @@ def main(argv=None) -> None:
 
     reference = measure_reference(scene, camera, gbuffer, radius, dev, rays, warmup, repeats)
     hybrid = measure_hybrid(scene, gbuffer, params, dev, warmup, repeats)
+    accuracy = measure_accuracy(scene, camera, gbuffer, params, dev, reference_rays)
     print(f"{name}: {len(scene.faces)} triangles, {width}x{height}, {covered} covered pixels, R = {radius:.4g}; "
           f"{describe_device(dev)}")
     print_table(f"Reference trace, {rays} rays a pixel", reference,
                 ["bvh", "order", "query", "ms", "grays_per_s", "bvh_build_s"])
     print_table(f"Hybrid 'horizon' {params.directions}x{params.steps}, {fallback_rays} rays a wedge", hybrid,
                 ["bvh", "slices", "ms", "screen_ms", "pixels_flagged", "slices_flagged", "rays", "grays_per_s"])
+    print_table(f"Error against the reference ({reference_rays} stratified rays a pixel)", accuracy,
+                ["image", "rmse", "rmse_corrected", "bias"])
     write_json(args.json, {
         "device": describe_device(dev), **provenance(), "scene": name, "triangles": int(len(scene.faces)),
         "resolution": [width, height], "covered_pixels": covered, "radius": radius, "quick": quick,
         "reference_rays_per_pixel": rays, "clock": "cuda-events" if dev.is_cuda else "cpu-wall",
         "repeats": repeats, "warmup": warmup, "params": params.to_dict(),
-        "reference": reference, "hybrid": hybrid,
+        "reference": reference, "hybrid": hybrid, "accuracy": accuracy,
     })
 
 
