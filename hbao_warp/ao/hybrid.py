@@ -35,6 +35,11 @@ so ``finish`` must return the visibility of the slices that went through ``end_s
 ``ssao_so``, whose finish sums its spheres without averaging them; it is refused). Nothing
 flagged leaves the kernel's arithmetic as it is (the screen-space image, bit for bit); everything
 flagged is the reference's estimator with ``Nd sides fallback_rays`` rays stratified by azimuth.
+
+Between the two brackets the merge is an approximation: a wedge stands for its slice's directions,
+which it matches where the slices are evenly spaced in that azimuth (a normal facing the camera);
+for a normal oblique to the view the slices' own spacing (even in screen angle, or around the view
+vector) and the estimator's weights per slice differ from the wedges' equal shares.
 """
 
 from __future__ import annotations
