@@ -13,7 +13,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from .params import (AO_RESOLUTIONS, ATTENUATIONS, ESTIMATORS, FORMULATIONS, MAX_LAYERS, NORMAL_SOURCES,
+from .params import (AO_RESOLUTIONS, ATTENUATIONS, ESTIMATORS, FALLBACK_SLICES, FORMULATIONS, MAX_LAYERS, NORMAL_SOURCES,
                      SECTOR_WEIGHTINGS, HBAOParams)
 
 PARAM_FLAGS = {
@@ -43,10 +43,9 @@ PARAM_FLAGS = {
     "fast_math": "fast_math",
     "guard_band": "guard_band",
     "layers": "layers",
+    "fallback_rays": "fallback_rays",
+    "fallback_slices": "fallback_slices",
 }
-# The hybrid's knob, where this version's HBAOParams has it.
-if "fallback_rays" in HBAOParams.__dataclass_fields__:
-    PARAM_FLAGS["fallback_rays"] = "fallback_rays"
 
 
 def _guard_band_arg(text: str):
@@ -168,10 +167,13 @@ def _add_render(sub):
                    "0..16384) or a fraction of the larger side (0.0..1.0) (default 0: none)")
     k.add_argument("--layers", type=int, help=f"depth layers the rasteriser peels, 1..{MAX_LAYERS}, each with its back "
                    f"face; 'bitmask_layers' and 'horizon_layers' need 2 or more (default {d.layers})")
-    if "fallback_rays" in PARAM_FLAGS:
-        k.add_argument("--fallback-rays", type=int,
-                       help="hybrid: rays each flagged slice traces in the mesh instead of its screen march, >= 0 "
-                       "(default 0: off)")
+    k.add_argument("--fallback-rays", type=int,
+                   help="hybrid: rays each flagged slice traces in the mesh instead of its screen march, >= 0 "
+                   "(default 0: off)")
+    k.add_argument("--fallback-slices", choices=FALLBACK_SLICES,
+                   help="hybrid: which slices trace rays: 'auto' those the screen march cannot decide (they leave "
+                   "the image, pass behind a layer or cross a depth step wider than the thickness), 'all' or 'none' "
+                   f"(default {d.fallback_slices})")
     r = p.add_argument_group("ground truth")
     r.add_argument("--reference", type=int, metavar="RAYS",
                    help=f"also ray trace the reference AO with RAYS rays a pixel, 1..{MAX_REFERENCE_RAYS} (same radius, "
@@ -248,7 +250,8 @@ def render_header(params: HBAOParams, radius: float) -> str:
     knowledge = ((f"guard band {p.guard_band:g}{' px' if isinstance(p.guard_band, int) else ' of the larger side'}",
                   bool(p.guard_band)),
                  (f"{p.layers} depth layers rasterised", p.layers > 1 and "layers" not in p.estimator),
-                 (f"{getattr(p, 'fallback_rays', 0)} fallback rays a flagged slice", bool(getattr(p, "fallback_rays", 0))))
+                 (f"{p.fallback_rays} fallback rays a side of each {'flagged' if p.fallback_slices == 'auto' else p.fallback_slices} "
+                  f"slice", p.fallback_rays > 0))
     return text + "".join(f"; {name}" for name, on in variants + knowledge if on)
 
 

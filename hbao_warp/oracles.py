@@ -395,12 +395,14 @@ def converged_params(params: HBAOParams, directions: int = CONVERGED_DIRECTIONS,
 
 
 def converged_ao(gbuffer, params: HBAOParams, directions: int = CONVERGED_DIRECTIONS,
-                 steps: int = CONVERGED_STEPS, device=None) -> np.ndarray:
-    """(H, W) float32 converged screen-space visibility of ``params`` (see :func:`converged_params`)."""
+                 steps: int = CONVERGED_STEPS, device=None, scene=None) -> np.ndarray:
+    """(H, W) float32 converged visibility of ``params`` (see :func:`converged_params`); ``scene``:
+    what a hybrid (``params.fallback_rays``) traces."""
     from .ao import hbao_raw, resolve_ao_radius
 
     radius = resolve_ao_radius(gbuffer, params)
-    return hbao_raw(gbuffer, converged_params(params, directions, steps), radius=radius, device=device).numpy()
+    return hbao_raw(gbuffer, converged_params(params, directions, steps), radius=radius, device=device,
+                    scene=scene).numpy()
 
 
 def oracle_ladder(

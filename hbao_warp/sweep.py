@@ -614,11 +614,11 @@ def decompose_error(scene, camera, params: HBAOParams, reference, device=None, *
     if not mask.any():
         raise ValueError("the G-buffer has no covered pixels: nothing to decompose")
     if estimate is None:
-        result = pipeline.hbao(gbuffer, camera, params, device=dev)
+        result = pipeline.hbao(gbuffer, camera, params, device=dev, scene=scene)
         estimate = (result.raw.numpy(), result.blurred.numpy())
     raw, blurred = (np.asarray(e) for e in estimate)
     if converged is None:
-        converged = converged_ao(gbuffer, params, converged_directions, converged_steps, device=dev)
+        converged = converged_ao(gbuffer, params, converged_directions, converged_steps, device=dev, scene=scene)
     converged = np.asarray(converged)
     return {
         "total": _rmse(raw, ref_vis, mask),
@@ -845,7 +845,8 @@ def _sweep_locked(configs, out_csv, cache_dir, dev, repeats, warmup, reference_s
         p = converged_params(cfg.params, converged_directions, converged_steps)
         key = (cfg.scene.name, cfg.camera, p)
         if key not in converged:
-            converged[key] = converged_ao(gbuffer, cfg.params, converged_directions, converged_steps, device=dev)
+            converged[key] = converged_ao(gbuffer, cfg.params, converged_directions, converged_steps, device=dev,
+                                          scene=cfg.scene.scene)
         return converged[key]
 
     ladders: dict = {}

@@ -150,3 +150,31 @@ def test_layers_and_guard_band_keep_the_screen_image_where_nothing_is_flagged(pa
 def test_a_scene_that_is_not_one_is_refused_by_name(room):
     with pytest.raises(ValueError, match="scene"):
         hbao_raw(room, BASE.replace(fallback_rays=4), device="cpu", scene="room")
+
+
+def test_decompose_error_of_the_hybrid_traces_its_converged_answer(room, references):
+    """decompose_error gives the hybrid the scene: flagging every slice, its converged answer is a
+    ray-traced one, so what is left against the reference is the reference's own noise, far below
+    the one-layer estimator's screen-space error in the room (off-screen walls and ceiling)."""
+    from hbao_warp.sweep import decompose_error
+
+    ref = references["hbao"]
+    one_layer = decompose_error(ROOM, ROOM_CAMERA, BASE, ref, device="cpu", gbuffer=room,
+                                converged_directions=16, converged_steps=16)
+    hybrid = decompose_error(ROOM, ROOM_CAMERA, BASE.replace(fallback_rays=4, fallback_slices="all"), ref,
+                             device="cpu", gbuffer=room, converged_directions=16, converged_steps=16)
+    noise = float(np.sqrt(np.mean(ref.stderr[ref.mask] ** 2)))
+    assert one_layer["screen_space_error"] > 0.05
+    assert hybrid["screen_space_error"] < 2.0 * noise + 0.01 < one_layer["screen_space_error"]
+
+
+def test_the_cli_renders_the_hybrid_and_says_so(tmp_path, capsys):
+    from hbao_warp.cli import main
+
+    code = main(["render", "--scene", "room", "--width", "32", "--height", "24", "--device", "cpu",
+                 "--fallback-rays", "2", "--fallback-slices", "all", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0 and "2 fallback rays a side of each all slice" in out
+    with pytest.raises(SystemExit) as stop:
+        main(["render", "--scene", "room", "--fallback-slices", "some", "--out", str(tmp_path)])
+    assert stop.value.code == 2 and "--fallback-slices" in capsys.readouterr().err
