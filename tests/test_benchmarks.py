@@ -312,7 +312,9 @@ def test_cpu_cuda_agreement_of_the_cpu_with_itself(tmp_path):
         run = run_module("cpu_cuda_agreement", *scenes, *extra)
         assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     rows = json.loads(table.read_text())["rows"]
-    assert len(rows) == 2 * 16  # per scene: the G-buffer's 4 arrays, 8 AO variants, normals, blur, composite, reference
+    # Per scene: the G-buffer's 4 arrays, 8 AO variants, normals, blur, composite, reference; the
+    # grown G-buffer's depth and mask, 4 layer arrays and 3 AO variants that read them.
+    assert len(rows) == 2 * 25
     for row in rows:
         assert row["max_abs"] == 0.0 and row["ok"], row
     # Compared against the outputs of other scenes, it says so instead of comparing what it has.
