@@ -167,6 +167,10 @@ class Post:
 # ---------------------------------------------------------------------------------------------
 # Variants and their compilation
 # ---------------------------------------------------------------------------------------------
+# The settings every timing is made at, pinned so that a change of HBAOParams' defaults does not
+# change what a run measures (runs before and after such a change stay comparable).
+TIMED = {"angle_bias": 10.0, "blur_radius": 4, "blur_sharpness": 40.0, "guard_band": 0}
+
 VARIANTS = {"generic": {}, "fast": {"fast_math": True}, "deinterleaved fast": {"fast_math": True, "deinterleaved": True}}
 
 
@@ -192,7 +196,7 @@ def generated_kernels() -> list:
     one, and the floor of each that marches the screen (the others have none)."""
     kernels = []
     for estimator in BUILTIN.values():
-        kernels.append(make_kernel(estimator))
+        kernels.extend({id(k): k for k in (make_kernel(estimator, shape=shape) for shape in ((600, 800), (2160, 3840)))}.values())
         if estimator.march == "screen":
             kernels.append(make_kernel(estimator, floor=True))
     return kernels
@@ -247,7 +251,7 @@ def resolution_cases(subject, width, height, cfg, clock, dev) -> dict:
     g = rasterizer.run()
     mask = g.mask.numpy().astype(bool)
     log(f"{width}x{height}: {int(mask.sum())} covered pixels")
-    base = HBAOParams(radius=radius)
+    base = HBAOParams(radius=radius, **TIMED)
     post = Post(g, base, dev)
     res = {"width": width, "height": height, "covered": int(mask.sum()), "radius": radius, "rows": [], "frames": []}
     res["raster"] = attempt("raster", lambda: clock(rasterizer.run))
@@ -335,7 +339,7 @@ def section_half(subject, width, height, cfg, clock, dev) -> dict:
     scene, camera = subject.scene, subject.camera(width, height)
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
-    base = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8)
+    base = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8, **TIMED)
     converged = hbao_raw(g, base.replace(directions=cfg["converged"], steps=cfg["converged"], jitter=False), device=dev).numpy()
     rows, images = [], {}
     # Each variant at both resolutions (the half-resolution pass runs the same AO kernel inside).
@@ -376,7 +380,7 @@ def section_deinterleaved(subject, width, height, cfg, clock, dev) -> dict:
     rows = []
     floor_out = wp.empty(tuple(g.depth.shape), dtype=float, device=dev)
     for d, s in cfg["configs"]:
-        base = HBAOParams(radius=radius, directions=d, steps=s)
+        base = HBAOParams(radius=radius, directions=d, steps=s, **TIMED)
         images = {}
         for variant, changes in (("interleaved generic", {}), ("interleaved fast", {"fast_math": True}),
                                  ("deinterleaved", {"deinterleaved": True}),
@@ -424,7 +428,7 @@ def section_torch(subject, width, height, cfg, clock, dev) -> dict:
     scene, camera = subject.scene, subject.camera(width, height)
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
-    params = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8)
+    params = HBAOParams(radius=0.25 * scene.width, directions=8, steps=8, **TIMED)
     rotation, first = horizon_noise(tuple(g.depth.shape), params.seed, params.directions, params.jitter, device=dev)
     wp.synchronize_device(dev)
     tensors = [wp.to_torch(a) for a in (g.depth, g.mask, g.normal, rotation, first)]
@@ -527,7 +531,7 @@ def section_vs_reference(subject, width, height, cfg, clock, dev) -> dict:
     g = Rasterizer(scene, camera, device=dev).run()
     mask = g.mask.numpy().astype(bool)
     radius = 0.25 * scene.width
-    base = HBAOParams(radius=radius)
+    base = HBAOParams(radius=radius, **TIMED)
     settings = reference_settings(base.estimator, base)  # what HBAO estimates: uniform weighting, its attenuation
     # The library's own tracing launch, with the BVH and the accumulators built here, outside every
     # timed region; the timed part is RayTracer.trace alone. Its statistics pass (a cheap per-pixel

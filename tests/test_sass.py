@@ -61,6 +61,29 @@ def test_step_loops_do_not_spill_at_the_caps_in_use(fast, layout, cap, build_dir
         assert sass_loops.local_traffic(ops) == {"LDL": 0, "STL": 0}, (f"loop at {start:#x}", count, usage)
 
 
+def generated_caps_in_use() -> list:
+    """(estimator, cap) for every cap tuning.GENERATED_REGISTERS gives a built-in at SHAPES."""
+    from hbao_warp.ao.kernels import generated_registers
+    from hbao_warp.ao.tuning import GENERATED_REGISTERS
+
+    return sorted({(name, generated_registers(name, shape)) for name in GENERATED_REGISTERS for shape in SHAPES}
+                  - {(name, None) for name in GENERATED_REGISTERS}, key=str)
+
+
+@pytest.mark.parametrize("name, cap", generated_caps_in_use(), ids=lambda v: str(v))
+def test_generated_kernels_step_loops_do_not_spill_at_their_caps(name, cap, build_dir):
+    """A generated kernel's register cap (tuning.GENERATED_REGISTERS) keeps its innermost loop, the
+    per-sample work, in registers: the cap is held, and that loop neither reloads nor saves."""
+    from hbao_warp.ao import make_kernel
+    from hbao_warp.ao.estimators import BUILTIN
+
+    sass, usage = sass_loops.kernel_sass(make_kernel(BUILTIN[name], max_registers=cap), 90, build_dir)
+    assert usage["registers"] <= cap
+    found = [loop for loop in sass_loops.loops(sass) if loop[1] > 8]
+    assert found, "no loop found"
+    assert sass_loops.local_traffic(found[0][2]) == {"LDL": 0, "STL": 0}, (found[0][:2], usage)
+
+
 BEFORE = json.loads((Path(__file__).parent / "data" / "sass_before_kernel_family.json").read_text())["kernels"]
 
 

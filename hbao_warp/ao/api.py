@@ -92,9 +92,9 @@ class AOLaunch:
             self.view.mesh = self.mesh.id
             self.view.flagged = wp.zeros(shape, dtype=wp.int32, device=dev)
         if estimator.builtin:
-            self.kernel = make_kernel(estimator, hybrid=hybrid)
+            self.kernel = make_kernel(estimator, hybrid=hybrid, shape=shape)
         else:
-            self.kernel = compiled_kernel(estimator, dev, hybrid=hybrid)
+            self.kernel = compiled_kernel(estimator, dev, hybrid=hybrid, shape=shape)
 
     def run(self) -> wp.array:
         """Launch, and return ``out``."""

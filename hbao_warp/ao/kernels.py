@@ -38,7 +38,7 @@ _CACHE: dict[tuple, wp.Kernel] = {}
 
 
 def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full", fast_math: bool = False,
-                max_registers: int | None | str = "auto", hybrid: bool = False) -> wp.Kernel:
+                max_registers: int | None | str = "auto", hybrid: bool = False, shape=None) -> wp.Kernel:
     """The AO kernel of ``estimator`` in ``layout`` ("full" or "deinterleaved") and precision
     (``fast_math``), or (``floor``) its gather floor.
 
@@ -50,7 +50,8 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
     and may be 1 x 1). The fast-math and deinterleaved forms are the lean body of
     :mod:`hbao_warp.ao.lean`, which "horizon" has (:func:`~hbao_warp.ao.lean.lean_kernel`: its
     arguments and launch). ``max_registers`` caps the registers a thread (None: the compiler's
-    choice; "auto": :data:`~hbao_warp.ao.tuning.GENERATED_REGISTERS` for a built-in, the lean
+    choice; "auto": :data:`~hbao_warp.ao.tuning.GENERATED_REGISTERS` for a built-in at the (H, W)
+    ``shape`` it will be launched over (None: the caps that hold at every size), the lean
     kernels' own table for those; it never changes the image). Half resolution is a step of the
     plan (:mod:`hbao_warp.ao.plan`) around the full layout, not a kernel of its own. ``hybrid``
     (full layout only): flagged slices are traced in ``g.mesh`` and ``g.flagged`` (H, W) receives
@@ -67,7 +68,7 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
     if max_registers == "auto":
         # The caps were measured on the screen-space kernels; the hybrid's BVH traversal is another load.
         tuned = estimator.builtin and not floor and not hybrid
-        max_registers = GENERATED_REGISTERS.get(estimator.name) if tuned else None
+        max_registers = generated_registers(estimator.name, shape) if tuned else None
     key = (id(estimator), estimator.name, bool(floor), bool(hybrid), max_registers)
     kernel = _CACHE.get(key)
     if kernel is None:
@@ -79,6 +80,18 @@ def make_kernel(estimator: Estimator, floor: bool = False, layout: str = "full",
         kernel = _generate(estimator, bool(floor), bool(hybrid), max_registers)
         _CACHE[key] = kernel
     return kernel
+
+
+def generated_registers(name: str, shape=None) -> int | None:
+    """The register cap :data:`~hbao_warp.ao.tuning.GENERATED_REGISTERS` gives the built-in
+    ``name``'s generated kernel for an (H, W) ``shape`` (None: only a cap that holds at every size)."""
+    rule = GENERATED_REGISTERS.get(name)
+    if rule is None or isinstance(rule, int):
+        return rule
+    if shape is None:
+        return None
+    pixels = int(shape[0]) * int(shape[1])
+    return next((cap for fewest, most, cap in rule if fewest <= pixels <= most), None)
 
 
 def _generate(est: Estimator, floor: bool, hybrid: bool = False, max_registers: int | None = None) -> wp.Kernel:
@@ -402,11 +415,11 @@ def launch_ao(kernel: wp.Kernel, g: GBufferView, c: AOConstants, out, device, be
     wp.launch(kernel, dim=tuple(out.shape), inputs=[g, c], outputs=[out, bent_out], device=device)
 
 
-def compiled_kernel(estimator: Estimator, device, floor: bool = False, hybrid: bool = False) -> wp.Kernel:
+def compiled_kernel(estimator: Estimator, device, floor: bool = False, hybrid: bool = False, shape=None) -> wp.Kernel:
     """:func:`make_kernel`'s kernel, compiled for ``device`` now, so that an estimator whose
     functions do not compile is named in a ValueError (with the compiler's first line) instead of
     failing inside a launch."""
-    kernel = make_kernel(estimator, floor, hybrid=hybrid)
+    kernel = make_kernel(estimator, floor, hybrid=hybrid, shape=shape)
     try:
         kernel.module.load(wp.get_device(device))
     except Exception as error:  # Warp's codegen and the C++/CUDA compilers raise several types

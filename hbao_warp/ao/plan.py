@@ -106,7 +106,7 @@ class FullResAO:
             self.inputs = lean_inputs(self.packed, normal, intrinsics, params, self.radius, self.max_radius_px)
         else:
             self.estimator = estimator_of(params)
-            self.kernel = make_kernel(self.estimator)
+            self.kernel = make_kernel(self.estimator, shape=self.shape)
             self.gbuffer_view = gbuffer_view(depth, normal, mask)
             self.constants = ao_constants(params, self.shape, intrinsics, self.radius, self.max_radius_px)
         self._needs_pack = self.lean and not depth_is_packed

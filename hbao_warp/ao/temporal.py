@@ -294,8 +294,8 @@ class TemporalAO:
         # shifts 0 the image is the single-frame one bit for bit.
         constants = ao_constants(p, self.shape, gbuffer.intrinsics, self.radius, clamp_output=self.clamp_frames,
                                  rotation_shift=rotation_shift, first_shift=first_shift)
-        launch_ao(make_kernel(HORIZON), gbuffer_view(gbuffer.depth, gbuffer.normal, gbuffer.mask), constants,
-                  self.current, self.device)
+        view = gbuffer_view(gbuffer.depth, gbuffer.normal, gbuffer.mask)
+        launch_ao(make_kernel(HORIZON, shape=self.shape), view, constants, self.current, self.device)
         return self.current
 
     def blend(self, gbuffer: GBuffer, camera: Camera, current: wp.array) -> wp.array:

@@ -6,9 +6,14 @@ A register cap trades resident warps (which hide the loads' latency) against spi
 the choice to the compiler.
 """
 
-# Register caps of the generated exact kernels of the built-in estimators, by name (absent: the
-# compiler's choice); benchmarks/register_caps.py times the candidates against each other.
-GENERATED_REGISTERS = {}
+# Register caps of the generated exact kernels of the built-in estimators, by name: a cap, or
+# ((fewest pixels, most pixels, cap), ...) where it depends on the image, both ends included
+# (absent, or outside every band: the compiler's choice). benchmarks/register_caps.py times the
+# candidates against each other.
+GENERATED_REGISTERS = {
+    "split": 64,
+    "horizon": ((3840 * 2160, 1 << 40, 48),),
+}
 
 # Register caps of the lean "horizon" kernels by (fast math, layout), where no size band applies.
 DEFAULTS = {
