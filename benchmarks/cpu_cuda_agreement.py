@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import base_parser, describe_device, fail, mesh_path, pick_device, print_table, write_json
+from benchmarks.common import (base_parser, describe_device, fail, mesh_path, pick_device, print_table, record,
+                               write_json)
 from hbao_warp import Camera, GBuffer, HBAOParams
 from hbao_warp.ao import depth_normals, hbao_raw
 from hbao_warp.blur import bilateral_blur
@@ -158,7 +159,7 @@ def main():
     print(f"device: {describe_device(dev)}; tolerances {TOL}")
     print_table("CPU vs CUDA, kernel by kernel", rows, ["output", "max_abs", "mean_abs", "frac_over_1e-4", "max_rel", "ok"])
     print(f"\n{sum(r['ok'] for r in rows)} of {len(rows)} outputs within tolerance")
-    write_json(args.json, {"device": describe_device(dev), "tolerances": TOL, "rows": rows})
+    write_json(args.json, record(dev, describe_device(dev), tolerances=TOL, rows=rows))
 
 
 if __name__ == "__main__":

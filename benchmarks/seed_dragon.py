@@ -19,7 +19,7 @@ from benchmarks.common import (base_parser, benchmark_camera, describe_device, l
                                print_table, record, write_json)
 from hbao_warp import HBAOParams
 from hbao_warp.timing import time_gpu
-from hbao_warp.ao import hbao_raw
+from hbao_warp.ao import AOPlan
 from hbao_warp.blur import bilateral_blur
 from hbao_warp.composite import composite
 from hbao_warp.pipeline import time_frame
@@ -60,10 +60,16 @@ def main():
         per_form = {}
         for form in ("split", "horizon"):
             params = HBAOParams(directions=d, steps=s, normal_rays=1, formulation=form, radius=radius)
-            ao = hbao_raw(g, params, device=dev)
-            t_ao = time_gpu(lambda: hbao_raw(g, params, device=dev), dev, warm, reps)["median_ms"]
-            t_blur = time_gpu(lambda: bilateral_blur(ao, g, params.blur_radius, params.blur_sharpness, device=dev), dev, warm, reps)["median_ms"]
-            t_comp = time_gpu(lambda: composite(ao, g, device=dev), dev, warm, reps)["median_ms"]
+            # Each stage's buffers made once, as a frame makes them, so that what is timed is the
+            # stage's kernels, not allocations and argument packing.
+            plan = AOPlan(g, params, device=dev)
+            ao = plan.run()
+            blurred, scratch = wp.empty_like(ao), wp.empty_like(ao)
+            rgb = wp.empty(ao.shape, dtype=wp.vec3, device=dev)
+            t_ao = time_gpu(plan.run, dev, warm, reps)["median_ms"]
+            t_blur = time_gpu(lambda: bilateral_blur(ao, g, params.blur_radius, params.blur_sharpness, device=dev,
+                                                     out=blurred, scratch=scratch), dev, warm, reps)["median_ms"]
+            t_comp = time_gpu(lambda: composite(ao, g, device=dev, out=rgb), dev, warm, reps)["median_ms"]
             mask = g.mask.numpy().astype(bool)
             per_form[form] = t_ao
             # The whole frame as one unit: launched from Python, and replayed from a CUDA graph.
