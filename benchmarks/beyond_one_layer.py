@@ -19,8 +19,9 @@ For each view:
   and blur; the room, |bias| <= 0.03 and RMSE <= 0.06 within 1.5 ms. For each, the best row
   within the time, whether the goal is met, and the stages' times of the rows that come closest.
 
-``--figure`` writes the Dragon's signed error maps: the best row that reads more than one layer
-within the Dragon's time budget, against the best one-layer row at no more than its time. The JSON names the
+``--figure`` writes the Dragon's signed error maps: the most accurate row that reads more than one
+layer (within the Dragon's time budget where one there beats every one-layer row, else at any time),
+against the best one-layer row at no more than its time. The JSON names the
 device, its driver, the Warp version and the commit, and is rewritten after every view, so a run
 stopped early keeps what it measured. ``--quick`` is a small run that checks the script end to end
 (tiny images, few rays, a few rows).
@@ -197,8 +198,10 @@ def check_goal(rows, goal) -> dict:
 
 
 def error_figure(view, images, path, budget_ms: float) -> str | None:
-    """The Dragon's signed error maps: the best new row within ``budget_ms`` (else the best new
-    row) against the best one-layer row at no more than its time (else the fastest one-layer row)."""
+    """The Dragon's signed error maps: the most accurate new row within ``budget_ms`` where it
+    beats every one-layer row (else the most accurate new row at any time: a guard band that
+    changes nothing is no picture of what knowledge of the scene buys), against the best one-layer
+    row at no more than its time (else the fastest one-layer row)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -210,7 +213,10 @@ def error_figure(view, images, path, budget_ms: float) -> str | None:
     if not old or not new:
         return None
     in_budget = [r for r in new if r["ms_total"] <= budget_ms]
-    second = min(in_budget or new, key=lambda r: r["rmse"])
+    best_old = min(r["rmse"] for r in old)
+    second = min(in_budget, key=lambda r: r["rmse"]) if in_budget else None
+    if second is None or second["rmse"] >= best_old:
+        second = min(new, key=lambda r: r["rmse"])
     same_time = [r for r in old if r["ms_total"] <= second["ms_total"]]
     first = min(same_time, key=lambda r: r["rmse"]) if same_time else min(old, key=lambda r: r["ms_total"])
     h, w = images[first["config"]][2].shape
