@@ -310,15 +310,21 @@ def surface_at(
 
 
 @wp.func
-def tangent_sine(px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, intr: wp.vec4) -> float:
-    """Sine of the tangent elevation (from the image plane) in screen direction (dx, dy) at P."""
-    t = wp.vec3(0.0)
+def tangent_step(px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, intr: wp.vec4) -> wp.vec3:
+    """The tangent-plane vector from P that moves its pixel (px, py) by the screen direction
+    (dx, dy): to the plane's point one pixel along, or the orthographic tangent where the plane
+    does not meet that pixel's ray in front of the camera."""
     plane = tangent_plane_depth(px + dx, py + dy, p, n, intr)
     if plane > 0.0:
-        t = unproject(px + dx, py + dy, plane, intr) - p
-    else:
-        # Orthographic tangent: the slice direction in view space (pixel y grows downward).
-        t = wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
+        return unproject(px + dx, py + dy, plane, intr) - p
+    # Orthographic tangent: the slice direction in view space (pixel y grows downward).
+    return wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
+
+
+@wp.func
+def tangent_sine(px: float, py: float, dx: float, dy: float, p: wp.vec3, n: wp.vec3, intr: wp.vec4) -> float:
+    """Sine of the tangent elevation (from the image plane) in screen direction (dx, dy) at P."""
+    t = tangent_step(px, py, dx, dy, p, n, intr)
     length = wp.length(t)
     if length > 0.0:
         return wp.clamp(t[2] / length, -1.0, 1.0)

@@ -49,10 +49,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ..camera import unproject
 from ..reference import EPS_REL, WEIGHTING_CODE, _batch_seed, _view_mesh, falloff, hemisphere_dir, ray_start, \
     stratified_pair
-from .device import TWO_PI, AOConstants, GBufferView, covered_depth, tangent_plane_depth
+from .device import TWO_PI, AOConstants, GBufferView, covered_depth, tangent_step
 
 wp.set_module_options({"enable_backward": False})
 
@@ -87,13 +86,7 @@ def tangent_azimuth(px: float, py: float, dx: float, dy: float, p: wp.vec3, n: w
                     intr: wp.vec4) -> float:
     """Azimuth in ``frame`` (columns t1, t2, n) of the tangent-plane direction that moves P's
     pixel (px, py) along the screen direction (dx, dy)."""
-    t = wp.vec3(0.0)
-    plane = tangent_plane_depth(px + dx, py + dy, p, n, intr)
-    if plane > 0.0:
-        t = unproject(px + dx, py + dy, plane, intr) - p
-    else:
-        # Orthographic tangent, as tangent_sine takes it (pixel y grows downward).
-        t = wp.vec3(dx, -dy, -(n[0] * dx - n[1] * dy) / wp.max(n[2], 1.0e-4))
+    t = tangent_step(px, py, dx, dy, p, n, intr)
     x = wp.dot(t, wp.vec3(frame[0, 0], frame[1, 0], frame[2, 0]))
     y = wp.dot(t, wp.vec3(frame[0, 1], frame[1, 1], frame[2, 1]))
     return wp.atan2(y, x)
@@ -137,6 +130,22 @@ def trace_wedge(g: GBufferView, c: AOConstants, i: int, j: int, phi_start: float
     w.visible = 1.0 - occluded * inv
     w.rng = state
     return w
+
+
+@wp.func
+def trace_slice(g: GBufferView, c: AOConstants, i: int, j: int, k: int, sides: int, phi_0: float, sense: float,
+                wedge: float, rng: wp.uint32) -> WedgeTrace:
+    """The wedges of slice ``k`` (one a side, ``wedge`` wide, slice 0's centred on ``phi_0``,
+    turning by ``sense``) traced from G-buffer pixel (i, j): the sum of their visible fractions."""
+    total = WedgeTrace()
+    total.visible = float(0.0)
+    total.rng = rng
+    for side in range(sides):
+        centre = phi_0 + sense * wedge * float(k + side * c.directions)
+        w = trace_wedge(g, c, i, j, centre - 0.5 * wedge, wedge, total.rng)
+        total.rng = w.rng
+        total.visible += w.visible
+    return total
 
 
 @wp.func

@@ -30,7 +30,7 @@ from ..reference import ray_start
 from .device import (REL_EPS, TWO_PI, AOConstants, GBufferView, covered_depth, eye_position, facing_normal, pixel_at,
                      smaller_difference, step_texel, surface_at, texel_load, texel_point)
 from .estimators import Estimator
-from .hybrid import tangent_azimuth, trace_wedge, turn_sense, undecided_layers, undecided_step
+from .hybrid import tangent_azimuth, trace_slice, turn_sense, undecided_layers, undecided_step
 from .lean import LAYOUTS, lean_kernel
 from .tuning import GENERATED_REGISTERS
 
@@ -159,11 +159,9 @@ def _generate(est: Estimator, floor: bool, hybrid: bool = False, max_registers: 
                         if k == 1:
                             sense = turn_sense(phi_0, phi_k)
                         if c.fallback_mode == 1:
-                            for side in range(wp.static(est.sides)):
-                                centre = phi_0 + sense * wedge * float(k + side * c.directions)
-                                w = trace_wedge(g, c, gi, gj, centre - 0.5 * wedge, wedge, rng)
-                                rng = w.rng
-                                traced += w.visible
+                            w = trace_slice(g, c, gi, gj, k, wp.static(est.sides), phi_0, sense, wedge, rng)
+                            rng = w.rng
+                            traced += w.visible
                             flagged += 1
                             continue
                     if wp.static(has_active):
@@ -243,11 +241,9 @@ def _generate(est: Estimator, floor: bool, hybrid: bool = False, max_registers: 
                                 s = wp.static(sample)(s, pixel, c, q, h, r, offset, side)
                     if wp.static(hybrid):
                         if undecided != 0:
-                            for side in range(wp.static(est.sides)):
-                                centre = phi_0 + sense * wedge * float(k + side * c.directions)
-                                w = trace_wedge(g, c, gi, gj, centre - 0.5 * wedge, wedge, rng)
-                                rng = w.rng
-                                traced += w.visible
+                            w = trace_slice(g, c, gi, gj, k, wp.static(est.sides), phi_0, sense, wedge, rng)
+                            rng = w.rng
+                            traced += w.visible
                             flagged += 1
                         else:
                             acc = wp.static(end_slice)(acc, s, pixel, c)
