@@ -11,11 +11,16 @@ measurements (whether a target is met is computed, never written by hand).
 
 Each group is read from the JSON a benchmark wrote with ``--json`` (:data:`RECORD`: ``seed`` from
 ``python -m benchmarks.seed_dragon``, ``perf_quick`` from ``python -m benchmarks.perf --quick``,
-``temporal`` from ``python -m benchmarks.temporal``), through that group's adapter
-(:data:`ADAPTERS`), which takes the measurements out of the run's own rows and names them as the
-tables do. A run file names its ``device``, ``driver``, ``warp`` (the Warp version) and ``commit``;
-the adapter also checks that it ran the experiment the tables describe (the full Stanford Dragon,
-at 800×600 where the table says so) and ran to its end. :data:`RECORD` lists each group's files
+``temporal`` from ``python -m benchmarks.temporal``, ``beyond`` from ``python -m
+benchmarks.beyond_one_layer``, ``rays`` from ``python -m benchmarks.rays``, ``tune`` from ``python
+-m benchmarks.tune_defaults``), through that group's adapter (:data:`ADAPTERS`), which takes the
+measurements out of the run's own rows and names them as the tables do. A run file names its
+``device``, ``driver``, ``warp`` (the Warp version) and ``commit``; it is also checked to have run
+the experiment the tables describe (:data:`SCENE_CHECKS` and :data:`EXPERIMENTS`: the full Stanford
+Dragon, at 800×600 where the table says so; the Dragon and the room for ``beyond``, the three
+scenes and budgets of the tuning study for ``tune``) and to have run to its end. A table whose rows
+depend on the run (the Pareto rows of a view, the options of the ray tracer) has a function of the
+measurements for its rows, which names the fields its cells read. :data:`RECORD` lists each group's files
 newest first and the first present is read; ``h100_transcribed.json`` (``"source":
 "transcribed"``: numbers transcribed from an earlier report, whose driver, Warp version and commit
 were not recorded; its ``measurements`` already named as the tables name them) stands in where no
@@ -44,10 +49,14 @@ RECORD = {
     "seed": ("seed_dragon.json", TRANSCRIBED),
     "perf_quick": ("perf_quick.json", "perf_quick_h100_kernel_family.json"),
     "temporal": ("temporal.json", TRANSCRIBED),
+    "beyond": ("beyond_one_layer_h200.json",),
+    "rays": ("rays_h200.json",),
+    "tune": ("tune_defaults_h200.json",),
 }
 # How a table's note names each group where a table cites more than one.
 GROUP_LABELS = {"seed": "the seed's experiment", "perf_quick": "the kernels, frames and speed variants",
-                "temporal": "temporal reuse"}
+                "temporal": "temporal reuse", "beyond": "the ladder and the Pareto front",
+                "rays": "the ray tracer and the hybrid", "tune": "the tuning study"}
 
 # The seed's own numbers: Bavoil, Sainz and Dimitrov, "Image-Space Horizon-Based Ambient
 # Occlusion", SIGGRAPH 2008 talk, the Dragon at 800x600 on a 2008 GPU.
@@ -67,6 +76,9 @@ FORMATS = {
     "g": lambda v: f"{v:g}",
     "g3": lambda v: f"{v:.3g}",
     "rmse": lambda v: f"{v:.3f}",
+    "bias": lambda v: f"{v:+.3f}".replace("-", "−"),
+    "percent": lambda v: f"{100 * v:.1f} %",
+    "mrays": lambda v: f"{v / 1e6:.2f} M",
 }
 _FIELD = re.compile(r"\{(\w+)(?:\.(\w+))?(?:\|(\w+))?\}")
 
@@ -209,9 +221,128 @@ def temporal_measurements(run: dict) -> dict:
     return m
 
 
-ADAPTERS = {"seed": seed_measurements, "perf_quick": perf_measurements, "temporal": temporal_measurements}
-# What each group's run must have measured: the scene, and the image size where the tables name one.
-EXPERIMENTS = {"seed": {"size": [800, 600]}, "perf_quick": {}, "temporal": {"size": [800, 600], "frames": 8}}
+# The views of ``python -m benchmarks.beyond_one_layer`` the tables cite, and the issue's goals for
+# each: a time of AO and blur (ms), an RMSE bound and a bound on |bias| (None: none).
+BEYOND_VIEWS = {"dragon": {"scene": "dragon_vrip", "triangles": DRAGON_TRIANGLES, "width": 800, "height": 600},
+                "room": {"scene": "room", "width": 1920, "height": 1080}}
+VIEW_LABELS = {"dragon": "the Dragon, 800×600", "room": "the room, 1920×1080"}
+GOALS = {"dragon": {"ms": 0.5, "rmse": 0.035, "bias": None}, "room": {"ms": 1.5, "rmse": 0.06, "bias": 0.03}}
+# The ladder's parts, in its order, as the tables name them.
+LADDER_PARTS = {"sampling": "sampling (the estimate against its converged value)",
+                "estimator": "estimator (a horizon against \"a hit within R\" on one layer)",
+                "guard_band": "guard band (the viewport against a margin beyond it)",
+                "layers": "hidden layers and thickness (one layer against several, each with its back face)",
+                "rest": "the rest: off screen beyond the margin, behind the layers kept, thinner than a pixel",
+                "total": "total (the estimate against the reference)"}
+FRONT_FIELDS = ("config", "estimator", "layers", "guard_band", "fallback_rays", "ms_ao", "ms_blur", "ms_total", "rmse",
+                "bias", "one_layer")
+GOAL_FIELDS = ("ms", "rmse", "bias")
+
+
+def beyond_measurements(run: dict) -> dict:
+    """``python -m benchmarks.beyond_one_layer``: per view ``V`` (dragon, room) the ladder's
+    ``V_ladder_rmse_PART`` and ``V_ladder_bias_PART`` (:data:`LADDER_PARTS`) of ``V_ladder_estimator``,
+    and the front's measured rows ``V_rowI_FIELD`` (:data:`FRONT_FIELDS`, ``V_rowI_pareto``: on the
+    Pareto front), ``V_rows`` of them, in the run's order."""
+    views = {view["view"]: view for view in run["views"]}
+    m = {}
+    for name in BEYOND_VIEWS:
+        view = views[name]
+        ladder = view["ladder"]
+        m[f"{name}_ladder_estimator"] = ladder["estimator"]
+        for part in LADDER_PARTS:
+            m[f"{name}_ladder_rmse_{part}"] = ladder["rmse"][part]
+            m[f"{name}_ladder_bias_{part}"] = ladder["bias"][part]
+        # a row that failed or has no finite error is not measured (the benchmark leaves it off its front too)
+        rows = [row for row in view["rows"] if "error" not in row and isinstance(row.get("rmse"), (int, float))
+                and row["rmse"] == row["rmse"]]
+        pareto = set(view["pareto"])
+        m[f"{name}_rows"] = len(rows)
+        for i, row in enumerate(rows):
+            for key in FRONT_FIELDS:
+                m[f"{name}_row{i}_{key}"] = row[key]
+            m[f"{name}_row{i}_pareto"] = row["config"] in pareto
+    return m
+
+
+def rays_measurements(run: dict) -> dict:
+    """``python -m benchmarks.rays``: the reference trace's options ``refI_{bvh,order,query,grays,ms,build_s}``
+    (``refs`` of them), the hybrid's ``hybridI_{bvh,slices,fallback_rays,pixels,slices_flagged,rays,ms,screen_ms,grays}``
+    (``hybrids``) and the images' errors ``accI_{image,rmse,rmse_corrected,bias}`` (``accs``), in the run's order."""
+    m = {"refs": len(run["reference"]), "hybrids": len(run["hybrid"]), "accs": len(run["accuracy"]),
+         "reference_rays_per_pixel": run["reference_rays_per_pixel"], "covered_pixels": run["covered_pixels"]}
+    for i, row in enumerate(run["reference"]):
+        m.update({f"ref{i}_bvh": row["bvh"], f"ref{i}_order": row["order"], f"ref{i}_query": row["query"],
+                  f"ref{i}_grays": row["grays_per_s"], f"ref{i}_ms": row["ms"], f"ref{i}_build_s": row["bvh_build_s"]})
+    for i, row in enumerate(run["hybrid"]):
+        m.update({f"hybrid{i}_bvh": row["bvh"], f"hybrid{i}_slices": row["slices"],
+                  f"hybrid{i}_fallback_rays": row["fallback_rays"], f"hybrid{i}_pixels": row["pixels_flagged"],
+                  f"hybrid{i}_slices_flagged": row["slices_flagged"], f"hybrid{i}_rays": row["rays"],
+                  f"hybrid{i}_ms": row["ms"], f"hybrid{i}_screen_ms": row["screen_ms"],
+                  f"hybrid{i}_grays": row["grays_per_s"]})
+    for i, row in enumerate(run["accuracy"]):
+        m.update({f"acc{i}_image": row["image"], f"acc{i}_rmse": row["rmse"],
+                  f"acc{i}_rmse_corrected": row["rmse_corrected"], f"acc{i}_bias": row["bias"]})
+    return m
+
+
+TUNE_FIELDS = ("size", "scene", "goal", "trials", "chosen", "tuned_ms", "tuned_err", "default_ms", "default_err",
+               "held_tuned_ms", "held_tuned_err", "held_default_ms", "held_default_err", "generalises")
+
+
+def tune_measurements(run: dict) -> dict:
+    """``python -m benchmarks.tune_defaults``: the rows of the table it prints, ``rowI_FIELD``
+    (:data:`TUNE_FIELDS`; a goal nothing meets has no tuned or held-out fields), ``rows`` of them."""
+    m = {"rows": len(run["table"])}
+    for i, row in enumerate(run["table"]):
+        for key in ("size", "scene", "goal", "trials", "chosen", "default_ms", "default_err"):
+            m[f"row{i}_{key}"] = row[key]
+        m.update({f"row{i}_{key}": row[key] for key in TUNE_FIELDS if key in row and row[key] is not None})
+    return m
+
+
+ADAPTERS = {"seed": seed_measurements, "perf_quick": perf_measurements, "temporal": temporal_measurements,
+            "beyond": beyond_measurements, "rays": rays_measurements, "tune": tune_measurements}
+# What each group's run must have measured: the image size where the tables name one.
+EXPERIMENTS = {"seed": {"size": [800, 600]}, "perf_quick": {}, "temporal": {"size": [800, 600], "frames": 8},
+               "beyond": {"quick": False}, "rays": {"resolution": [800, 600], "quick": False},
+               "tune": {"sizes": ["800x600"], "budgets_ms": [0.1, 0.2, 0.5]}}
+TUNE_SCENES = ("dragon_vrip", "courtyard", "room")
+
+
+def _full_dragon(run: dict, path) -> None:
+    scene, triangles = run.get("scene"), run.get("triangles")
+    if scene != DRAGON or triangles not in (None, DRAGON_TRIANGLES):
+        error(f"results file {path} measured {scene!r}, not the full Stanford Dragon ({DRAGON}) the tables cite")
+
+
+def _beyond_views(run: dict, path) -> None:
+    views = {view.get("view"): view for view in run.get("views") or [] if isinstance(view, dict)}
+    for name, wanted in BEYOND_VIEWS.items():
+        if name not in views:
+            error(f"results file {path} has no view {name!r} (the tables cite the views {', '.join(BEYOND_VIEWS)})")
+        for key, value in wanted.items():
+            if views[name].get(key) != value:
+                error(f"results file {path} measured the {name!r} view's {key} {views[name].get(key)!r}, not the "
+                      f"{value!r} the tables cite")
+        goal = {key: (views[name].get("goal") or {}).get(key) for key in GOAL_FIELDS}
+        if goal != GOALS[name]:
+            error(f"results file {path} measured the {name!r} view against the goal {goal}, not the {GOALS[name]} "
+                  "the tables cite")
+
+
+def _tune_scenes(run: dict, path) -> None:
+    for size in EXPERIMENTS["tune"]["sizes"]:
+        studied = (run.get("per_scene") or {}).get(size) or {}
+        missing = [scene for scene in TUNE_SCENES if scene not in studied]
+        if missing:
+            error(f"results file {path} has no study of {', '.join(missing)} at {size} (the tables cite "
+                  f"{', '.join(TUNE_SCENES)})")
+
+
+# How each group's run is checked to have measured the scenes the tables describe.
+SCENE_CHECKS = {"seed": _full_dragon, "perf_quick": _full_dragon, "temporal": _full_dragon, "rays": _full_dragon,
+                "beyond": _beyond_views, "tune": _tune_scenes}
 
 
 TABLES = {
@@ -297,8 +428,172 @@ TABLES = {
     },
 }
 
+# ---------------------------------------------------------------------------------------------
+# Tables whose rows depend on the run: functions of the measurements, their cells fields of them
+# ---------------------------------------------------------------------------------------------
+def _ladder_rows(m):
+    return [[label] + [f"{{beyond.{view}_ladder_{metric}_{part}|{fmt}}}" for view in BEYOND_VIEWS
+                       for metric, fmt in (("rmse", "rmse"), ("bias", "bias"))]
+            for part, label in LADDER_PARTS.items()]
+
+
+def _knowledge(group, view, i) -> str:
+    """What a front row reads beyond one depth layer without margin."""
+    g = group[f"{view}_row{i}_guard_band"], group[f"{view}_row{i}_layers"], group[f"{view}_row{i}_fallback_rays"]
+    # HBAOParams reads an integer guard band as pixels and a float as a fraction of the larger side
+    band = f"{{beyond.{view}_row{i}_guard_band|" + ("g} px" if isinstance(g[0], int) else "percent} of the larger side")
+    parts = ([f"guard band {band}"] if g[0] else []) + \
+            ([f"{{beyond.{view}_row{i}_layers|g}} layers"] if g[1] > 1 else []) + \
+            ([f"{{beyond.{view}_row{i}_fallback_rays|g}} fallback rays"] if g[2] else [])
+    return ", ".join(parts) or "one layer"
+
+
+def _front_rows(m):
+    rows = []
+    for view in BEYOND_VIEWS:
+        group = m["beyond"]
+        for i in range(group[f"{view}_rows"]):
+            on_front, new = group[f"{view}_row{i}_pareto"], not group[f"{view}_row{i}_one_layer"]
+            if not (on_front or new):
+                continue
+            f = f"beyond.{view}_row{i}"
+            rows.append([VIEW_LABELS[view], f"`{{{f}_config}}`", _knowledge(group, view, i), f"{{{f}_ms_ao|ms}}",
+                         f"{{{f}_ms_blur|ms}}", f"{{{f}_rmse|rmse}}", f"{{{f}_bias|bias}}", "yes" if on_front else ""])
+    return rows
+
+
+def _meets(group, view, i) -> bool:
+    goal = GOALS[view]
+    return group[f"{view}_row{i}_rmse"] <= goal["rmse"] and (
+        goal["bias"] is None or abs(group[f"{view}_row{i}_bias"]) <= goal["bias"])
+
+
+def _row_summary(view, i) -> str:
+    f = f"beyond.{view}_row{i}"
+    return (f"`{{{f}_config}}`: {{{f}_ms_total|ms}} (AO {{{f}_ms_ao|ms}}, blur {{{f}_ms_blur|ms}}), "
+            f"RMSE {{{f}_rmse|rmse}}, bias {{{f}_bias|bias}}")
+
+
+def _goal_rows(m):
+    """Per view: the goal, the most accurate row within its time, the most accurate row at any time,
+    the fastest row that meets the goal's error, and whether a row meets it within the time: each
+    picked here from the measured rows."""
+    rows = []
+    group = m["beyond"]
+    for view, goal in GOALS.items():
+        measured = range(group[f"{view}_rows"])
+        within = [i for i in measured if group[f"{view}_row{i}_ms_total"] <= goal["ms"]]
+        meeting = [i for i in measured if _meets(group, view, i)]
+        best_within = min(within, key=lambda i: group[f"{view}_row{i}_rmse"], default=None)
+        most_accurate = min(measured, key=lambda i: group[f"{view}_row{i}_rmse"], default=None)
+        fastest = min(meeting, key=lambda i: group[f"{view}_row{i}_ms_total"], default=None)
+        text = f"RMSE ≤ {goal['rmse']:g}" + (f", \\|bias\\| ≤ {goal['bias']:g}" if goal["bias"] is not None else "") + \
+            f" within {goal['ms']:g} ms of AO and blur"
+        rows.append([VIEW_LABELS[view], text,
+                     "none" if best_within is None else _row_summary(view, best_within),
+                     "none" if most_accurate is None else _row_summary(view, most_accurate),
+                     "none" if fastest is None else _row_summary(view, fastest),
+                     "yes" if any(i in within for i in meeting) else "no"])
+    return rows
+
+
+def _rays_rows(m):
+    group = m["rays"]
+    options, orders = {}, []
+    for i in range(group["refs"]):
+        options.setdefault((group[f"ref{i}_bvh"], group[f"ref{i}_query"]), {})[group[f"ref{i}_order"]] = i
+        if group[f"ref{i}_order"] not in orders:
+            orders.append(group[f"ref{i}_order"])
+    if orders != list(RAY_ORDERS):
+        error(f"results file {group.path} traced in the orders {orders}, not the {list(RAY_ORDERS)} the table cites")
+    rows = []
+    for (bvh, query), by_order in options.items():
+        first = next(iter(by_order.values()))
+        rows.append([f"`{bvh}`", query] + [f"{{rays.ref{by_order[o]}_grays|g3}} ({{rays.ref{by_order[o]}_ms|ms}})"
+                                           if o in by_order else "" for o in RAY_ORDERS]
+                    + [f"{{rays.ref{first}_build_s|g3}} s"])
+    return rows
+
+
+RAY_ORDERS = {"rows": "rows of pixels", "tiles": "tiles of pixels"}
+
+
+def _hybrid_rows(m):
+    group = m["rays"]
+    return [[f"`{{rays.hybrid{i}_bvh}}`", f"`{{rays.hybrid{i}_slices}}`", f"{{rays.hybrid{i}_fallback_rays|g}}",
+             f"{{rays.hybrid{i}_pixels|percent}}", f"{{rays.hybrid{i}_slices_flagged|percent}}",
+             f"{{rays.hybrid{i}_rays|mrays}}", f"{{rays.hybrid{i}_ms|ms}}", f"{{rays.hybrid{i}_screen_ms|ms}}",
+             f"{{rays.hybrid{i}_grays|g3}}"] for i in range(group["hybrids"])]
+
+
+def _hybrid_error_rows(m):
+    return [[f"{{rays.acc{i}_image}}", f"{{rays.acc{i}_rmse_corrected|rmse}}", f"{{rays.acc{i}_rmse|rmse}}",
+             f"{{rays.acc{i}_bias|signed}}"] for i in range(m["rays"]["accs"])]
+
+
+def _tuned_rows(m):
+    group = m["tune"]
+
+    def value(i, key, fmt):
+        return f"{{tune.row{i}_{key}|{fmt}}}" if f"row{i}_{key}" in group else "—"
+
+    rows = []
+    for i in range(group["rows"]):
+        held = group.get(f"row{i}_generalises")
+        rows.append([f"{{tune.row{i}_scene}}", f"{{tune.row{i}_goal}}", f"{{tune.row{i}_trials|g}}",
+                     f"`{{tune.row{i}_chosen}}`" if f"row{i}_tuned_ms" in group else "none meets it",
+                     value(i, "tuned_ms", "ms"), value(i, "tuned_err", "rmse"), f"{{tune.row{i}_default_ms|ms}}",
+                     f"{{tune.row{i}_default_err|rmse}}", value(i, "held_tuned_ms", "ms"),
+                     value(i, "held_tuned_err", "rmse"), value(i, "held_default_ms", "ms"),
+                     value(i, "held_default_err", "rmse"), "—" if held is None else ("yes" if held else "no")])
+    return rows
+
+
+TABLES.update({
+    "ladder": {
+        "groups": ("beyond",),
+        "header": ["part of the error of 8×8 \"horizon\"", "Dragon 800×600: RMSE", "bias", "room 1920×1080: RMSE",
+                   "bias"],
+        "rows": _ladder_rows,
+    },
+    "front": {
+        "groups": ("beyond",),
+        "header": ["view", "configuration", "reads beyond one layer", "AO", "blur", "RMSE", "bias", "on the Pareto front"],
+        "rows": _front_rows,
+    },
+    "goals": {
+        "groups": ("beyond",),
+        "header": ["view", "goal", "most accurate within the time", "most accurate", "fastest that meets the error",
+                   "met"],
+        "rows": _goal_rows,
+    },
+    "rays": {
+        "groups": ("rays",),
+        "header": ["BVH", "query", "Grays/s, pixels in rows (time)", "Grays/s, pixels in tiles (time)", "BVH build"],
+        "rows": _rays_rows,
+    },
+    "hybrid": {
+        "groups": ("rays",),
+        "header": ["BVH", "slices flagged", "fallback rays", "pixels flagged", "slices flagged", "rays traced",
+                   "time", "of which screen space", "Grays/s"],
+        "rows": _hybrid_rows,
+    },
+    "hybrid_error": {
+        "groups": ("rays",),
+        "header": ["image", "RMSE (the reference's noise taken out)", "RMSE", "bias"],
+        "rows": _hybrid_error_rows,
+    },
+    "tuned": {
+        "groups": ("tune",),
+        "header": ["scene", "goal", "trials", "chosen", "tuned: AO + blur", "tuned RMSE", "default: AO + blur",
+                   "default RMSE",
+                   "held out: tuned ms", "tuned RMSE", "default ms", "default RMSE", "generalises"],
+        "rows": _tuned_rows,
+    },
+})
+
 # The files that hold tables.
-DOCUMENTS = ("README.md", "docs/performance.md")
+DOCUMENTS = ("README.md", "docs/performance.md", "docs/beyond_one_layer.md", "docs/tuning.md")
 PROVENANCE = ("device", "driver", "warp", "commit")
 
 
@@ -344,9 +639,7 @@ def load_run(group: str, path: Path) -> dict:
                   "commit)")
     if run.get("complete") is False:
         error(f"results file {path} is of a run that stopped before its end (\"complete\": false)")
-    scene, triangles = run.get("scene"), run.get("triangles")
-    if scene != DRAGON or triangles not in (None, DRAGON_TRIANGLES):
-        error(f"results file {path} measured {scene!r}, not the full Stanford Dragon ({DRAGON}) the tables cite")
+    SCENE_CHECKS[group](run, path)
     for key, wanted in EXPERIMENTS[group].items():
         if run.get(key) != wanted:
             error(f"results file {path} measured {key} {run.get(key)!r}, not the {wanted!r} the tables cite")
@@ -358,7 +651,8 @@ def load_run(group: str, path: Path) -> dict:
     return {**head, "measurements": _Group(measurements, path)}
 
 
-GROUP_SCRIPTS = {"seed": "benchmarks.seed_dragon", "perf_quick": "benchmarks.perf", "temporal": "benchmarks.temporal"}
+GROUP_SCRIPTS = {"seed": "benchmarks.seed_dragon", "perf_quick": "benchmarks.perf", "temporal": "benchmarks.temporal",
+                 "beyond": "benchmarks.beyond_one_layer", "rays": "benchmarks.rays", "tune": "benchmarks.tune_defaults"}
 
 
 def group_source(group: str, results_dir: Path) -> dict:
@@ -379,6 +673,12 @@ def group_source(group: str, results_dir: Path) -> dict:
           f"{', '.join(RECORD[group])} (the JSON of `python -m {GROUP_SCRIPTS[group]} --json FILE`)")
 
 
+def _command(text: str) -> str:
+    """A run's command with the folders of its absolute paths left out: they name the machine it ran
+    on, not the repository (``--figure /somewhere/out/dragon.png`` reads ``--figure dragon.png``)."""
+    return re.sub(r"(?<![\w.])/(?:[^\s/]+/)*(?=[^\s/]+)", "", str(text))
+
+
 def _note(sources: dict) -> str:
     """The line under a table: where each group's numbers came from."""
     by_file = {}
@@ -391,7 +691,7 @@ def _note(sources: dict) -> str:
             text = (f"transcribed into {where} from an earlier report of runs on the {src['device']} (its driver, Warp "
                     "version and commit were not recorded)")
         else:
-            text = (f"from {where} (`{src['source']}` on the {src['device']}, driver {src['driver']}, Warp "
+            text = (f"from {where} (`{_command(src['source'])}` on the {src['device']}, driver {src['driver']}, Warp "
                     f"{src['warp']}, commit {str(src['commit'])[:10]})")
         if len(by_file) > 1:
             label = " and ".join(GROUP_LABELS[g] for g in groups)
@@ -418,8 +718,9 @@ def render(name: str, results_dir: Path = RESULTS) -> str:
         return c(results) if callable(c) else cell(c, results)
 
     header = [text(c) for c in spec["header"]]
+    rows = spec["rows"](results["measurements"]) if callable(spec["rows"]) else spec["rows"]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    lines += ["| " + " | ".join(text(c) for c in row) + " |" for row in spec["rows"]]
+    lines += ["| " + " | ".join(text(c) for c in row) + " |" for row in rows]
     return "\n".join(lines) + "\n\n*" + _note(sources) + "*\n"
 
 

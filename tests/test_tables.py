@@ -15,7 +15,7 @@ import pytest
 from benchmarks import tables as tables_module
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCUMENTS = ("README.md", "docs/performance.md")
+DOCUMENTS = tables_module.DOCUMENTS
 KERNEL_FAMILY = "perf_quick_h100_kernel_family.json"
 
 
@@ -343,3 +343,165 @@ def test_ci_runs_the_readme_test_command():
     assert len(block) == 2 and "pytest" in block[1], block
     ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if "pytest" in line]
     assert [line.replace("pip install -q ", "pip install ") for line in ci] == [block[1]]
+
+
+# ---------------------------------------------------------------------------------------------
+# The runs of record of the ladder and front, the ray tracer and the tuning study
+# ---------------------------------------------------------------------------------------------
+RUN_HEAD = {k: v for k, v in HEAD.items() if k not in ("scene", "triangles")}
+
+
+def front_row(config, estimator, ms_ao, ms_blur, rmse, bias, layers=1, guard_band=0, fallback_rays=0):
+    return {"config": config, "estimator": estimator, "directions": 8, "steps": 8, "layers": layers,
+            "guard_band": guard_band, "fallback_rays": fallback_rays,
+            "one_layer": layers == 1 and not guard_band and not fallback_rays, "ms_ao": ms_ao, "ms_blur": ms_blur,
+            "ms_total": ms_ao + ms_blur, "rmse": rmse, "bias": bias, "clock": "cuda-events"}
+
+
+def beyond_view(view, scene, width, height, goal, rows, pareto, ladder_rmse, ladder_bias):
+    parts = ("sampling", "estimator", "guard_band", "layers", "rest", "total")
+    return {"view": view, "scene": scene, "width": width, "height": height, "rows": rows, "pareto": pareto,
+            **({"triangles": 871_414} if view == "dragon" else {}),
+            "ladder": {"estimator": "horizon 8x8", "samples": 32, "margin": 200, "layers": 4,
+                       "rmse": dict(zip(parts, ladder_rmse)), "bias": dict(zip(parts, ladder_bias))},
+            "goal": {**goal, "met": True, "best_within": None, "fastest_meeting": None, "most_accurate": None}}
+
+
+def beyond_run():
+    dragon = [front_row("horizon 8x8", "hbao", 0.1234, 0.0567, 0.0712, 0.0301),
+              front_row("horizon 12x12", "hbao", 0.3001, 0.0567, 0.0788, 0.0402),  # off the front, one layer: not shown
+              front_row("bitmask_layers 4x8 L2 gb0.1", "bitmask_layers", 0.3111, 0.0555, 0.0333, -0.0042, layers=2,
+                        guard_band=0.1)]
+    room = [front_row("horizon 4x4", "hbao", 0.4444, 0.1112, 0.1501, 0.1111),
+            front_row("horizon 8x8 gb0.1 fb2", "hbao", 1.4444, 0.1212, 0.0588, 0.0287, guard_band=0.1, fallback_rays=2)]
+    return {"source": "python -m benchmarks.beyond_one_layer .devdata --json b.json", **RUN_HEAD,
+            "command": "python -m benchmarks.beyond_one_layer .devdata --json b.json --figure /elsewhere/out/f.png",
+            "quick": False, "views": [
+                beyond_view("dragon", "dragon_vrip", 800, 600, {"ms": 0.5, "rmse": 0.035, "bias": None}, dragon,
+                            ["horizon 8x8", "bitmask_layers 4x8 L2 gb0.1"],
+                            (0.0411, 0.0822, 0.0, 0.0633, 0.0244, 0.0955), (0.021, 0.043, 0.0, -0.0312, -0.0071, 0.0257)),
+                beyond_view("room", "room", 1920, 1080, {"ms": 1.5, "rmse": 0.06, "bias": 0.03}, room,
+                            ["horizon 4x4", "horizon 8x8 gb0.1 fb2"],
+                            (0.0511, 0.1234, 0.0456, 0.0987, 0.0166, 0.1444), (0.03, 0.066, 0.0177, -0.0269, 0.002, 0.0888))]}
+
+
+def rays_run():
+    reference = [{"bvh": bvh, "order": order, "query": query, "rays": 1000, "ms": ms, "grays_per_s": 1000 / ms / 1e6,
+                  "bvh_build_s": build}
+                 for bvh, build in (("sah", 0.6543), ("lbvh", 0.0123)) for query in ("closest, quadratic", "any-hit, none")
+                 for order, ms in (("rows", 0.004321), ("tiles", 0.002468))]
+    hybrid = [{"bvh": "sah", "slices": slices, "fallback_rays": 8, "ms": ms, "screen_ms": 0.1516, "pixels_flagged": px,
+               "slices_flagged": sl, "rays": rays, "grays_per_s": gr}
+              for slices, ms, px, sl, rays, gr in (("auto", 9.876, 0.6543, 0.2109, 1_234_567, 0.1357),
+                                                   ("all", 20.01, 1.0, 1.0, 4_567_890, 0.2468))]
+    accuracy = [{"image": image, "rmse": rmse, "rmse_corrected": rmse - 0.001, "bias": bias, "reference_rays": 256}
+                for image, rmse, bias in (("screen", 0.0811, 0.0321), ("hybrid auto", 0.0722, 0.0432),
+                                          ("hybrid all", 0.0244, -0.00123))]
+    return {**RUN_HEAD, "command": "python -m benchmarks.rays .devdata --json rays.json", "scene": "dragon_vrip.ply.gz",
+            "triangles": 871_414, "resolution": [800, 600], "quick": False, "covered_pixels": 1000,
+            "reference_rays_per_pixel": 64, "reference": reference, "hybrid": hybrid, "accuracy": accuracy}
+
+
+def tune_run():
+    table = [{"size": "800x600", "scene": "dragon_vrip", "goal": "budget 0.1 ms", "trials": 77, "default_ms": 0.4321,
+              "default_err": 0.0766, "chosen": "none meets it (the JSON's message names the closest)"},
+             {"size": "800x600", "scene": "room", "goal": "budget 0.5 ms", "trials": 88, "default_ms": 0.8123,
+              "default_err": 0.1346, "chosen": "gtao 2x9", "tuned_ms": 0.4567, "tuned_err": 0.0987,
+              "held_tuned_ms": 0.5432, "held_tuned_err": 0.1012, "held_default_ms": 0.7777, "held_default_err": 0.1222,
+              "generalises": False}]
+    studies = {scene: {} for scene in ("dragon_vrip", "courtyard", "room")}
+    return {**RUN_HEAD, "command": "python -m benchmarks.tune_defaults data/tune_defaults.toml --out /elsewhere/td",
+            "sizes": ["800x600"], "budgets_ms": [0.1, 0.2, 0.5], "per_scene": {"800x600": studies}, "table": table}
+
+
+def land_new_runs(root):
+    results = root / "benchmarks" / "results"
+    for group, run in (("beyond", beyond_run()), ("rays", rays_run()), ("tune", tune_run())):
+        (results / tables_module.RECORD[group][0]).write_text(json.dumps(run, indent=1))
+
+
+def test_the_ladder_front_and_goals_are_the_runs_numbers(copy):
+    land_new_runs(copy)
+    assert tables("--root", str(copy)).returncode == 0
+    doc = copy / "docs" / "beyond_one_layer.md"
+    ladder, note = table_lines(doc, "ladder")
+    assert ladder["estimator (a horizon against \"a hit within R\" on one layer)"].endswith(
+        "| 0.082 | +0.043 | 0.123 | +0.066 |")
+    assert ladder["hidden layers and thickness (one layer against several, each with its back face)"].endswith(
+        "| 0.063 | −0.031 | 0.099 | −0.027 |")
+    assert "driver 999.12.34, Warp 9.8.7, commit 0123456789" in note
+    assert "--figure f.png" in note and "/elsewhere" not in note  # the run's machine's folders are not the repository's
+    front = [line for line in table_lines(doc, "front")[1].splitlines() if line.startswith("| the ")]
+    assert len(front) == 4 and not any("horizon 12x12" in line for line in front)
+    assert ("| the Dragon, 800×600 | `bitmask_layers 4x8 L2 gb0.1` | guard band 10.0 % of the larger side, 2 layers | "
+            "0.311 ms | 0.056 ms | 0.033 | −0.004 | yes |") in front
+    assert "| `horizon 8x8 gb0.1 fb2` | guard band 10.0 % of the larger side, 2 fallback rays | 1.44 ms |" in front[-1]
+    goals, _ = table_lines(doc, "goals")
+    # the Dragon's bitmask row meets RMSE <= 0.035 within 0.5 ms; the room's hybrid meets both bounds but takes 1.57 ms
+    assert goals["the Dragon, 800×600"].endswith(
+        "| `bitmask_layers 4x8 L2 gb0.1`: 0.367 ms (AO 0.311 ms, blur 0.056 ms), RMSE 0.033, bias −0.004 | yes |")
+    room = goals["the room, 1920×1080"]
+    assert room.endswith("| `horizon 8x8 gb0.1 fb2`: 1.57 ms (AO 1.44 ms, blur 0.121 ms), RMSE 0.059, bias +0.029 | no |")
+    assert "| `horizon 4x4`: 0.556 ms (AO 0.444 ms, blur 0.111 ms), RMSE 0.150, bias +0.111 |" in room
+
+    # the room's hybrid 0.2 ms faster: now within 1.5 ms, and the goal is met
+    edit(copy, tables_module.RECORD["beyond"][0],
+         lambda r: r["views"][1]["rows"][1].update(ms_ao=1.2222, ms_total=1.2222 + 0.1212))
+    run = tables("--check", "--root", str(copy))
+    assert run.returncode == 1 and run.stderr.strip() == (
+        "out of date (run python -m benchmarks.tables): docs/beyond_one_layer.md: front; docs/beyond_one_layer.md: goals")
+    assert tables("--root", str(copy)).returncode == 0
+    assert table_lines(doc, "goals")[0]["the room, 1920×1080"].endswith("| yes |")
+
+
+def test_the_ray_tracer_and_tuning_tables_are_the_runs_numbers(copy):
+    land_new_runs(copy)
+    assert tables("--root", str(copy)).returncode == 0
+    doc = copy / "docs" / "beyond_one_layer.md"
+    rays = [line for line in table_lines(doc, "rays")[1].splitlines() if line.startswith("| `")]
+    # 1000 rays in 4.321 µs and 2.468 µs: 0.231 and 0.405 Grays/s
+    assert rays == [f"| `{bvh}` | {query} | 0.231 (0.004 ms) | 0.405 (0.002 ms) | {build} s |"
+                    for bvh, build in (("sah", "0.654"), ("lbvh", "0.0123"))
+                    for query in ("closest, quadratic", "any-hit, none")]
+    hybrid = [line for line in table_lines(doc, "hybrid")[1].splitlines() if line.startswith("| `")]
+    assert hybrid[0] == "| `sah` | `auto` | 8 | 65.4 % | 21.1 % | 1.23 M | 9.88 ms | 0.152 ms | 0.136 |"
+    errors, _ = table_lines(doc, "hybrid_error")
+    assert errors["hybrid all"] == "| hybrid all | 0.023 | 0.024 | −0.00123 |"
+    tuned, note = table_lines(copy / "docs" / "tuning.md", "tuned")
+    assert tuned["dragon_vrip"] == ("| dragon_vrip | budget 0.1 ms | 77 | none meets it | — | — | 0.432 ms | 0.077 | — | — "
+                                    "| — | — | — |")
+    assert tuned["room"] == ("| room | budget 0.5 ms | 88 | `gtao 2x9` | 0.457 ms | 0.099 | 0.812 ms | 0.135 | 0.543 ms "
+                             "| 0.101 | 0.778 ms | 0.122 | no |")
+    assert "--out td" in note and "/elsewhere" not in note
+
+    edit(copy, tables_module.RECORD["tune"][0], lambda r: r["table"][1].update(held_tuned_err=0.0901))
+    edit(copy, tables_module.RECORD["rays"][0], lambda r: r["accuracy"][0].update(bias=-0.0123))
+    run = tables("--check", "--root", str(copy))
+    assert run.returncode == 1 and run.stderr.strip() == (
+        "out of date (run python -m benchmarks.tables): docs/beyond_one_layer.md: hybrid_error; docs/tuning.md: tuned")
+
+
+def test_a_new_run_that_is_not_the_experiment_is_refused_in_one_line(copy):
+    land_new_runs(copy)
+    beyond, rays, tune = (tables_module.RECORD[g][0] for g in ("beyond", "rays", "tune"))
+    cases = [
+        (beyond, lambda r: r["views"].pop(1), "has no view 'room' (the tables cite the views dragon, room)"),
+        (beyond, lambda r: r["views"][1].update(width=800, height=600),
+         "measured the 'room' view's width 800, not the 1920 the tables cite"),
+        (beyond, lambda r: r["views"][0]["goal"].update(rmse=0.05),
+         "measured the 'dragon' view against the goal {'ms': 0.5, 'rmse': 0.05, 'bias': None}"),
+        (beyond, lambda r: r.update(quick=True), "measured quick True, not the False the tables cite"),
+        (beyond, lambda r: r["views"][0]["ladder"]["rmse"].pop("rest"), "is not a run of benchmarks.beyond_one_layer"),
+        (rays, lambda r: r.update(triangles=1000), "not the full Stanford Dragon (dragon_vrip.ply.gz)"),
+        (rays, lambda r: r.update(resolution=[160, 120]), "measured resolution [160, 120], not the [800, 600]"),
+        (tune, lambda r: r["per_scene"]["800x600"].pop("courtyard"), "has no study of courtyard at 800x600"),
+        (tune, lambda r: r.update(budgets_ms=[0.2]), "measured budgets_ms [0.2], not the [0.1, 0.2, 0.5]"),
+    ]
+    results = copy / "benchmarks" / "results"
+    for name, change, message in cases:
+        original = (results / name).read_text()
+        path = edit(copy, name, change)
+        line = one_line(tables("--check", "--root", str(copy)))
+        assert line.startswith(f"tables.py: error: results file {path} ") and message in line, line
+        (results / name).write_text(original)
+    assert tables("--root", str(copy)).returncode == 0
