@@ -363,8 +363,8 @@ class LadderResult:
 
     def parts(self, metric: str = "rmse") -> dict:
         """The error split along the ladder: ``sampling``, ``estimator``, ``guard_band``, ``layers``,
-        ``rest`` (each the RMSE, or with ``metric="bias"`` the mean signed difference, of the later
-        image minus the earlier, over ``mask``) and ``total`` (the estimate, or without one the
+        ``rest`` (each the RMSE, or with ``metric="bias"`` the mean signed difference, of the
+        earlier image minus the later, over ``mask``: positive where the earlier is too bright) and ``total`` (the estimate, or without one the
         converged value, against the reference). Parts whose images were not computed are left out.
         The biases add up to the total bias; the RMSEs do not add (the parts can correlate)."""
         if metric not in ("rmse", "bias"):
