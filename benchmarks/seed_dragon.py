@@ -25,6 +25,10 @@ from hbao_warp.composite import composite
 from hbao_warp.pipeline import time_frame
 from hbao_warp.raster import Rasterizer
 
+# The angle bias the seed's experiment is run at, as data/dragon.toml pins it (HBAOParams
+# defaulted to it when the results of record were first measured).
+SEED_ANGLE_BIAS = 10.0
+
 SEED_MS = {(8, 8): 7.9, (16, 16): 26.9}
 
 
@@ -59,7 +63,8 @@ def main():
     for d, s in [(8, 8), (16, 16)]:
         per_form = {}
         for form in ("split", "horizon"):
-            params = HBAOParams(directions=d, steps=s, normal_rays=1, formulation=form, radius=radius)
+            params = HBAOParams(directions=d, steps=s, normal_rays=1, formulation=form, radius=radius,
+                                angle_bias=SEED_ANGLE_BIAS)
             # Each stage's buffers made once, as a frame makes them, so that what is timed is the
             # stage's kernels, not allocations and argument packing.
             plan = AOPlan(g, params, device=dev)

@@ -86,7 +86,11 @@ class HBAOParams:
     angle_bias:
         Degrees in [0, 60]. The horizon starts this far above the tangent, which suppresses
         self-occlusion on tessellated surfaces; the result is renormalised by ``1 / (1 - sin bias)``
-        so an open plane stays at A = 1. The DX10 sample used 30 degrees; 0 is unbiased.
+        so an open plane stays at A = 1. The DX10 sample used 30 degrees; 0 is unbiased. Default 0
+        (10 before): tuned against the ray tracer at 800 x 600 on an H200
+        (benchmarks/results/tune_defaults_h200.json), every HBAO configuration the studies chose,
+        per scene (the Dragon, the courtyard) and across scenes with held-out views, had a bias
+        between 0.3 and 2.2 degrees, and 10 degrees darkened nothing that the reference does not.
     attenuation:
         ``"quadratic"`` ``W = 1 - r^2/R^2`` (default), ``"linear"`` ``W = 1 - r/R``, ``"none"``.
     formulation:
@@ -177,7 +181,7 @@ class HBAOParams:
     directions: int = 8
     steps: int = 8
     radius: float | None = None
-    angle_bias: float = 10.0
+    angle_bias: float = 0.0
     attenuation: str = "quadratic"
     formulation: str = "horizon"
     normal_rays: int = 1
