@@ -90,7 +90,8 @@ class HBAOParams:
         (10 before): tuned against the ray tracer at 800 x 600 on an H200
         (benchmarks/results/tune_defaults_h200.json), every HBAO configuration the studies chose,
         per scene (the Dragon, the courtyard) and across scenes with held-out views, had a bias
-        between 0.3 and 2.2 degrees, and 10 degrees darkened nothing that the reference does not.
+        between 0.3 and 2.2 degrees: the bias removes occlusion the reference sees. The seed's
+        experiment (data/dragon.toml) pins 10.
     attenuation:
         ``"quadratic"`` ``W = 1 - r^2/R^2`` (default), ``"linear"`` ``W = 1 - r/R``, ``"none"``.
     formulation:
