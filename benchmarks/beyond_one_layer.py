@@ -215,7 +215,7 @@ def error_figure(view, images, path, budget_ms: float) -> str | None:
     in_budget = [r for r in new if r["ms_total"] <= budget_ms]
     best_old = min(r["rmse"] for r in old)
     second = min(in_budget, key=lambda r: r["rmse"]) if in_budget else None
-    if second is None or second["rmse"] >= best_old:
+    if second is None or second["rmse"] >= best_old - 0.005:
         second = min(new, key=lambda r: r["rmse"])
     same_time = [r for r in old if r["ms_total"] <= second["ms_total"]]
     first = min(same_time, key=lambda r: r["rmse"]) if same_time else min(old, key=lambda r: r["ms_total"])

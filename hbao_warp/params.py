@@ -86,12 +86,14 @@ class HBAOParams:
     angle_bias:
         Degrees in [0, 60]. The horizon starts this far above the tangent, which suppresses
         self-occlusion on tessellated surfaces; the result is renormalised by ``1 / (1 - sin bias)``
-        so an open plane stays at A = 1. The DX10 sample used 30 degrees; 0 is unbiased. Default 0
-        (10 before): tuned against the ray tracer at 800 x 600 on an H200
+        so an open plane stays at A = 1. The DX10 sample used 30 degrees; 0 is unbiased. Default
+        0.5 (10 before): tuned against the ray tracer at 800 x 600
         (benchmarks/results/tune_defaults_h200.json), every HBAO configuration the studies chose,
-        per scene (the Dragon, the courtyard) and across scenes with held-out views, had a bias
-        between 0.3 and 2.2 degrees: the bias removes occlusion the reference sees. The seed's
-        experiment (data/dragon.toml) pins 10.
+        per scene and across scenes with held-out views, had a bias between 0.3 and 2.2 degrees;
+        at the same directions and steps, 10 degrees left the Dragon's 8x8 "horizon" at RMSE 0.073
+        where 0 gives 0.051 (benchmarks/results/beyond_one_layer_*.json): the bias removes
+        occlusion the reference sees. Half a degree, not 0, so that float32 rounding on an open
+        plane still rounds to A = 1 exactly. The seed's experiment (data/dragon.toml) pins 10.
     attenuation:
         ``"quadratic"`` ``W = 1 - r^2/R^2`` (default), ``"linear"`` ``W = 1 - r/R``, ``"none"``.
     formulation:
@@ -182,7 +184,7 @@ class HBAOParams:
     directions: int = 8
     steps: int = 8
     radius: float | None = None
-    angle_bias: float = 0.0
+    angle_bias: float = 0.5
     attenuation: str = "quadratic"
     formulation: str = "horizon"
     normal_rays: int = 1

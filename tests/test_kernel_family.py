@@ -42,7 +42,9 @@ def test_every_estimator_is_bit_identical_to_the_kernels_it_replaced(gbuffers, s
     before = np.load(BEFORE)
     gb = gbuffers[scene]
     for name, kw in CASES.items():
-        image = hw.hbao_raw(gb, hw.HBAOParams(directions=6, steps=5, seed=3, **kw), device="cpu").numpy()
+        # The kernels replaced ran at the angle bias then the default, 10 degrees.
+        settings = {"angle_bias": 10.0, **kw}
+        image = hw.hbao_raw(gb, hw.HBAOParams(directions=6, steps=5, seed=3, **settings), device="cpu").numpy()
         np.testing.assert_array_equal(image, before[f"{scene}/{name}"], err_msg=f"{scene}/{name}")
     _, bent = gtao(gb, hw.HBAOParams(directions=6, steps=5, seed=3, estimator="gtao"), device="cpu")
     np.testing.assert_array_equal(bent.numpy(), before[f"{scene}/gtao_bent"], err_msg=f"{scene}/gtao_bent")

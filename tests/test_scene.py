@@ -356,8 +356,9 @@ def test_dragon_descriptions_are_the_seed_experiment(name, directions):
     cfg = load_config(DATA_FILES / f"{name}.toml")  # checked without the mesh: it need not be here
     assert resolve_mesh_path(cfg["scene"]["mesh"], DATA_FILES) == data_dir() / "stanford" / "dragon_vrip.ply.gz"
     assert (cfg["camera"]["width"], cfg["camera"]["height"]) == (800, 600)
+    # The angle bias pinned: the seed's experiment was measured at 10 degrees, the default then.
     assert cfg["params"] == {"formulation": "split", "directions": directions, "steps": directions,
-                             "normal_rays": 1, "radius_fraction": 0.25}
+                             "normal_rays": 1, "radius_fraction": 0.25, "angle_bias": 10.0}
 
 
 def test_mesh_description_relative_path_and_explicit_camera(tmp_path):

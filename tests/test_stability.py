@@ -366,9 +366,12 @@ def test_float32_self_occlusion_grows_with_the_focal_length_not_the_depth():
             a = hbao_raw(g, HBAOParams(angle_bias=0.0), radius=8 * z / intr[0], device=DEVICE).numpy()
             worst[fov, z] = (1.0 - a.min()) / intr[0]
             assert worst[fov, z] < 4e-7, (fov, z, worst[fov, z])
-            # The default bias keeps it at 1 up to fx ~ 1e5..1e6 (fx = 4.6e5 here at the narrowest).
-            a = hbao_raw(g, HBAOParams(), radius=8 * z / intr[0], device=DEVICE).numpy()
-            assert a.min() > 1.0 - 1e-6
+            # The default bias (0.5 degrees) keeps it at 1 up to fx ~ 5e3 (fov 0.4 here), 10 degrees
+            # up to fx ~ 5e5 (4.6e5 at the narrowest).
+            biases = (10.0,) if fov < 0.1 else (10.0, HBAOParams().angle_bias)
+            for bias in biases:
+                a = hbao_raw(g, HBAOParams(angle_bias=bias), radius=8 * z / intr[0], device=DEVICE).numpy()
+                assert a.min() == 1.0, (fov, z, bias)
     # The error is a property of the focal length: it does not change with depth...
     for fov in (40.0, 0.4, 0.004):
         assert 0.25 < worst[fov, 1e-3] / max(worst[fov, 1e6], 1e-12) < 4.0

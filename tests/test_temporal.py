@@ -163,7 +163,8 @@ def test_reuse_against_the_ray_traced_reference(courtyard):
     scene, last, g = courtyard
     cameras = [_orbit(last, 2.0 * (k - 7), 1.0 + 0.015 * (7 - k)) for k in range(8)]
     mask = covered(g)
-    p = HBAOParams()
+    # At the angle bias the temporal results of record were measured at (benchmarks/temporal.py).
+    p = HBAOParams(angle_bias=10.0)
     radius = p.resolve_radius(scene.width)
     ref = reference_ao(scene, last, radius, samples=128, gbuffer=g, device=DEVICE, sampler="stratified")
     assert math.sqrt(np.mean(ref.stderr[mask] ** 2)) < 0.01  # small against the differences below

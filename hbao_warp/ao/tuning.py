@@ -12,7 +12,7 @@ the choice to the compiler.
 # candidates against each other.
 GENERATED_REGISTERS = {
     "split": 64,
-    "horizon": ((3840 * 2160, 1 << 40, 48),),
+    "horizon": ((1920 * 1080, 1 << 40, 48),),
 }
 
 # Register caps of the lean "horizon" kernels by (fast math, layout), where no size band applies.
