@@ -49,7 +49,7 @@ RECORD = {
     "seed": ("seed_dragon.json", TRANSCRIBED),
     "perf_quick": ("perf_quick.json", "perf_quick_h100_kernel_family.json"),
     "temporal": ("temporal.json", TRANSCRIBED),
-    "beyond": ("beyond_one_layer_h200.json",),
+    "beyond": ("beyond_one_layer_h100.json", "beyond_one_layer_h200.json"),
     "rays": ("rays_h200.json",),
     "tune": ("tune_defaults_h200.json",),
 }
