@@ -483,11 +483,12 @@ def test_render_of_an_all_background_frame_is_sky_and_unoccluded():
 # Invariance and reproducibility
 # ---------------------------------------------------------------------------------------------
 # Scaling the scene, the camera and the radius by s leaves AO unchanged up to float32 rounding of
-# the scaled vertices. Measured on the courtyard at 64 x 48, s in {1e-3, 1e-1, 1e1, 1e3}, raw and
-# blurred: mean |difference| <= 5.4e-7 (horizon) and <= 4.1e-6 (split); horizon's largest is
-# 4.2e-5; at most 1 pixel in 3072 (split, raw) differs by more than 1e-3 (a sample flipping
-# across the horizon or across R), by 0.011.
-SCALE_TOL = {"mean_abs": 2e-5, "frac_over_1e-3": 0.002, "max_abs_horizon": 1e-3}
+# the scaled vertices. Measured on the courtyard at 64 x 48, s in {1e-3, 1e-1, 1e1, 1e3, 1e6}, raw
+# and blurred, at the default angle bias (0.5 degrees): mean |difference| <= 4.8e-7 (horizon) and
+# <= 1.3e-5 (split); horizon's largest is 3.4e-5; at most 1 pixel in 3072 (split, raw) differs by
+# more than 1e-3 (a sample flipping across the horizon or across R), by 0.039, which the blur
+# spreads over 10 pixels above 1e-3 (largest 0.0081).
+SCALE_TOL = {"mean_abs": 4e-5, "frac_over_1e-3": {"raw": 0.002, "blurred": 0.006}, "max_abs_horizon": 1e-3}
 
 
 @pytest.mark.parametrize("s", [1e-3, 1e-1, 1e1, 1e3])
@@ -508,7 +509,7 @@ def test_scaling_scene_and_radius_together_leaves_ao_unchanged(s):
                 x, y = getattr(a1, which).numpy(), getattr(a_s, which).numpy()
                 diff = np.abs(x.astype(np.float64) - y)
                 assert diff.mean() < SCALE_TOL["mean_abs"], (formulation, normals, which, diff.mean())
-                assert np.mean(diff > 1e-3) < SCALE_TOL["frac_over_1e-3"], (formulation, normals, which)
+                assert np.mean(diff > 1e-3) < SCALE_TOL["frac_over_1e-3"][which], (formulation, normals, which)
                 if formulation == "horizon":
                     assert diff.max() < SCALE_TOL["max_abs_horizon"]
             assert a1.raw.numpy()[g1.mask.numpy()].mean() < 0.97  # there is occlusion to compare
