@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.common import BenchmarkParser, describe_device, parse_size, pick_device, print_table, provenance, write_json
-from benchmarks.tune_defaults import DEFAULT_CONFIG, _at_defaults
+from benchmarks.tune_defaults import DEFAULT_CONFIG, _at_defaults, study_views
 
 # name -> the changes to HBAOParams' defaults it makes.
 CANDIDATES = {
@@ -47,18 +47,15 @@ def main(argv=None) -> int:
         os.environ["HBAO_WARP_DATA"] = str(args.data_dir.resolve())
 
     from hbao_warp.params import HBAOParams
-    from hbao_warp.tune import Evaluator, TuneView, load_tune_config, orbit_views, params_for, resolve_views
+    from hbao_warp.tune import Evaluator, TuneView, orbit_views, params_for
 
     dev = pick_device(args.device)
     device_line = describe_device(dev)
     print(f"device: {device_line}", flush=True)
-    try:
-        kwargs = load_tune_config(args.config)
-        train = resolve_views(kwargs.pop("views"), args.config.parent)
-        held_scenes = resolve_views(kwargs.pop("holdout"), args.config.parent, "holdout")
-    except (ValueError, OSError) as exc:
-        print(f"defaults_check: {exc}", file=sys.stderr)
+    study = study_views(args.config, "defaults_check")
+    if study is None:
         return 2
+    kwargs, train, held_scenes = study
     size = (64, 48) if args.quick else args.size
     train = _at_defaults(train, size, TuneView, HBAOParams)
     held = _at_defaults(held_scenes, size, TuneView, HBAOParams) + orbit_views(train, 1, kwargs.get("orbit_degrees", 15.0))

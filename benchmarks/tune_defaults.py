@@ -47,6 +47,21 @@ TIME_TOLERANCE = 0.05
 QUICK = {"size": (40, 30), "reference_samples": 16, "repeats": 3, "warmup": 1, "trials": 6}
 
 
+def study_views(config: Path, script: str):
+    """``(settings, training views, held-out scenes)`` of the study ``config`` (its [tune] table
+    less the views), or None after one line naming ``script`` and the problem on stderr."""
+    from hbao_warp.tune import load_tune_config, resolve_views
+
+    try:
+        kwargs = load_tune_config(config)
+        train = resolve_views(kwargs.pop("views"), config.parent)
+        held = resolve_views(kwargs.pop("holdout"), config.parent, "holdout") if "holdout" in kwargs else []
+    except (ValueError, OSError) as exc:
+        print(f"{script}: {exc}", file=sys.stderr)
+        return None
+    return kwargs, train, held
+
+
 def _at_defaults(views, size, TuneView, HBAOParams):
     """The views at ``size`` with the current HBAOParams defaults at their own radius."""
     out = []
@@ -145,19 +160,15 @@ def main(argv=None) -> int:
         os.environ["HBAO_WARP_DATA"] = str(args.data_dir.resolve())
 
     from hbao_warp.params import HBAOParams
-    from hbao_warp.tune import DEFAULT_SPACE, Evaluator, TuneView, load_tune_config, resolve_views, tune
+    from hbao_warp.tune import DEFAULT_SPACE, Evaluator, TuneView, tune
 
     dev = pick_device(args.device)
     device_line = describe_device(dev)
     print(f"device: {device_line}", flush=True)
-    try:
-        kwargs = load_tune_config(args.config)
-        base_dir = args.config.parent
-        train_all = resolve_views(kwargs.pop("views"), base_dir)
-        held_scenes = resolve_views(kwargs.pop("holdout"), base_dir, "holdout") if "holdout" in kwargs else []
-    except (ValueError, OSError) as exc:
-        print(f"tune_defaults: {exc}", file=sys.stderr)
+    study = study_views(args.config, "tune_defaults")
+    if study is None:
         return 2
+    kwargs, train_all, held_scenes = study
     space = kwargs.pop("space", None)
     orbit = kwargs.pop("holdout_orbit", 2)
     degrees = kwargs.pop("orbit_degrees", 15.0)

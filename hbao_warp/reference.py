@@ -298,50 +298,27 @@ def _trace_batch(
     eps_rel: float,
     eps_abs: float,
     anyhit: int,
-    acc_sum: wp.array2d(dtype=wp.float64),
-    acc_sq: wp.array2d(dtype=wp.float64),
-    acc_batch_sq: wp.array2d(dtype=wp.float64),
-):
-    """One batch over the image in rows: thread (j, i) is pixel (i, j)."""
-    j, i = wp.tid()
-    if not mask[j, i]:
-        return
-    sums = _trace_pixel(mesh, depth, normal, intr, i, j, radius, weighting, attenuation, stratified, batch,
-                        batch_seed, eps_rel, eps_abs, anyhit)
-    _accumulate(j, i, sums, acc_sum, acc_sq, acc_batch_sq)
-
-
-@wp.kernel
-def _trace_batch_tiles(
-    mesh: wp.uint64,
-    depth: wp.array2d(dtype=wp.float32),
-    normal: wp.array2d(dtype=wp.vec3),
-    mask: wp.array2d(dtype=wp.bool),
-    intr: wp.vec4,
-    radius: float,
-    weighting: int,
-    attenuation: int,
-    stratified: int,
-    batch: int,
-    batch_seed: int,
-    eps_rel: float,
-    eps_abs: float,
-    anyhit: int,
     tile: int,
     acc_sum: wp.array2d(dtype=wp.float64),
     acc_sq: wp.array2d(dtype=wp.float64),
     acc_batch_sq: wp.array2d(dtype=wp.float64),
 ):
-    """:func:`_trace_batch` with consecutive threads in ``tile`` x ``tile`` pixel blocks, so that
-    the rays a warp traces together start close together and meet the same BVH nodes."""
+    """One batch over the image, launched 1-D: ``tile`` 0 takes the pixels in rows; else
+    consecutive threads take ``tile`` x ``tile`` pixel blocks, so that the rays a warp traces
+    together start close together and meet the same BVH nodes. Each pixel's rays are the same
+    either way."""
     t = wp.tid()
-    per_tile = tile * tile
-    tiles_x = (depth.shape[1] + tile - 1) / tile
-    block = t / per_tile
-    within = t - block * per_tile
-    j = (block / tiles_x) * tile + within / tile
-    i = (block - (block / tiles_x) * tiles_x) * tile + (within - (within / tile) * tile)
-    if i >= depth.shape[1] or j >= depth.shape[0]:
+    width = depth.shape[1]
+    j = t / width
+    i = t - j * width
+    if tile > 0:
+        per_tile = tile * tile
+        tiles_x = (width + tile - 1) / tile
+        block = t / per_tile
+        within = t - block * per_tile
+        j = (block / tiles_x) * tile + within / tile
+        i = (block - (block / tiles_x) * tiles_x) * tile + (within - (within / tile) * tile)
+    if i >= width or j >= depth.shape[0]:
         return
     if not mask[j, i]:
         return
@@ -540,13 +517,12 @@ class RayTracer:
         inputs = [self.mesh.id, self.depth, self.normal, self.mask, wp.vec4(*self.gbuffer.intrinsics), self.radius,
                   WEIGHTING_CODE[self.weighting], ATTENUATION_CODE[self.attenuation], int(stratified), rays,
                   _batch_seed(seed, batch_index), EPS_REL, self.eps_abs, int(self.anyhit)]
+        height, width = self.shape
         if self.order == "rows":
-            wp.launch(_trace_batch, dim=self.shape, device=self.device, inputs=inputs + self.acc)
+            tile, dim = 0, height * width
         else:
-            height, width = self.shape
-            tiles = -(-height // RAY_TILE) * -(-width // RAY_TILE)
-            wp.launch(_trace_batch_tiles, dim=tiles * RAY_TILE * RAY_TILE, device=self.device,
-                      inputs=inputs + [RAY_TILE] + self.acc)
+            tile, dim = RAY_TILE, -(-height // RAY_TILE) * -(-width // RAY_TILE) * RAY_TILE * RAY_TILE
+        wp.launch(_trace_batch, dim=dim, device=self.device, inputs=inputs + [tile] + self.acc)
 
     def statistics(self, batches: int, batch: int, stratified: bool = True, target_stderr: float | None = None) -> None:
         """``visibility`` and ``stderr`` from the sums of ``batches`` launches of ``batch`` rays, and
