@@ -47,6 +47,7 @@ and keeps every finished trial exactly once. Each evaluation is also appended to
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io as _stdio
 import json
@@ -663,6 +664,74 @@ def evaluation_log_path(storage) -> Path | None:
     return p.with_name(p.name + ".evaluations.jsonl")
 
 
+def repair_cut_line(path: Path | None) -> bool:
+    """Drop a last line that a killed writer left without its newline (``path`` a journal or the
+    evaluation log); True where one was dropped. Left in place, the next record appended would be
+    glued to it and lost with it. Called by :func:`tune` before any worker starts, so that no other
+    process of the study is writing."""
+    if path is None or not Path(path).is_file():
+        return False
+    with open(path, "rb+") as f:
+        f.seek(0, os.SEEK_END)
+        size = f.tell()
+        if size == 0:
+            return False
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return False
+        # The last newline: read back in blocks from the end (a cut line is short).
+        end, block = size, 1 << 16
+        while end > 0:
+            start = max(0, end - block)
+            f.seek(start)
+            chunk = f.read(end - start)
+            k = chunk.rfind(b"\n")
+            if k >= 0:
+                f.truncate(start + k + 1)
+                return True
+            end = start
+        f.truncate(0)
+        return True
+
+
+def _repair_study_files(journal: Path) -> None:
+    """:func:`repair_cut_line` on the journal and its evaluation log, holding the journal's own
+    lock, so that a worker of the study still writing elsewhere (a shared disk) is not cut."""
+    from optuna.storages.journal import JournalFileBackend
+
+    try:
+        from optuna.storages.journal._file import get_lock_file
+
+        lock = get_lock_file(JournalFileBackend(str(journal))._lock)
+    except (ImportError, AttributeError):  # another Optuna's internals: repair without the lock
+        lock = contextlib.nullcontext()
+    with lock:
+        for path in (journal, evaluation_log_path(journal)):
+            repair_cut_line(path)
+
+
+def _backfill_log(study, log: Path | None) -> int:
+    """Append to the evaluation log the finished trials it lacks (a run killed between a trial's
+    tell and its log line); returns how many."""
+    if log is None:
+        return 0
+    logged = set()
+    if log.is_file():
+        for line in log.read_text().splitlines():
+            try:
+                logged.add(json.loads(line)["trial"])
+            except (ValueError, KeyError, TypeError):
+                continue
+    added = 0
+    for t in study.get_trials(deepcopy=False):
+        if t.state.name == "COMPLETE" and t.number not in logged:
+            _append_line(log, {"trial": t.number, "values": list(t.values), "pid": t.user_attrs.get("pid"),
+                               "host": t.user_attrs.get("host"), "device": t.user_attrs.get("device"),
+                               "recovered": True})
+            added += 1
+    return added
+
+
 def _append_line(path: Path | None, record: dict) -> None:
     if path is None:
         return
@@ -1065,6 +1134,8 @@ def tune(
         evaluator = Evaluator(device=devices[0], **settings)  # checks repeats and the reference settings
 
     opened = open_storage(storage)
+    if storage is not None and not _is_url(storage):
+        _repair_study_files(Path(storage).expanduser())
     fingerprint = _fingerprint(train, knobs, cost, {k: str(settings[k]) for k in
                                                     ("reference_samples", "reference_stderr", "reference_seed")})
     try:
@@ -1083,6 +1154,7 @@ def tune(
     elif held_by != fingerprint:
         raise ValueError(f"storage {str(storage)!r} already holds study {study_name!r} for other views, space, cost or "
                          "reference settings; give another storage or study_name")
+    _backfill_log(study, evaluation_log_path(storage))
 
     deadline = None if time_limit_s is None else time.time() + float(time_limit_s)
     spec = _WorkerSpec(study_name, None if storage is None else str(storage), train, knobs, trials, seed, settings,

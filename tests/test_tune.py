@@ -491,3 +491,31 @@ def test_tune_defaults_runs_its_studies_and_reports_tuned_against_default(tmp_pa
     rows = [r for r in report["table"] if r["goal"] == "equal time"]
     assert [r["scene"] for r in rows] == ["courtyard", "room", "across"]
     assert "tuned against default" in run.stdout and "defaults at 40x30" in run.stdout
+
+
+def test_a_record_cut_by_a_kill_is_dropped_and_the_log_backfilled(tmp_path):
+    """A run killed inside a write leaves a last line without its newline, in the journal or the
+    evaluation log: tune drops it before resuming (else the next record is glued to it and lost),
+    and a trial finished but not yet logged when the kill came gets its line back."""
+    from hbao_warp.tune import _backfill_log, repair_cut_line
+
+    journal = tmp_path / "study.journal"
+    journal.write_bytes(b'{"op": 1}\n{"op": 2}\n{"op": 3, "cu')
+    assert repair_cut_line(journal) and journal.read_bytes() == b'{"op": 1}\n{"op": 2}\n'
+    assert not repair_cut_line(journal) and journal.read_bytes() == b'{"op": 1}\n{"op": 2}\n'
+    journal.write_bytes(b'{"no newline at all"')
+    assert repair_cut_line(journal) and journal.read_bytes() == b""
+    assert not repair_cut_line(tmp_path / "missing.journal")
+
+    storage = tmp_path / "s.journal"
+    study = optuna.create_study(storage=open_storage(storage), study_name="s", directions=["minimize", "minimize"])
+    for k in range(3):
+        trial = study.ask()
+        study.tell(trial, [float(k), 1.0 / (k + 1)])
+    log = evaluation_log_path(storage)
+    log.write_text(json.dumps({"trial": 1, "values": [1.0, 0.5]}) + "\n")
+    assert _backfill_log(study, log) == 2
+    lines = [json.loads(line) for line in log.read_text().splitlines()]
+    assert sorted(e["trial"] for e in lines) == [0, 1, 2]
+    assert {e["trial"]: e["values"] for e in lines}[2] == [2.0, 1.0 / 3.0]
+    assert _backfill_log(study, log) == 0
