@@ -48,10 +48,9 @@ from .reference import (
     _batch_stats,
     _validate,
     falloff,
-    hemisphere_dir,
-    ray_start,
+    next_direction,
+    ray_batch,
     reference_ao,
-    stratified_pair,
 )
 from .scene import check_scene_and_camera
 
@@ -159,29 +158,14 @@ def _march_batch(
         return
     # The reference's point, frame, offsets and random numbers (reference._trace_batch), draw for draw.
     # The G-buffer has no mesh, so no mesh rounding term: eps_abs 0.
-    ray = ray_start(depth, normal, intr, i, j, radius, eps_rel, 0.0)
-    frame = ray.frame
-    eps = ray.eps
-    origin = ray.origin
-    state = wp.rand_init(batch_seed, j * depth.shape[1] + i)
-    shift1 = wp.randf(state)
-    shift2 = wp.randf(state)
-    inv_batch = 1.0 / float(batch)
-
+    rays = ray_batch(depth, normal, intr, i, j, radius, eps_rel, 0.0, batch_seed, batch)
+    eps = rays.ray.eps
     s = float(0.0)
     s2 = float(0.0)
     for k in range(batch):
-        u1 = float(0.0)
-        u2 = float(0.0)
-        if stratified == 1:
-            pair = stratified_pair(k, inv_batch, shift1, shift2)
-            u1 = pair[0]
-            u2 = pair[1]
-        else:
-            u1 = wp.randf(state)
-            u2 = wp.randf(state)
-        d = frame * hemisphere_dir(u1, u2, weighting)
-        start = origin + d * eps
+        rays = next_direction(rays, k, stratified, weighting)
+        d = rays.d
+        start = rays.ray.origin + d * eps
         length = radius - eps
         # Clip to the near plane: nothing in front of it is in any buffer.
         z0 = -start[2]

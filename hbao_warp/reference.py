@@ -213,6 +213,51 @@ def stratified_pair(k: int, inv_batch: float, shift1: float, shift2: float) -> w
     return wp.vec2(u1 - wp.floor(u1), u2 - wp.floor(u2))
 
 
+@wp.struct
+class RayBatch:
+    """One pixel's batch of hemisphere rays as the reference draws them (:func:`ray_batch`): where
+    they start, the noise state, the stratified set's shift, and the last direction drawn."""
+
+    ray: RayStart
+    state: wp.uint32
+    shift1: float
+    shift2: float
+    inv_batch: float
+    d: wp.vec3
+
+
+@wp.func
+def ray_batch(depth: wp.array2d(dtype=wp.float32), normal: wp.array2d(dtype=wp.vec3), intr: wp.vec4, i: int, j: int,
+              radius: float, eps_rel: float, eps_abs: float, batch_seed: int, batch: int) -> RayBatch:
+    """The batch of ``batch`` rays at pixel (i, j), noise seeded by ``batch_seed`` and the pixel."""
+    b = RayBatch()
+    b.ray = ray_start(depth, normal, intr, i, j, radius, eps_rel, eps_abs)
+    state = wp.rand_init(batch_seed, j * depth.shape[1] + i)
+    # Cranley-Patterson shift of the stratified point set (drawn for random sampling too).
+    b.shift1 = wp.randf(state)
+    b.shift2 = wp.randf(state)
+    b.state = state
+    b.inv_batch = 1.0 / float(batch)
+    return b
+
+
+@wp.func
+def next_direction(b: RayBatch, k: int, stratified: int, weighting: int) -> RayBatch:
+    """``b`` with ray ``k``'s direction in ``b.d``: point k of the stratified set, or (``stratified``
+    0) two random draws, which advance ``b.state``."""
+    u = wp.vec2(0.0)
+    if stratified == 1:
+        u = stratified_pair(k, b.inv_batch, b.shift1, b.shift2)
+    else:
+        state = b.state
+        u1 = wp.randf(state)
+        u2 = wp.randf(state)
+        b.state = state
+        u = wp.vec2(u1, u2)
+    b.d = b.ray.frame * hemisphere_dir(u[0], u[1], weighting)
+    return b
+
+
 @wp.func
 def _trace_pixel(
     mesh: wp.uint64,
@@ -235,32 +280,15 @@ def _trace_pixel(
 
     ``anyhit`` 1: without attenuation a ray asks only whether anything lies within R, so the
     first hit the BVH finds ends it (the same answer as the closest hit's, found sooner)."""
-    ray = ray_start(depth, normal, intr, i, j, radius, eps_rel, eps_abs)
-    frame = ray.frame
-    eps = ray.eps
-    origin = ray.origin
-
-    state = wp.rand_init(batch_seed, j * depth.shape[1] + i)
-    # Cranley-Patterson shift of the stratified point set (unused for random sampling).
-    shift1 = wp.randf(state)
-    shift2 = wp.randf(state)
-    inv_batch = 1.0 / float(batch)
-
+    b = ray_batch(depth, normal, intr, i, j, radius, eps_rel, eps_abs, batch_seed, batch)
+    eps = b.ray.eps
     s = float(0.0)
     s2 = float(0.0)
     for k in range(batch):
-        u1 = float(0.0)
-        u2 = float(0.0)
-        if stratified == 1:
-            pair = stratified_pair(k, inv_batch, shift1, shift2)
-            u1 = pair[0]
-            u2 = pair[1]
-        else:
-            u1 = wp.randf(state)
-            u2 = wp.randf(state)
-        d = frame * hemisphere_dir(u1, u2, weighting)
+        b = next_direction(b, k, stratified, weighting)
+        d = b.d
         # Ignore hits closer than eps along the ray: start the query there.
-        start = origin + d * eps
+        start = b.ray.origin + d * eps
         occ = float(0.0)
         if attenuation == 0 and anyhit != 0:
             if wp.mesh_query_ray_anyhit(mesh, start, d, radius - eps):
